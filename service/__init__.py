@@ -1,0 +1,1 @@
+"""The service: composes sqpd.models and the sqpd.client schema over FastAPI and Zenoh."""
