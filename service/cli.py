@@ -11,6 +11,7 @@ import sys
 from collections.abc import Callable, Sequence
 
 from sqpd import __version__
+from sqpd.client.sim.cli import add_data_commands
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -39,6 +40,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sqpd {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_demo(sub)
+    add_data_commands(sub)
     return parser
 
 

@@ -1,0 +1,65 @@
+"""``sqpd demo``: repulse seeded random penetrating scenes and print what changed."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from sqpd.models.penetration import measure_penetration
+from sqpd.models.repulsion import RepulsionConfig, repulse
+from sqpd.models.scene_builder import SceneSpec, random_scenes
+
+#: Voxel edge for the independent before/after measurement, finer than the module's own.
+MEASURE_VOXEL = 0.002
+
+
+def run_repulsion_demo(scenes: int, objects: int, seed: int, out: str | None) -> int:
+    """Build ``scenes`` random penetrating scenes of ``objects`` objects, repulse, report.
+
+    Prints the penetration ratio (%) and deepest penetration (cm) before and after, measured
+    on 2 mm voxels, the iterations and the time. Writes per-scene results to ``out`` (JSON)
+    when given. Returns the process exit code.
+    """
+    if scenes < 1:
+        raise ValueError(f"--scenes must be >= 1, got {scenes}")
+    if not 2 <= objects <= 16:
+        raise ValueError(f"--objects must lie in 2..16, got {objects}")
+    batch = random_scenes(scenes, SceneSpec(min_objects=objects, max_objects=objects), seed)
+    config = RepulsionConfig()
+    start = time.perf_counter()
+    result = repulse(batch, config)
+    elapsed = time.perf_counter() - start
+    before = measure_penetration(batch, MEASURE_VOXEL)
+    after = measure_penetration(
+        batch.with_poses(result.positions, result.quaternions), MEASURE_VOXEL
+    )
+    ratio_before = 100 * before.scene_ratio(batch.mask)
+    ratio_after = 100 * after.scene_ratio(batch.mask)
+    moved = result.displacement[..., :2].norm(dim=-1)
+    print(f"{scenes} scenes x {objects} objects, seed {seed}, {config}")
+    print("| | penetration ratio (%) | deepest penetration (cm) |")
+    print("|---|---|---|")
+    print(f"| before | {ratio_before.mean():.3f} | {100 * before.scene_max_depth().mean():.3f} |")
+    print(f"| after  | {ratio_after.mean():.3f} | {100 * after.scene_max_depth().mean():.3f} |")
+    print(
+        f"converged {int(result.converged.sum())}/{scenes}, iterations mean "
+        f"{result.iterations.float().mean():.1f} max {int(result.iterations.max())}, "
+        f"mean translation per object {100 * moved[batch.mask].mean():.3f} cm, "
+        f"{1e3 * elapsed / scenes:.2f} ms per scene ({torch.get_num_threads()} threads)"
+    )
+    if out is not None:
+        rows = [
+            {
+                "ratio_before_percent": float(ratio_before[s]),
+                "ratio_after_percent": float(ratio_after[s]),
+                "iterations": int(result.iterations[s]),
+                "converged": bool(result.converged[s]),
+                "displacement": result.displacement[s][batch.mask[s]].tolist(),
+            }
+            for s in range(scenes)
+        ]
+        Path(out).write_text(json.dumps(rows, indent=1))
+    return 0

@@ -1,0 +1,251 @@
+"""The repulsion module (thesis §3.2, Algorithm 1): push penetrating objects apart.
+
+Each object's planar pose (x, y, yaw) descends the penetration potential V of eq. 3.1.2:
+``t_xy ← t_xy − (1 + β) ε ∇_t V`` and ``θ ← θ − (1 − β) ε ∇_θ V``, until the deepest voxel
+penetration is at most ``tolerance`` or ``max_iterations`` steps have been taken. Yaw turns an
+object about the world z-axis through its own centre; height and tilt are kept.
+
+Work per iteration is limited to what can change the answer: scenes that have converged drop
+out, pairs whose bounding spheres are apart are skipped, and only voxels found inside another
+object are evaluated with gradients (a voxel outside contributes exactly zero to V and ∇V).
+Objects that penetrate nothing get a zero gradient, so they stay exactly where they were.
+
+The loop is differentiable with respect to β (``differentiable=True`` keeps the graph of every
+step, with second derivatives of V), so β can be learned against the pose loss (§3.3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from sqpd.models.penetration import (
+    Distance,
+    FlatObjects,
+    PairEntries,
+    entry_depths,
+    inside_entries,
+)
+from sqpd.models.poses import quaternion_to_matrix, yaw_matrix
+from sqpd.models.scene import SceneBatch
+
+
+@dataclass(frozen=True)
+class RepulsionConfig:
+    """Settings of the repulsion module; the defaults are the measured choices (bench/RESULTS.md).
+
+    Attributes:
+        voxel_size: voxel edge d of the object-centric voxels, metres.
+        step_weight: ε, the gradient step weight, in 1/m² for translation (V is in m⁴, its
+            gradient in m³, a step in m).
+        balance: initial β in (−1, 1); (1 + β) scales translation steps, (1 − β) yaw steps.
+        tolerance: δ_p,eps, the deepest voxel penetration at which a scene counts as separated,
+            metres (0.5 cm in the thesis).
+        max_iterations: cap on gradient steps per scene.
+        max_translation_step: largest translation of one object in one step, metres, or None.
+            Contacts with large areas have large gradients; the cap keeps a fixed ε from
+            throwing such objects far past the point where they separate.
+        max_rotation_step: largest yaw change of one object in one step, radians, or None.
+        distance: the depth measure of δ_p: ``"radial"`` is the thesis's eq. 2.1.3;
+            ``"normalized"`` corrects it by the angle between ray and surface normal, which
+            makes it close to the Euclidean depth (see ``geometry.normalized_distance``).
+    """
+
+    voxel_size: float = 0.005
+    step_weight: float = 50.0
+    balance: float = 1e-10
+    tolerance: float = 0.005
+    max_iterations: int = 50
+    max_translation_step: float | None = 0.01
+    max_rotation_step: float | None = 0.2
+    distance: Distance = "normalized"
+
+    def __post_init__(self) -> None:
+        if not self.voxel_size > 0:
+            raise ValueError(f"voxel_size must be positive, got {self.voxel_size}")
+        if not self.step_weight > 0:
+            raise ValueError(f"step_weight must be positive, got {self.step_weight}")
+        if not -1.0 < self.balance < 1.0:
+            raise ValueError(f"balance must lie in (-1, 1), got {self.balance}")
+        if not self.tolerance >= 0:
+            raise ValueError(f"tolerance must be non-negative, got {self.tolerance}")
+        if self.max_iterations < 0:
+            raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}")
+        if self.distance not in ("radial", "normalized"):
+            raise ValueError(f"distance must be 'radial' or 'normalized', got {self.distance!r}")
+        for name in ("max_translation_step", "max_rotation_step"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ValueError(f"{name} must be positive or None, got {value}")
+
+
+@dataclass(frozen=True)
+class RepulsionResult:
+    """What :func:`repulse` returns; shapes follow the input :class:`SceneBatch`.
+
+    Attributes:
+        positions: (B, N, 3) adjusted positions, metres, world frame.
+        quaternions: (B, N, 4) adjusted orientations (x, y, z, w), world frame.
+        displacement: (B, N, 3) each object's (Δx, Δy, Δyaw) in metres and radians.
+        iterations: (B,) gradient steps taken.
+        converged: (B,) True where the deepest penetration reached ``tolerance``; False where
+            the iteration cap stopped the scene first.
+        max_depth: (B,) deepest voxel penetration after repulsion, metres.
+        initial_max_depth: (B,) deepest voxel penetration before, metres.
+    """
+
+    positions: Tensor
+    quaternions: Tensor
+    displacement: Tensor
+    iterations: Tensor
+    converged: Tensor
+    max_depth: Tensor
+    initial_max_depth: Tensor
+
+
+def _yaw_quaternion_product(yaw: Tensor, q: Tensor) -> Tensor:
+    """q_z(yaw) ⊗ q for (..., ) yaw and (..., 4) quaternions (x, y, z, w)."""
+    half = 0.5 * yaw
+    c, s = torch.cos(half), torch.sin(half)
+    x, y, z, w = q.unbind(-1)
+    # Hamilton product with (0, 0, s, c): rotation about world z applied after q.
+    return torch.stack((c * x - s * y, c * y + s * x, c * z + s * w, c * w - s * z), dim=-1)
+
+
+def _clip_norm(step: Tensor, limit: float | None) -> Tensor:
+    if limit is None:
+        return step
+    norm = step.norm(dim=-1, keepdim=True)
+    clipped: Tensor = step * (limit / norm.clamp_min(limit))
+    return clipped
+
+
+def repulse(
+    scene: SceneBatch,
+    config: RepulsionConfig | None = None,
+    balance: Tensor | None = None,
+    differentiable: bool = False,
+) -> RepulsionResult:
+    """Adjust the planar poses of every scene's objects until they no longer penetrate.
+
+    Args:
+        scene: B scenes of up to N objects, world frame (metres; quaternions x, y, z, w).
+        config: settings; ``RepulsionConfig()`` when None.
+        balance: β as a 0-dim tensor (for instance a trainable parameter); ``config.balance``
+            when None. It is clamped to [−0.999, 0.999].
+        differentiable: keep the graph of every step so that the result is differentiable in
+            ``balance`` (and in the input poses). Costs second derivatives; for training.
+
+    Returns:
+        The adjusted poses, per-object displacements, iterations, convergence flags and the
+        deepest penetration before and after.
+    """
+    cfg = config or RepulsionConfig()
+    dtype = scene.dtype
+    beta = torch.as_tensor(cfg.balance if balance is None else balance, dtype=dtype)
+    beta = beta.clamp(-0.999, 0.999)
+    objects = FlatObjects.from_scene(scene, cfg.voxel_size)
+    m = objects.sizes.shape[0]
+    b = scene.num_scenes
+    base_rotation = quaternion_to_matrix(scene.quaternions[objects.scene, objects.slot])
+    base_position = scene.positions[objects.scene, objects.slot]
+    xy = base_position.new_zeros((m, 2))
+    yaw = base_position.new_zeros(m)
+    if differentiable:
+        xy, yaw = xy.requires_grad_(), yaw.requires_grad_()
+    active = torch.ones(b, dtype=torch.bool)
+    iterations = torch.zeros(b, dtype=torch.long)
+    converged = torch.zeros(b, dtype=torch.bool)
+    depth_now = base_position.new_zeros(b)
+    initial_depth = base_position.new_zeros(b)
+    volume_element = cfg.voxel_size**3
+
+    for step in range(cfg.max_iterations + 1):
+        step_xy, step_yaw = (
+            (xy, yaw)
+            if differentiable
+            else (xy.detach().requires_grad_(), yaw.detach().requires_grad_())
+        )
+        rotations = yaw_matrix(step_yaw) @ base_rotation
+        positions = base_position + torch.nn.functional.pad(step_xy, (0, 1))
+        pairs = objects.candidate_pairs(positions, active)
+        entries = PairEntries.expand(objects, pairs, rotations, positions)
+        entries = entries.select(inside_entries(objects, entries, rotations, positions))
+        depth = entry_depths(objects, entries, rotations, positions, cfg.distance)
+        entry_scene = objects.scene[entries.penetrator]
+        deepest = base_position.new_zeros(b).scatter_reduce(
+            0, entry_scene, depth.detach(), reduce="amax"
+        )
+        depth_now = torch.where(active, deepest, depth_now)
+        if step == 0:
+            initial_depth = depth_now.clone()
+        done = active & (depth_now <= cfg.tolerance)
+        converged |= done
+        active &= ~done
+        if step == cfg.max_iterations or not bool(active.any()):
+            break
+        potential = (depth * volume_element).sum()
+        grad_xy, grad_yaw = torch.autograd.grad(
+            potential, (step_xy, step_yaw), create_graph=differentiable, allow_unused=True
+        )
+        grad_xy = torch.zeros_like(xy) if grad_xy is None else grad_xy
+        grad_yaw = torch.zeros_like(yaw) if grad_yaw is None else grad_yaw
+        delta_xy = _clip_norm((1 + beta) * cfg.step_weight * grad_xy, cfg.max_translation_step)
+        delta_yaw = _clip_norm(
+            ((1 - beta) * cfg.step_weight * grad_yaw)[:, None], cfg.max_rotation_step
+        )[:, 0]
+        moving = active[objects.scene]
+        xy = xy - torch.where(moving[:, None], delta_xy, torch.zeros_like(delta_xy))
+        yaw = yaw - torch.where(moving, delta_yaw, torch.zeros_like(delta_yaw))
+        if not differentiable:
+            xy, yaw = xy.detach(), yaw.detach()
+        iterations += active.long()
+
+    return _result(scene, objects, xy, yaw, iterations, converged, depth_now, initial_depth)
+
+
+def _result(
+    scene: SceneBatch,
+    objects: FlatObjects,
+    xy: Tensor,
+    yaw: Tensor,
+    iterations: Tensor,
+    converged: Tensor,
+    depth: Tensor,
+    initial_depth: Tensor,
+) -> RepulsionResult:
+    s, k = objects.scene, objects.slot
+    displacement = scene.positions.new_zeros((*scene.mask.shape, 3))
+    displacement = displacement.index_put((s, k), torch.cat((xy, yaw[:, None]), dim=-1))
+    moved = (displacement != 0).any(-1)
+    shifted = scene.positions + torch.nn.functional.pad(displacement[..., :2], (0, 1))
+    turned = _yaw_quaternion_product(displacement[..., 2], scene.quaternions)
+    return RepulsionResult(
+        positions=torch.where(moved[..., None], shifted, scene.positions),
+        quaternions=torch.where(moved[..., None], turned, scene.quaternions),
+        displacement=displacement,
+        iterations=iterations,
+        converged=converged,
+        max_depth=depth,
+        initial_max_depth=initial_depth,
+    )
+
+
+class Repulsion(nn.Module):
+    """The repulsion module with a trainable balance β (thesis §3.3).
+
+    ``forward`` runs :func:`repulse` with ``differentiable=self.training``, so in training mode
+    the pose loss back-propagates into β through every repulsion step.
+    """
+
+    def __init__(self, config: RepulsionConfig | None = None) -> None:
+        super().__init__()
+        self.config = config or RepulsionConfig()
+        self.balance = nn.Parameter(torch.tensor(self.config.balance, dtype=torch.float64))
+
+    def forward(self, scene: SceneBatch) -> RepulsionResult:
+        return repulse(
+            scene, self.config, self.balance.to(scene.dtype), differentiable=self.training
+        )
