@@ -111,16 +111,24 @@ class FlatObjects:
 
 @dataclass(frozen=True)
 class PairEntries:
-    """One entry per (ordered pair (i, j), voxel of i).
+    """The voxels of i to test against j, for ordered pairs (i, j), grouped by column.
+
+    A column of i seen from j is a segment: its voxel centres are ``base + z · axis`` with
+    ``base = T_j⁻¹ T_i (x, y, 0)`` and ``axis = R_jᵀ R_i e_z``. Transforming once per column and
+    then one multiply-add per voxel is much cheaper than a 3 × 3 transform per voxel.
 
     Attributes:
-        penetrator: (E,) flat index of object i, whose voxel it is.
-        penetrated: (E,) flat index of object j.
+        penetrator: (C,) flat index of object i of each column entry.
+        penetrated: (C,) flat index of object j.
+        column: (C,) column index into the grid.
+        entry_column: (E,) the column entry of each voxel entry.
         voxel: (E,) voxel index into the grid's points.
     """
 
     penetrator: Tensor
     penetrated: Tensor
+    column: Tensor
+    entry_column: Tensor
     voxel: Tensor
 
     @staticmethod
@@ -133,9 +141,8 @@ class PairEntries:
         """The voxels of i for each pair (i, j) in ``pairs`` ((P, 2) long).
 
         With ``rotations`` (M, 3, 3) and ``positions`` (M, 3), a narrow phase first drops the
-        columns of i that cannot reach j: a column's voxel centres lie on a segment along i's
-        z-axis, and j lies inside its box ``|x| ≤ a``, so a column whose segment misses that box
-        has no voxel inside j.
+        columns of i that cannot reach j: j lies inside its box ``|x| ≤ a``, so a column whose
+        segment misses that box has no voxel inside j.
         """
         grid = objects.grid
         i, j = pairs[:, 0], pairs[:, 1]
@@ -146,24 +153,54 @@ class PairEntries:
         ci, cj = i[pair_of], j[pair_of]
         if rotations is not None and positions is not None:
             with torch.no_grad():
-                centre = torch.nn.functional.pad(grid.column_xy[column], (0, 1))
-                world = torch.einsum("eab,eb->ea", rotations[ci], centre) + positions[ci]
-                local = torch.einsum("eba,eb->ea", rotations[cj], world - positions[cj])
-                # The column is a segment along i's z-axis; its extent along each of j's axes.
-                axis = torch.einsum("eba,eb->ea", rotations[cj], rotations[ci][:, :, 2])
-                reach = (grid.column_layers[column].to(local.dtype) - 0.5) * grid.voxel_size
+                base, axis = _column_segments(grid, column, ci, cj, rotations, positions)
+                reach = (grid.column_layers[column].to(base.dtype) - 0.5) * grid.voxel_size
                 extent = axis.abs() * reach[:, None]
-                near = (local.abs() <= objects.sizes[cj].detach() + extent).all(-1)
+                near = (base.abs() <= objects.sizes[cj].detach() + extent).all(-1)
             column, ci, cj = column[near], ci[near], cj[near]
         per_column = 2 * grid.column_layers[column]
         entry_column = torch.repeat_interleave(torch.arange(column.shape[0]), per_column)
         first = torch.cumsum(per_column, 0) - per_column
         rank = torch.arange(entry_column.shape[0]) - first[entry_column]
         voxel = grid.column_first[column][entry_column] + rank
-        return PairEntries(ci[entry_column], cj[entry_column], voxel)
+        return PairEntries(ci, cj, column, entry_column, voxel)
 
     def select(self, keep: Tensor) -> PairEntries:
-        return PairEntries(self.penetrator[keep], self.penetrated[keep], self.voxel[keep])
+        """The voxel entries where ``keep`` ((E,) bool) holds, and only their columns."""
+        entry_column = self.entry_column[keep]
+        used, remap = torch.unique(entry_column, return_inverse=True)
+        return PairEntries(
+            self.penetrator[used], self.penetrated[used], self.column[used], remap,
+            self.voxel[keep],
+        )  # fmt: skip
+
+    @property
+    def voxel_penetrator(self) -> Tensor:
+        """(E,) object i of each voxel entry."""
+        return self.penetrator[self.entry_column]
+
+    @property
+    def voxel_penetrated(self) -> Tensor:
+        """(E,) object j of each voxel entry."""
+        return self.penetrated[self.entry_column]
+
+
+def _column_segments(
+    grid: VoxelGrid,
+    column: Tensor,
+    penetrator: Tensor,
+    penetrated: Tensor,
+    rotations: Tensor,
+    positions: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """(C, 3) base and (C, 3) axis of each column of i in j's frame (see :class:`PairEntries`)."""
+    r_i, r_j = rotations[penetrator], rotations[penetrated]
+    xy = grid.column_xy[column]
+    world = r_i[:, :, 0] * xy[:, :1] + r_i[:, :, 1] * xy[:, 1:] + positions[penetrator]
+    offset = world - positions[penetrated]
+    base = torch.einsum("cba,cb->ca", r_j, offset)
+    axis = torch.einsum("cba,cb->ca", r_j, r_i[:, :, 2])
+    return base, axis
 
 
 def points_in_penetrated_frame(
@@ -180,10 +217,11 @@ def points_in_penetrated_frame(
     Returns:
         (E, 3) points in the penetrated object's frame, metres.
     """
-    i, j = entries.penetrator, entries.penetrated
-    voxels = objects.grid.points[entries.voxel]
-    world = torch.einsum("eab,eb->ea", rotations[i], voxels) + positions[i]
-    return torch.einsum("eba,eb->ea", rotations[j], world - positions[j])
+    base, axis = _column_segments(
+        objects.grid, entries.column, entries.penetrator, entries.penetrated, rotations, positions
+    )
+    z = objects.grid.points[entries.voxel, 2:]
+    return base[entries.entry_column] + z * axis[entries.entry_column]
 
 
 def inside_entries(
@@ -192,7 +230,7 @@ def inside_entries(
     """(E,) bool: the entries whose voxel centre lies strictly inside the penetrated object."""
     with torch.no_grad():
         local = points_in_penetrated_frame(objects, entries, rotations, positions)
-        j = entries.penetrated
+        j = entries.voxel_penetrated
         return log_implicit_function(local, objects.sizes[j], objects.exponents[j]) < 0
 
 
@@ -205,7 +243,7 @@ def entry_depths(
 ) -> Tensor:
     """(E,) penetration distance δ_p (eq. 3.1.1, metres) of each entry's voxel into j."""
     local = points_in_penetrated_frame(objects, entries, rotations, positions)
-    j = entries.penetrated
+    j = entries.voxel_penetrated
     measure = normalized_distance if distance == "normalized" else radial_distance
     return torch.relu(-measure(local, objects.sizes[j], objects.exponents[j]))
 
@@ -236,7 +274,8 @@ def penetration_potential(
     entries = PairEntries.expand(objects, objects.all_pairs())
     depth = entry_depths(objects, entries, rotations, positions, distance)
     potential = positions.new_zeros(scene.num_scenes)
-    return potential.index_add(0, objects.scene[entries.penetrator], depth * voxel_size**3)
+    scene_of = objects.scene[entries.voxel_penetrator]
+    return potential.index_add(0, scene_of, depth * voxel_size**3)
 
 
 @dataclass(frozen=True)
@@ -290,8 +329,8 @@ def measure_penetration(
             0, objects.grid.owner, hit.to(positions.dtype)
         )
         deepest = positions.new_zeros(m)
-        deepest = deepest.scatter_reduce(0, entries.penetrator, depth, reduce="amax")
-        deepest = deepest.scatter_reduce(0, entries.penetrated, depth, reduce="amax")
+        deepest = deepest.scatter_reduce(0, entries.voxel_penetrator, depth, reduce="amax")
+        deepest = deepest.scatter_reduce(0, entries.voxel_penetrated, depth, reduce="amax")
         ratio = scene.sizes.new_zeros(scene.mask.shape)
         max_depth = scene.sizes.new_zeros(scene.mask.shape)
         ratio[objects.scene, objects.slot] = hits / objects.voxel_count

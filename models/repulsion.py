@@ -54,11 +54,11 @@ class RepulsionConfig:
     """
 
     voxel_size: float = 0.005
-    step_weight: float = 50.0
+    step_weight: float = 200.0
     balance: float = 1e-10
     tolerance: float = 0.005
     max_iterations: int = 50
-    max_translation_step: float | None = 0.01
+    max_translation_step: float | None = 0.005
     max_rotation_step: float | None = 0.2
     distance: Distance = "normalized"
 
@@ -145,6 +145,8 @@ def repulse(
     cfg = config or RepulsionConfig()
     dtype = scene.dtype
     beta = torch.as_tensor(cfg.balance if balance is None else balance, dtype=dtype)
+    if beta.ndim != 0 or not bool(torch.isfinite(beta)):
+        raise ValueError(f"balance must be a finite scalar, got {beta}")
     beta = beta.clamp(-0.999, 0.999)
     objects = FlatObjects.from_scene(scene, cfg.voxel_size)
     m = objects.sizes.shape[0]
@@ -174,7 +176,7 @@ def repulse(
         entries = PairEntries.expand(objects, pairs, rotations, positions)
         entries = entries.select(inside_entries(objects, entries, rotations, positions))
         depth = entry_depths(objects, entries, rotations, positions, cfg.distance)
-        entry_scene = objects.scene[entries.penetrator]
+        entry_scene = objects.scene[entries.voxel_penetrator]
         deepest = base_position.new_zeros(b).scatter_reduce(
             0, entry_scene, depth.detach(), reduce="amax"
         )

@@ -82,6 +82,16 @@ class SceneBatch:
     def dtype(self) -> torch.dtype:
         return self.sizes.dtype
 
+    def to(self, dtype: torch.dtype) -> SceneBatch:
+        """The same scenes with float tensors of ``dtype``."""
+        return SceneBatch(
+            self.sizes.to(dtype),
+            self.exponents.to(dtype),
+            self.positions.to(dtype),
+            self.quaternions.to(dtype),
+            self.mask,
+        )
+
     def with_poses(self, positions: Tensor, quaternions: Tensor) -> SceneBatch:
         """The same objects at other poses (shapes as the attributes)."""
         return SceneBatch(self.sizes, self.exponents, positions, quaternions, self.mask)

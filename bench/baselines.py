@@ -1,0 +1,413 @@
+"""Baselines for the repulsion benchmark, and exact (non-voxel) checks of its results.
+
+* :func:`algorithm1_loop`: a direct, readable transcription of thesis Algorithm 1 for one
+  scene: Python loops over objects i and j, vectorised over the voxels of i, with the same
+  distance, step weight ε, balance β, per-step caps and stop rule as
+  :func:`sqpd.models.repulsion.repulse`, so that the two give the same poses.
+* :func:`mujoco_depenetrate`: what a user might do instead: load the poses into MuJoCo on a
+  table and step until no two objects penetrate deeper than 0.5 mm.
+* :func:`minimum_separating_translation`, :func:`matching_separation_bound`,
+  :func:`fcl_max_penetration`: exact pairwise penetration depths from python-fcl (Box and
+  Cylinder primitives, not voxels), to judge how far each method moves the objects and how much
+  penetration it leaves.
+
+Every function takes one scene as a :class:`~sqpd.models.scene.SceneBatch` with B = 1 (world
+frame, metres, quaternions x, y, z, w); padded slots (mask False) are ignored. Objects must be
+upright boxes (e = (0.2, 0.2), a = half extents) or cylinders (e = (0.2, 1.0),
+a = (r, r, h/2)) as built by :mod:`sqpd.models.scene_builder`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import time
+from dataclasses import dataclass
+
+import fcl
+import mujoco
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor
+
+from sqpd.models.geometry import normalized_distance, radial_distance, voxelize
+from sqpd.models.poses import quaternion_to_matrix, yaw_matrix
+from sqpd.models.repulsion import RepulsionConfig
+from sqpd.models.scene import SceneBatch
+
+F64 = NDArray[np.float64]
+
+#: An object whose e2 is below this is a box (e2 = 0.2); at or above, a cylinder (e2 = 1.0).
+CYLINDER_E2_THRESHOLD = 0.6
+
+
+def _check_one(scene_one: SceneBatch) -> list[int]:
+    """The real slots of a B = 1 scene."""
+    if scene_one.num_scenes != 1:
+        raise ValueError(f"expected one scene (B = 1), got B = {scene_one.num_scenes}")
+    return [int(k) for k in torch.nonzero(scene_one.mask[0]).flatten()]
+
+
+# ---------------------------------------------------------------------------------------------
+# Algorithm 1, transcribed
+
+
+@dataclass(frozen=True)
+class LoopResult:
+    """What :func:`algorithm1_loop` returns; N is the scene's slot count.
+
+    Attributes:
+        positions: (N, 3) adjusted positions, metres, world frame.
+        quaternions: (N, 4) adjusted orientations (x, y, z, w), world frame.
+        displacement: (N, 3) each object's (Δx, Δy, Δyaw), metres and radians; 0 for padding.
+        iterations: gradient steps taken.
+        converged: whether the deepest penetration reached ``config.tolerance``.
+        max_depth: deepest voxel penetration δ_p,max at the final poses, metres.
+    """
+
+    positions: Tensor
+    quaternions: Tensor
+    displacement: Tensor
+    iterations: int
+    converged: bool
+    max_depth: float
+
+
+def _clip(step: Tensor, limit: float | None) -> Tensor:
+    """Scale ``step`` down to norm ``limit`` if it is longer (same rule as ``repulse``)."""
+    if limit is None:
+        return step
+    norm = float(step.norm())
+    return step * (limit / norm) if norm > limit else step
+
+
+def algorithm1_loop(scene_one: SceneBatch, config: RepulsionConfig | None = None) -> LoopResult:
+    """Thesis Algorithm 1 for one scene, written as loops over objects.
+
+    The voxels of every object are built once (object-centric, ``config.voxel_size``). Each
+    iteration evaluates ``V = Σ_i Σ_{j≠i} Σ_k δ_p(T_j⁻¹ T_i x_ik, s_j) d³`` and
+    ``δ_p,max`` with a Python ``for i`` / ``for j`` loop over objects; the sum over the voxels
+    k of i is one tensor expression over all of them (no culling). If ``δ_p,max`` exceeds the
+    tolerance, ∇V with respect to every object's (t_xy, θ_z) comes from autograd and each
+    object moves by ``−(1 + β) ε ∇_t V`` and turns by ``−(1 − β) ε ∇_θ V``, each step capped at
+    ``max_translation_step`` (metres, Euclidean norm) and ``max_rotation_step`` (radians),
+    until ``δ_p,max ≤ tolerance`` or ``max_iterations`` steps. Yaw turns an object about the
+    world z-axis through its centre.
+
+    Args:
+        scene_one: one scene (B = 1).
+        config: the settings (``RepulsionConfig()`` when None); ``balance`` is β.
+
+    Returns:
+        The adjusted poses, displacements, iteration count and convergence.
+    """
+    cfg = config or RepulsionConfig()
+    slots = _check_one(scene_one)
+    measure = normalized_distance if cfg.distance == "normalized" else radial_distance
+    beta = min(max(cfg.balance, -0.999), 0.999)
+    d = cfg.voxel_size
+    sizes = [scene_one.sizes[0, k] for k in slots]
+    exponents = [scene_one.exponents[0, k] for k in slots]
+    base_position = [scene_one.positions[0, k] for k in slots]
+    base_rotation = [quaternion_to_matrix(scene_one.quaternions[0, k]) for k in slots]
+    voxels = [voxelize(sizes[i], exponents[i], d) for i in range(len(slots))]
+    count = len(slots)
+    dtype = scene_one.dtype
+    xy = [torch.zeros(2, dtype=dtype) for _ in range(count)]
+    yaw = [torch.zeros((), dtype=dtype) for _ in range(count)]
+
+    iterations = 0
+    converged = False
+    depth_max = 0.0
+    for step in range(cfg.max_iterations + 1):
+        t_xy = [v.clone().requires_grad_() for v in xy]
+        theta = [v.clone().requires_grad_() for v in yaw]
+        rotation = [yaw_matrix(theta[i]) @ base_rotation[i] for i in range(count)]
+        position = [
+            base_position[i] + torch.nn.functional.pad(t_xy[i], (0, 1)) for i in range(count)
+        ]
+        potential = torch.zeros((), dtype=dtype)
+        depth_max = 0.0
+        for i in range(count):
+            world = voxels[i] @ rotation[i].T + position[i]  # (K_i, 3) voxels of i, world
+            for j in range(count):
+                if j == i:
+                    continue
+                local = (world - position[j]) @ rotation[j]  # T_j⁻¹ T_i x_ik
+                delta_p = torch.relu(-measure(local, sizes[j], exponents[j]))
+                potential = potential + delta_p.sum() * d**3
+                depth_max = max(depth_max, float(delta_p.detach().max()))
+        if depth_max <= cfg.tolerance:
+            converged = True
+            break
+        if step == cfg.max_iterations:
+            break
+        grads = torch.autograd.grad(potential, [*t_xy, *theta], allow_unused=True)
+        for i in range(count):
+            g_xy, g_theta = grads[i], grads[count + i]
+            if g_xy is not None:
+                xy[i] = xy[i] - _clip((1 + beta) * cfg.step_weight * g_xy, cfg.max_translation_step)
+            if g_theta is not None:
+                turn = _clip((1 - beta) * cfg.step_weight * g_theta[None], cfg.max_rotation_step)
+                yaw[i] = yaw[i] - turn[0]
+        iterations += 1
+
+    positions = scene_one.positions[0].clone()
+    quaternions = scene_one.quaternions[0].clone()
+    displacement = positions.new_zeros((positions.shape[0], 3))
+    for i, k in enumerate(slots):
+        displacement[k, :2], displacement[k, 2] = xy[i], yaw[i]
+        if bool((displacement[k] != 0).any()):
+            positions[k, :2] = positions[k, :2] + xy[i]
+            quaternions[k] = _turn_quaternion(float(yaw[i]), quaternions[k])
+    return LoopResult(positions, quaternions, displacement, iterations, converged, depth_max)
+
+
+def _turn_quaternion(yaw: float, q: Tensor) -> Tensor:
+    """q_z(yaw) ⊗ q for a quaternion q (4,) (x, y, z, w): q turned about world z by yaw rad."""
+    c, s = np.cos(0.5 * yaw), np.sin(0.5 * yaw)
+    x, y, z, w = q.unbind(-1)
+    return torch.stack((c * x - s * y, c * y + s * x, c * z + s * w, c * w - s * z))
+
+
+# ---------------------------------------------------------------------------------------------
+# Shapes as primitives
+
+
+@dataclass(frozen=True)
+class Primitive:
+    """One object as an exact primitive.
+
+    Attributes:
+        kind: ``"box"`` or ``"cylinder"``.
+        half: (3,) box half extents, or (radius, radius, half-height) of a cylinder, metres.
+        position: (3,) centre, metres, world frame.
+        quaternion: (4,) orientation (x, y, z, w), unit, world frame.
+    """
+
+    kind: str
+    half: F64
+    position: F64
+    quaternion: F64
+
+
+def primitives(scene_one: SceneBatch) -> list[Primitive]:
+    """The real objects of one scene as boxes and cylinders (decided by e2), in slot order."""
+    result = []
+    for k in _check_one(scene_one):
+        e2 = float(scene_one.exponents[0, k, 1])
+        q = scene_one.quaternions[0, k].detach().double().numpy()
+        result.append(
+            Primitive(
+                kind="cylinder" if e2 >= CYLINDER_E2_THRESHOLD else "box",
+                half=scene_one.sizes[0, k].detach().double().numpy(),
+                position=scene_one.positions[0, k].detach().double().numpy(),
+                quaternion=q / np.linalg.norm(q),
+            )
+        )
+    return result
+
+
+# ---------------------------------------------------------------------------------------------
+# MuJoCo depenetration
+
+
+@dataclass(frozen=True)
+class MujocoResult:
+    """What :func:`mujoco_depenetrate` returns; N is the scene's slot count.
+
+    Attributes:
+        positions: (N, 3) final positions, metres, world frame (padding unchanged).
+        quaternions: (N, 4) final orientations (x, y, z, w), world frame.
+        steps: physics steps taken.
+        separated: whether no object–object contact was deeper than the threshold at the end.
+        build_seconds: wall time to write and compile the MJCF, s.
+        step_seconds: wall time of the stepping loop (including the contact checks), s.
+    """
+
+    positions: Tensor
+    quaternions: Tensor
+    steps: int
+    separated: bool
+    build_seconds: float
+    step_seconds: float
+
+    @property
+    def seconds(self) -> float:
+        """Total wall time, s: what a user pays to depenetrate one scene this way."""
+        return self.build_seconds + self.step_seconds
+
+
+def scene_mjcf(
+    scene_one: SceneBatch, friction: float = 0.5, timestep: float = 0.002, table_z: float = 0.0
+) -> str:
+    """MJCF of one scene: a table box (top at ``table_z``) and each object on a free joint.
+
+    Bodies, joints and geoms of object ``i`` (i-th real slot) are all named ``obj{i}``; the
+    table geom is ``table``. Table and objects get sliding friction ``friction`` (MuJoCo takes
+    the larger of a pair's), density 1000 kg/m³, default contact softness.
+    """
+    bodies = []
+    for i, p in enumerate(primitives(scene_one)):
+        x, y, z, w = p.quaternion
+        if p.kind == "box":
+            geom = f'type="box" size="{p.half[0]:.9f} {p.half[1]:.9f} {p.half[2]:.9f}"'
+        else:
+            geom = f'type="cylinder" size="{p.half[0]:.9f} {p.half[2]:.9f}"'
+        pos = " ".join(f"{v:.9f}" for v in p.position)
+        bodies.append(
+            f'<body name="obj{i}" pos="{pos}" quat="{w:.9f} {x:.9f} {y:.9f} {z:.9f}">'
+            f'<freejoint name="obj{i}"/>'
+            f'<geom name="obj{i}" {geom} friction="{friction} 0.005 0.0001"/></body>'
+        )
+    return (
+        f'<mujoco model="depenetrate"><option timestep="{timestep}"/><worldbody>'
+        f'<geom name="table" type="box" size="1 1 0.05" pos="0 0 {table_z - 0.05}" '
+        f'friction="{friction} 0.005 0.0001"/>' + "".join(bodies) + "</worldbody></mujoco>"
+    )
+
+
+def mujoco_depenetrate(
+    scene_one: SceneBatch,
+    threshold: float = 0.0005,
+    max_steps: int = 2000,
+    friction: float = 0.5,
+    timestep: float = 0.002,
+    table_z: float = 0.0,
+) -> MujocoResult:
+    """Depenetrate one scene by physics: load it into MuJoCo and step until objects separate.
+
+    The objects start at rest at the given poses; MuJoCo's soft contacts push penetrating
+    objects apart (under gravity, on the table). The check runs before every step: it stops
+    as soon as no object–object contact has ``dist < −threshold``. MuJoCo is deterministic, so
+    there is no seed.
+
+    Args:
+        scene_one: one scene (B = 1).
+        threshold: allowed penetration of an object–object contact, metres (0.5 mm).
+        max_steps: step cap.
+        friction: table and object sliding friction.
+        timestep: physics timestep, s.
+        table_z: table top height, metres.
+
+    Returns:
+        Final poses (padding unchanged), steps, whether it separated, and wall times.
+    """
+    slots = _check_one(scene_one)
+    start = time.perf_counter()
+    model = mujoco.MjModel.from_xml_string(scene_mjcf(scene_one, friction, timestep, table_z))
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    table = model.geom("table").id
+    built = time.perf_counter()
+    steps = 0
+    separated = False
+    while True:
+        contacts = data.contact
+        deep = (contacts.dist < -threshold) & (contacts.geom1 != table) & (contacts.geom2 != table)
+        if not bool(deep.any()):
+            separated = True
+            break
+        if steps >= max_steps:
+            break
+        mujoco.mj_step(model, data)
+        steps += 1
+    done = time.perf_counter()
+    positions = scene_one.positions[0].detach().clone()
+    quaternions = scene_one.quaternions[0].detach().clone()
+    for i, k in enumerate(slots):
+        qpos = data.joint(f"obj{i}").qpos  # x, y, z, qw, qx, qy, qz
+        positions[k] = torch.as_tensor(qpos[:3], dtype=positions.dtype)
+        quaternions[k] = torch.as_tensor(np.roll(qpos[3:7], -1), dtype=positions.dtype)
+    return MujocoResult(positions, quaternions, steps, separated, built - start, done - built)
+
+
+# ---------------------------------------------------------------------------------------------
+# Exact penetration (python-fcl)
+
+
+def _fcl_object(p: Primitive) -> fcl.CollisionObject:
+    shape = (
+        fcl.Box(*(2 * p.half))
+        if p.kind == "box"
+        else fcl.Cylinder(float(p.half[0]), float(2 * p.half[2]))
+    )
+    x, y, z, w = p.quaternion
+    return fcl.CollisionObject(shape, fcl.Transform(np.array([w, x, y, z]), p.position))
+
+
+def pair_penetration_depths(scene_one: SceneBatch) -> dict[tuple[int, int], float]:
+    """Exact penetration depth (metres) of every penetrating unordered pair of real objects.
+
+    The depth of a pair is the length of the shortest translation of one object that separates
+    it from the other (fcl's EPA / box–box contact depth on Box and Cylinder primitives).
+    Keys are (i, j), i < j, indices among the real objects in slot order; pairs that do not
+    touch are left out.
+    """
+    objects = [_fcl_object(p) for p in primitives(scene_one)]
+    request = fcl.CollisionRequest(enable_contact=True, num_max_contacts=8)
+    depths = {}
+    for i, j in itertools.combinations(range(len(objects)), 2):
+        result = fcl.CollisionResult()
+        if fcl.collide(objects[i], objects[j], request, result) and result.contacts:
+            depth = max(float(c.penetration_depth) for c in result.contacts)
+            if depth > 0:
+                depths[(i, j)] = depth
+    return depths
+
+
+def minimum_separating_translation(scene_one: SceneBatch) -> float:
+    """Σ over penetrating pairs of the pair's exact penetration depth, metres.
+
+    Each pair needs a relative translation of at least its depth, so this is the lower bound
+    on total translation the issue asks for. It is exact for a single pair; with several pairs
+    sharing an object it can exceed the true minimum (one object moved once can clear two
+    pairs) — :func:`matching_separation_bound` is the strict bound. It bounds pure
+    translations only: a yaw turn about the centre can also separate objects.
+    """
+    return float(sum(pair_penetration_depths(scene_one).values()))
+
+
+def matching_separation_bound(scene_one: SceneBatch) -> float:
+    """A strict lower bound (metres) on Σ_i ‖t_i‖ over translations t_i that separate a scene.
+
+    For a pair (i, j) of depth p_ij, ‖t_i‖ + ‖t_j‖ ≥ ‖t_i − t_j‖ ≥ p_ij. Summing this over
+    disjoint pairs counts each object at most once, so the maximum-weight matching of the
+    penetration graph (exact, by dynamic programming over subsets) is a lower bound.
+    """
+    depths = pair_penetration_depths(scene_one)
+    count = len(primitives(scene_one))
+    best: dict[int, float] = {}
+
+    def solve(free: int) -> float:
+        if free in best:
+            return best[free]
+        if free == 0:
+            return 0.0
+        i = (free & -free).bit_length() - 1  # lowest free object: unmatched, or matched to j
+        rest = free & ~(1 << i)
+        value = solve(rest)
+        for j in range(i + 1, count):
+            if rest >> j & 1 and (i, j) in depths:
+                value = max(value, depths[(i, j)] + solve(rest & ~(1 << j)))
+        best[free] = value
+        return value
+
+    return solve((1 << count) - 1)
+
+
+def fcl_max_penetration(scene_one: SceneBatch) -> float:
+    """Deepest exact (Euclidean) pairwise penetration depth in one scene, metres (0 if none).
+
+    Independent of the voxel measure: it checks repulsion results on the true primitives.
+    """
+    return max(pair_penetration_depths(scene_one).values(), default=0.0)
+
+
+def planar_translation(before: Tensor, after: Tensor, mask: Tensor) -> float:
+    """Σ over real objects of the xy distance each centre moved, metres.
+
+    Args:
+        before, after: (N, 3) positions, metres, world frame. mask: (N,) bool real objects.
+    """
+    return float(((after - before)[:, :2].norm(dim=-1) * mask).sum())
