@@ -394,7 +394,9 @@ def voxels_inside(scene: SceneBatch, grid: WorkspaceGrid, budget: int = 2_000_00
     Candidates are the voxels of each object's world axis-aligned box, enumerated as one ragged
     list (in chunks of about ``budget`` candidates, to bound memory; an object is never split).
     A voxel inside several objects (penetrating ground truth) is assigned to the one it is
-    deepest in, by :func:`~sqpd.models.geometry.normalized_distance`. Voxels outside the grid
+    deepest in: the most negative :func:`~sqpd.models.geometry.normalized_distance`, i.e. the
+    object whose surface is farthest from the voxel (metric depth, not slot order, so the
+    result does not depend on how objects are ordered). Voxels outside the grid
     are not counted: an object partly outside the workspace is clipped to it.
 
     Returns:
@@ -533,15 +535,19 @@ def flow_error(
     2. True flow: the voxel moved rigidly with its true object, ``T_after T_before⁻¹ x − x``.
     3. Predicted flow: the voxel moved rigidly with the *predicted* object that contains it
        before the push, by that object's own before and after poses. Inside several predicted
-       objects, the one it is deepest in (:func:`~sqpd.models.geometry.normalized_distance`)
-       moves it. Inside none (a recognition that missed part of an object), its predicted flow
-       is 0: the prediction says nothing moves there, so the error is the true displacement.
+       objects, the one it is deepest in (most negative
+       :func:`~sqpd.models.geometry.normalized_distance`: farthest from that object's surface,
+       independent of slot order) moves it. Inside none (a recognition that missed part of an
+       object), its predicted flow is 0: the prediction says nothing moves there, so the error
+       is the true displacement.
        Voxels inside predicted objects but in no true object are not counted (step 1).
     4. The mean over the scene's voxels of ‖true flow − predicted flow‖.
 
     GT-SQPD-Net: ``pred_before = true_before`` with predicted after-poses (see
     :func:`flow_error_gt`). R-SQPD-Net: ``pred_before`` holds the recognised objects (any
     number N' of slots) and their poses before the push, ``pred_after_*`` their predicted poses.
+    When ``pred_before is true_before`` each voxel moves with its own true object directly (the
+    same result as the general rule, without the containment tests).
 
     Args:
         true_before: (B scenes, N slots) true objects and poses before the push, world frame.

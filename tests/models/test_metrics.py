@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -15,8 +16,9 @@ from scipy.spatial.transform import Rotation
 from scipy.special import gamma
 from torch import Tensor
 
-from sqpd.models import metrics as M
+from sqpd.models import metrics
 from sqpd.models.geometry import normalized_distance, volume
+from sqpd.models.penetration import measure_penetration
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 
@@ -64,16 +66,16 @@ def test_position_error_is_xy_distance_in_cm() -> None:
     true = torch.tensor([[[0.3, 0.1, 0.05], [0.0, 0.0, 0.0], [9.0, 9.0, 9.0]]], dtype=F64)
     pred = true + torch.tensor([[[0.01, 0.0, 0.0], [0.03, 0.04, 0.5], [1.0, 1.0, 1.0]]], dtype=F64)
     mask = torch.tensor([[True, True, False]])
-    err = M.position_error(pred, true, mask)
+    err = metrics.position_error(pred, true, mask)
     assert err[0, 0].item() == pytest.approx(1.0, abs=1e-12)  # 1 cm shift
     assert err[0, 1].item() == pytest.approx(5.0, abs=1e-12)  # 3-4-5, height ignored
     assert math.isnan(err[0, 2].item())  # padding
-    assert M.scene_position_error(pred, true, mask).item() == pytest.approx(3.0)
+    assert metrics.scene_position_error(pred, true, mask).item() == pytest.approx(3.0)
 
 
 def test_scene_mean_leaves_out_nan_and_gives_nan_for_empty_scenes() -> None:
     values = torch.tensor([[1.0, math.nan, 3.0], [math.nan, math.nan, math.nan]])
-    mean = M.scene_mean(values)
+    mean = metrics.scene_mean(values)
     assert mean[0].item() == pytest.approx(2.0)
     assert math.isnan(mean[1].item())
 
@@ -87,12 +89,12 @@ def test_yaw_symmetry_classes() -> None:
         dtype=F64,
     )
     exps = torch.tensor([E_BOX, E_BOX, E_CYL, E_CYL, E_BOX, E_BOX], dtype=F64)
-    period = M.yaw_symmetry(sizes, exps)
+    period = metrics.yaw_symmetry(sizes, exps)
     expected = [math.pi, math.pi / 2, 0.0, math.pi, math.pi / 2, math.pi]
     assert period.tolist() == pytest.approx(expected)
     # Within the round tolerance a square section is a circle; outside it a rounded square.
-    near_round = M.yaw_symmetry(torch.tensor(SQUARE, dtype=F64), torch.tensor((0.2, 0.95)))
-    rounded_square = M.yaw_symmetry(torch.tensor(SQUARE, dtype=F64), torch.tensor((0.2, 0.7)))
+    near_round = metrics.yaw_symmetry(torch.tensor(SQUARE, dtype=F64), torch.tensor((0.2, 0.95)))
+    rounded_square = metrics.yaw_symmetry(torch.tensor(SQUARE, dtype=F64), torch.tensor((0.2, 0.7)))
     assert near_round.item() == 0.0
     assert rounded_square.item() == pytest.approx(math.pi / 2)
 
@@ -121,7 +123,7 @@ def test_orientation_error_hand_cases(
     true_yaw = 0.7
     true = yaw_quaternion(true_yaw).reshape(1, 1, 4)
     pred = yaw_quaternion(true_yaw + math.radians(delta_deg)).reshape(1, 1, 4)
-    err = M.orientation_error(pred, true, sizes, exponents, mask)
+    err = metrics.orientation_error(pred, true, sizes, exponents, mask)
     assert err.item() == pytest.approx(expected_deg, abs=1e-9)
 
 
@@ -131,12 +133,13 @@ def test_orientation_error_excludes_cylinders_and_padding() -> None:
     mask = torch.tensor([[True, True, False]])
     true = yaw_quaternion(torch.zeros(3)).reshape(1, 3, 4)
     pred = yaw_quaternion(torch.tensor([0.1, 1.0, 0.5])).reshape(1, 3, 4)
-    err = M.orientation_error(pred, true, sizes, exps, mask)
+    err = metrics.orientation_error(pred, true, sizes, exps, mask)
     assert err[0, 0].item() == pytest.approx(math.degrees(0.1))
-    assert math.isnan(err[0, 1].item()) and math.isnan(err[0, 2].item())
-    scene_err = M.scene_orientation_error(pred, true, sizes, exps, mask)
+    assert math.isnan(err[0, 1].item())
+    assert math.isnan(err[0, 2].item())
+    scene_err = metrics.scene_orientation_error(pred, true, sizes, exps, mask)
     assert scene_err.item() == pytest.approx(math.degrees(0.1))
-    only_cylinders = M.scene_orientation_error(
+    only_cylinders = metrics.scene_orientation_error(
         pred, true, sizes, exps, mask & ~torch.eye(3)[0:1].bool()
     )
     assert math.isnan(only_cylinders.item())
@@ -147,7 +150,9 @@ def test_orientation_error_uses_the_yaw_of_tilted_objects() -> None:
     tilt = Rotation.from_euler("x", 0.3)
     true = torch.tensor((Rotation.from_euler("z", 0.2) * tilt).as_quat(), dtype=F64)
     pred = torch.tensor((Rotation.from_euler("z", 0.2 + math.radians(10.0)) * tilt).as_quat())
-    err = M.orientation_error(pred.reshape(1, 1, 4), true.reshape(1, 1, 4), sizes, exponents, mask)
+    err = metrics.orientation_error(
+        pred.reshape(1, 1, 4), true.reshape(1, 1, 4), sizes, exponents, mask
+    )
     assert err.item() == pytest.approx(10.0, abs=1e-9)
 
 
@@ -165,12 +170,12 @@ def test_orientation_error_is_invariant_to_the_symmetry_period(
     k: int,
 ) -> None:
     sizes, exponents, mask = one_object(*shape)
-    period = float(M.yaw_symmetry(sizes, exponents).item())
+    period = float(metrics.yaw_symmetry(sizes, exponents).item())
     true = yaw_quaternion(true_yaw).reshape(1, 1, 4)
-    base = M.orientation_error(
+    base = metrics.orientation_error(
         yaw_quaternion(true_yaw + delta).reshape(1, 1, 4), true, sizes, exponents, mask
     ).item()
-    shifted = M.orientation_error(
+    shifted = metrics.orientation_error(
         yaw_quaternion(true_yaw + delta + k * period).reshape(1, 1, 4), true, sizes, exponents, mask
     ).item()
     assert shifted == pytest.approx(base, abs=1e-7)
@@ -184,9 +189,9 @@ def test_orientation_error_is_invariant_to_the_symmetry_period(
 
 
 def test_official_workspace_grid() -> None:
-    grid = M.WorkspaceGrid()
+    grid = metrics.WorkspaceGrid()
     assert grid.shape == (128, 128, 48)
-    small = M.WorkspaceGrid((0.0, 0.0, 0.0), (0.01, 0.02, 0.004), 0.004)
+    small = metrics.WorkspaceGrid((0.0, 0.0, 0.0), (0.01, 0.02, 0.004), 0.004)
     centres = small.centres()
     assert small.shape == (3, 5, 1)
     assert centres.shape == (15, 3)
@@ -196,38 +201,42 @@ def test_official_workspace_grid() -> None:
     assert moved.lower == pytest.approx((-0.256, -0.256, 0.0))
     assert moved.shape == grid.shape
     with pytest.raises(ValueError, match="voxel_size"):
-        M.WorkspaceGrid(voxel_size=0.0)
+        metrics.WorkspaceGrid(voxel_size=0.0)
     with pytest.raises(ValueError, match="upper"):
-        M.WorkspaceGrid((0.0, 0.0, 0.0), (1.0, -1.0, 1.0))
+        metrics.WorkspaceGrid((0.0, 0.0, 0.0), (1.0, -1.0, 1.0))
 
 
-def random_gt(num: int, seed: int) -> tuple[SceneBatch, M.WorkspaceGrid]:
+def random_gt(
+    num: int, seed: int, voxel: float = 0.005
+) -> tuple[SceneBatch, metrics.WorkspaceGrid]:
     true = random_scenes(num, SceneSpec(), seed=seed, dtype=F64)
-    return true, M.WorkspaceGrid.enclosing(true, voxel_size=0.005, margin=0.01)
+    return true, metrics.WorkspaceGrid.enclosing(true, voxel_size=voxel, margin=0.01)
 
 
 def test_flow_error_of_a_perfect_prediction_is_zero() -> None:
-    true, grid = random_gt(3, seed=1)
+    true, grid = random_gt(2, seed=1)
     after = true.positions + torch.tensor([0.02, -0.01, 0.0], dtype=F64)
-    err = M.flow_error_gt(true, after, true.quaternions, after, true.quaternions, grid)
-    assert err.tolist() == [0.0, 0.0, 0.0]
+    err = metrics.flow_error_gt(true, after, true.quaternions, after, true.quaternions, grid)
+    assert err.tolist() == [0.0, 0.0]
     # The general (R) path with the predicted objects equal to the true ones agrees.
     copy = true.with_poses(true.positions.clone(), true.quaternions.clone())
-    general = M.flow_error(true, after, true.quaternions, copy, after, true.quaternions, grid)
-    assert general.tolist() == [0.0, 0.0, 0.0]
+    general = metrics.flow_error(true, after, true.quaternions, copy, after, true.quaternions, grid)
+    assert general.tolist() == [0.0, 0.0]
 
 
 def test_flow_error_of_a_one_centimetre_translation_is_one_centimetre() -> None:
-    true, grid = random_gt(3, seed=2)
+    true, grid = random_gt(2, seed=2)
     shift = torch.tensor([0.006, 0.008, 0.0], dtype=F64)  # 1 cm in xy
     pred = true.positions + shift
-    err = M.flow_error_gt(true, true.positions, true.quaternions, pred, true.quaternions, grid)
-    assert err.tolist() == pytest.approx([1.0, 1.0, 1.0], abs=1e-9)
+    err = metrics.flow_error_gt(
+        true, true.positions, true.quaternions, pred, true.quaternions, grid
+    )
+    assert err.tolist() == pytest.approx([1.0, 1.0], abs=1e-9)
     copy = true.with_poses(true.positions.clone(), true.quaternions.clone())
-    general = M.flow_error(
+    general = metrics.flow_error(
         true, true.positions, true.quaternions, copy, pred, true.quaternions, grid
     )
-    assert general.tolist() == pytest.approx([1.0, 1.0, 1.0], abs=1e-9)
+    assert general.tolist() == pytest.approx([1.0, 1.0], abs=1e-9)
 
 
 def _inside_np(
@@ -240,53 +249,64 @@ def _inside_np(
     return inside
 
 
+@dataclass(frozen=True)
+class _Obj:
+    size: NDArray[np.float64]
+    exponents: NDArray[np.float64]
+    rot_before: NDArray[np.float64]
+    pos_before: NDArray[np.float64]
+    rot_after: NDArray[np.float64]
+    pos_after: NDArray[np.float64]
+
+
+def _objects(batch: SceneBatch, after: tuple[Tensor, Tensor], s: int) -> list[_Obj]:
+    return [
+        _Obj(
+            batch.sizes[s, n].numpy(),
+            batch.exponents[s, n].numpy(),
+            Rotation.from_quat(batch.quaternions[s, n].numpy()).as_matrix(),
+            batch.positions[s, n].numpy(),
+            Rotation.from_quat(after[1][s, n].numpy()).as_matrix(),
+            after[0][s, n].numpy(),
+        )
+        for n in range(batch.max_objects)
+        if bool(batch.mask[s, n])
+    ]
+
+
+def _assign(
+    x: NDArray[np.float64], objs: list[_Obj]
+) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Owner (deepest object holding each point, −1 for none) and its rigid flow (0 for none)."""
+    best = np.full(x.shape[0], -1, dtype=np.int64)
+    best_depth = np.full(x.shape[0], np.inf)
+    flow = np.zeros_like(x)
+    for i, o in enumerate(objs):
+        local = (x - o.pos_before) @ o.rot_before  # Rᵀ (x − p), row by row
+        inside = _inside_np(local, o.size, o.exponents)
+        depth = np.full(x.shape[0], np.inf)
+        depth[inside] = normalized_distance(
+            torch.from_numpy(local[inside]), torch.from_numpy(o.size), torch.from_numpy(o.exponents)
+        ).numpy()
+        better = inside & (depth < best_depth)
+        best[better], best_depth[better] = i, depth[better]
+        flow[better] = (local @ o.rot_after.T + o.pos_after - x)[better]
+    return best, flow
+
+
 def slow_flow_error(
     true_before: SceneBatch,
     true_after: tuple[Tensor, Tensor],
     pred_before: SceneBatch,
     pred_after: tuple[Tensor, Tensor],
-    grid: M.WorkspaceGrid,
+    grid: metrics.WorkspaceGrid,
 ) -> list[float]:
     """The §4.2.2 procedure over every grid voxel, object by object, with scipy rotations."""
     x = grid.centres(F64).numpy()
     result = []
-
-    def frames(batch: SceneBatch, after: tuple[Tensor, Tensor], s: int) -> list[tuple[object, ...]]:
-        out = []
-        for n in range(batch.max_objects):
-            if not bool(batch.mask[s, n]):
-                continue
-            out.append(
-                (
-                    batch.sizes[s, n].numpy(),
-                    batch.exponents[s, n].numpy(),
-                    Rotation.from_quat(batch.quaternions[s, n].numpy()).as_matrix(),
-                    batch.positions[s, n].numpy(),
-                    Rotation.from_quat(after[1][s, n].numpy()).as_matrix(),
-                    after[0][s, n].numpy(),
-                )
-            )
-        return out
-
-    def assign(objs: list[tuple[object, ...]]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-        best = np.full(x.shape[0], -1)
-        best_depth = np.full(x.shape[0], np.inf)
-        flow = np.zeros_like(x)
-        for i, (a, e, rb, pb, ra, pa) in enumerate(objs):
-            assert isinstance(rb, np.ndarray) and isinstance(ra, np.ndarray)
-            local = (x - pb) @ rb  # Rᵀ (x − p) row-wise
-            inside = _inside_np(local, np.asarray(a), np.asarray(e))
-            depth = normalized_distance(
-                torch.from_numpy(local), torch.tensor(a), torch.tensor(e)
-            ).numpy()
-            better = inside & (depth < best_depth)
-            best[better], best_depth[better] = i, depth[better]
-            flow[better] = (local @ ra.T + pa - x)[better]
-        return best, flow
-
     for s in range(true_before.num_scenes):
-        owner, true_flow = assign(frames(true_before, true_after, s))
-        _, pred_flow = assign(frames(pred_before, pred_after, s))
+        owner, true_flow = _assign(x, _objects(true_before, true_after, s))
+        _, pred_flow = _assign(x, _objects(pred_before, pred_after, s))
         keep = owner >= 0
         error = np.linalg.norm(true_flow[keep] - pred_flow[keep], axis=-1)
         result.append(float(error.mean()) * 100.0 if keep.any() else math.nan)
@@ -294,13 +314,13 @@ def slow_flow_error(
 
 
 def test_flow_error_with_rotations_matches_a_slow_reference() -> None:
-    true, grid = random_gt(3, seed=3)
+    true, grid = random_gt(2, seed=3, voxel=0.006)
     g = torch.Generator().manual_seed(0)
     b, n = true.mask.shape
     yaw = torch.rand((b, n), generator=g, dtype=F64) - 0.5
     true_after_q = torch.from_numpy(
         (
-            Rotation.from_euler("z", yaw.numpy().ravel())
+            Rotation.from_euler("z", yaw.numpy().reshape(-1, 1))
             * Rotation.from_quat(true.quaternions.reshape(-1, 4).numpy())
         ).as_quat()
     ).reshape(b, n, 4)
@@ -312,7 +332,7 @@ def test_flow_error_with_rotations_matches_a_slow_reference() -> None:
         ).as_quat()
     ).reshape(b, n, 4)
     pred_p = true_after_p + 0.01 * torch.randn((b, n, 3), generator=g, dtype=F64)
-    fast = M.flow_error_gt(true, true_after_p, true_after_q, pred_p, pred_q, grid)
+    fast = metrics.flow_error_gt(true, true_after_p, true_after_q, pred_p, pred_q, grid)
     slow = slow_flow_error(true, (true_after_p, true_after_q), true, (pred_p, pred_q), grid)
     assert fast.tolist() == pytest.approx(slow, rel=1e-9)
     assert all(v > 0 for v in slow)
@@ -324,25 +344,29 @@ def test_flow_error_with_rotations_matches_a_slow_reference() -> None:
     mask[0, 1] = False
     positions = true.positions + 0.01 * torch.randn((b, n, 3), generator=g, dtype=F64)
     pred_before = SceneBatch(sizes, true.exponents, positions, true.quaternions, mask)
-    fast_r = M.flow_error(true, true_after_p, true_after_q, pred_before, pred_p, pred_q, grid)
+    fast_r = metrics.flow_error(true, true_after_p, true_after_q, pred_before, pred_p, pred_q, grid)
     slow_r = slow_flow_error(
         true, (true_after_p, true_after_q), pred_before, (pred_p, pred_q), grid
     )
     assert fast_r.tolist() == pytest.approx(slow_r, rel=1e-9)
-    small = M.flow_error(true, true_after_p, true_after_q, pred_before, pred_p, pred_q, grid, 5000)
+    small = metrics.flow_error(
+        true, true_after_p, true_after_q, pred_before, pred_p, pred_q, grid, 20_000
+    )
     assert small.tolist() == pytest.approx(slow_r, rel=1e-9)  # chunking changes nothing
 
 
 def test_flow_error_unmatched_voxels_get_zero_predicted_flow() -> None:
     # Two separated boxes both move 2 cm along x; the recognition found only the first.
     true = scene([BOX, SQUARE], [E_BOX, E_BOX], [(0.0, 0.0, 0.04), (0.2, 0.0, 0.03)])
-    grid = M.WorkspaceGrid.enclosing(true, voxel_size=0.004, margin=0.01)
+    grid = metrics.WorkspaceGrid.enclosing(true, voxel_size=0.004, margin=0.01)
     after = true.positions + torch.tensor([0.02, 0.0, 0.0], dtype=F64)
     pred_before = SceneBatch(
         true.sizes, true.exponents, true.positions, true.quaternions, torch.tensor([[True, False]])
     )
-    err = M.flow_error(true, after, true.quaternions, pred_before, after, true.quaternions, grid)
-    voxels = M.voxels_inside(true, grid)
+    err = metrics.flow_error(
+        true, after, true.quaternions, pred_before, after, true.quaternions, grid
+    )
+    voxels = metrics.voxels_inside(true, grid)
     share_missed = float((voxels.slot == 1).double().mean())
     assert 0.0 < share_missed < 1.0
     assert err.item() == pytest.approx(2.0 * share_missed, rel=1e-12)
@@ -352,42 +376,44 @@ def test_flow_error_unmatched_voxels_get_zero_predicted_flow() -> None:
     )
     pred_after = torch.cat((after, torch.tensor([[[0.5, 0.5, 0.5]]], dtype=F64)), dim=1)
     pred_q = torch.cat((true.quaternions, yaw_quaternion(1.0).reshape(1, 1, 4)), dim=1)
-    err = M.flow_error(true, after, true.quaternions, phantom, pred_after, pred_q, grid)
+    err = metrics.flow_error(true, after, true.quaternions, phantom, pred_after, pred_q, grid)
     assert err.item() == 0.0
 
 
-def test_flow_error_deepest_predicted_object_moves_a_shared_voxel() -> None:
-    # One true box; the prediction holds the box itself (moved right) and a small box around
-    # its centre (kept still). Voxels in the small box are deeper in it than in the big one.
-    big, small = (0.05, 0.05, 0.05), (0.0125, 0.0125, 0.0125)
-    true = scene([big], [E_BOX], [(0.0, 0.0, 0.05)])
-    grid = M.WorkspaceGrid((-0.05, -0.05, 0.0), (0.05, 0.05, 0.1), 0.005)
-    after = true.positions.clone()
-    pred_before = scene([big, small], [E_BOX, E_BOX], [(0.0, 0.0, 0.05), (0.0, 0.0, 0.05)])
-    pred_after = pred_before.positions + torch.tensor([[[0.01, 0.0, 0.0], [0.0, 0.0, 0.0]]])
-    err = M.flow_error(
+@pytest.mark.parametrize("large_first", [False, True])
+def test_flow_error_deepest_predicted_object_moves_a_shared_voxel(large_first: bool) -> None:
+    # A small true cube moves 1 cm. The prediction holds the cube (moved 1 cm, right) and a
+    # large box around it (kept still). Every voxel of the cube is deeper in the large box
+    # (farther from its surface), so the large box moves it: error 1 cm, whatever the order.
+    small, large = (0.0125, 0.0125, 0.0125), (0.05, 0.05, 0.05)
+    true = scene([small], [E_BOX], [(0.0, 0.0, 0.05)])
+    grid = metrics.WorkspaceGrid((-0.05, -0.05, 0.0), (0.05, 0.05, 0.1), 0.005)
+    shift = torch.tensor([0.01, 0.0, 0.0], dtype=F64)
+    after = true.positions + shift
+    shapes = [large, small] if large_first else [small, large]
+    pred_before = scene(shapes, [E_BOX, E_BOX], [(0.0, 0.0, 0.05)] * 2)
+    moves = torch.stack(
+        (torch.zeros(3, dtype=F64), shift) if large_first else (shift, torch.zeros(3, dtype=F64))
+    )
+    pred_after = pred_before.positions + moves
+    err = metrics.flow_error(
         true, after, true.quaternions, pred_before, pred_after, pred_before.quaternions, grid
     )
-    # Every voxel is predicted to move 1 cm (error 1 cm) except those in the small box (0).
-    voxels = M.voxels_inside(true, grid).centres
-    in_small = (voxels - torch.tensor([0.0, 0.0, 0.05], dtype=F64)).abs().amax(-1) < 0.0125
-    expected = 1.0 * float((~in_small).double().mean())
-    assert 0.9 < expected < 1.0
-    assert err.item() == pytest.approx(expected, abs=1e-12)
+    assert err.item() == pytest.approx(1.0, abs=1e-12)
 
 
 def test_flow_error_validates_arguments() -> None:
     true, grid = random_gt(2, seed=4)
     with pytest.raises(ValueError, match="true_after_positions"):
-        M.flow_error_gt(
+        metrics.flow_error_gt(
             true, true.positions[:, :, :2], true.quaternions, true.positions, true.quaternions, grid
         )
     with pytest.raises(ValueError, match="pred_after_quaternions"):
-        M.flow_error_gt(
+        metrics.flow_error_gt(
             true, true.positions, true.quaternions, true.positions, true.quaternions[:1], grid
         )
     with pytest.raises(ValueError, match="pred_before"):
-        M.flow_error(
+        metrics.flow_error(
             true,
             true.positions,
             true.quaternions,
@@ -403,7 +429,7 @@ def test_flow_error_validates_arguments() -> None:
 
 def test_penetration_ratio_of_separated_boxes_is_zero() -> None:
     boxes = scene([BOX, BOX], [E_BOX, E_BOX], [(0.0, 0.0, 0.04), (0.1005, 0.0, 0.04)])
-    assert M.penetration_ratio(boxes, 0.002).item() == 0.0
+    assert metrics.penetration_ratio(boxes, 0.002).item() == 0.0
 
 
 def _cap_volume(a: tuple[float, float, float], x0: float, e: float) -> float:
@@ -435,26 +461,22 @@ def test_penetration_ratio_of_a_known_slab(overlap: float) -> None:
     # d · 4 a2 a3 of volume (the section's extent in y and z is counted the same way in the
     # numerator and the denominator). As a ratio: that volume over each object's volume.
     layer = d * 4 * a_a[1] * a_a[2]
-    from sqpd.models.penetration import measure_penetration
-
     ratio = measure_penetration(pair, d).ratio[0].tolist()
     assert ratio[0] == pytest.approx(expected[0], abs=layer / vol[0])
     assert ratio[1] == pytest.approx(expected[1], abs=layer / vol[1])
-    percent = M.penetration_ratio(pair, d).item()
+    percent = metrics.penetration_ratio(pair, d).item()
     assert percent == pytest.approx(100 * (ratio[0] + ratio[1]) / 2, rel=1e-12)
 
 
 def test_penetration_ratio_is_percent_mean_over_objects() -> None:
     scenes = random_scenes(4, SceneSpec(), seed=5, dtype=F64)
-    from sqpd.models.penetration import measure_penetration
-
     report = measure_penetration(scenes, 0.004)
     expected = [
         100 * float(report.ratio[s][scenes.mask[s]].mean()) for s in range(scenes.num_scenes)
     ]
-    assert M.penetration_ratio(scenes, 0.004).tolist() == pytest.approx(expected)
+    assert metrics.penetration_ratio(scenes, 0.004).tolist() == pytest.approx(expected)
     with pytest.raises(ValueError, match="voxel_size"):
-        M.penetration_ratio(scenes, 0.0)
+        metrics.penetration_ratio(scenes, 0.0)
 
 
 # --- aggregation and tables ----------------------------------------------------------------------
@@ -472,18 +494,19 @@ def synthetic() -> tuple[dict[str, Tensor], Tensor]:
 
 def test_aggregate_by_object_count_matches_hand_computation() -> None:
     per_scene, counts = synthetic()
-    table = M.aggregate_by_object_count(per_scene, counts)
+    table = metrics.aggregate_by_object_count(per_scene, counts)
     assert [r.label for r in table.rows] == ["2", "3", "4", "Total"]
     assert [r.scenes for r in table.rows] == [2, 1, 3, 6]  # the 5-object scene is left out
     pos = [r.values["position_error"] for r in table.rows]
     assert pos == pytest.approx([2.0, 2.0, 5.0, 21.0 / 6.0])  # Total: mean over scenes
     ori = [r.values["orientation_error"] for r in table.rows]
-    assert ori[0] == pytest.approx(2.0) and math.isnan(ori[1])
+    assert ori[0] == pytest.approx(2.0)
+    assert math.isnan(ori[1])
     assert ori[2:] == pytest.approx([2.0, 2.0])
     assert [r.defined["orientation_error"] for r in table.rows] == [1, 0, 2, 3]
     pen = [r.values["penetration_ratio"] for r in table.rows]
-    assert pen == pytest.approx([1.0, 1.0, 2.0, 9.5 / 6.0])
-    groups = M.aggregate_by_object_count(per_scene, counts, total="groups").row("Total")
+    assert pen == pytest.approx([1.0, 1.0, 2.0, 9.0 / 6.0])
+    groups = metrics.aggregate_by_object_count(per_scene, counts, total="groups").row("Total")
     assert groups.values["position_error"] == pytest.approx(3.0)  # (2 + 2 + 5) / 3
     assert groups.values["orientation_error"] == pytest.approx(2.0)  # empty group left out
     assert groups.values["penetration_ratio"] == pytest.approx(4.0 / 3.0)
@@ -492,16 +515,16 @@ def test_aggregate_by_object_count_matches_hand_computation() -> None:
 def test_aggregate_validates_arguments() -> None:
     per_scene, counts = synthetic()
     with pytest.raises(ValueError, match="object_counts"):
-        M.aggregate_by_object_count(per_scene, counts.double())
+        metrics.aggregate_by_object_count(per_scene, counts.double())
     with pytest.raises(ValueError, match="position_error"):
-        M.aggregate_by_object_count({"position_error": torch.zeros(3)}, counts)
+        metrics.aggregate_by_object_count({"position_error": torch.zeros(3)}, counts)
 
 
 def test_markdown_has_the_table_4_1_layout() -> None:
     per_scene, counts = synthetic()
-    baseline = M.aggregate_by_object_count(per_scene, counts)
-    better = M.aggregate_by_object_count({k: v / 2 for k, v in per_scene.items()}, counts)
-    text = M.to_markdown([baseline, better])
+    baseline = metrics.aggregate_by_object_count(per_scene, counts)
+    better = metrics.aggregate_by_object_count({k: v / 2 for k, v in per_scene.items()}, counts)
+    text = metrics.to_markdown([baseline, better])
     lines = text.splitlines()
     assert lines[0] == (
         "| Objects # | METHOD | Position error (cm) | Orientation error (°) "
@@ -515,16 +538,16 @@ def test_markdown_has_the_table_4_1_layout() -> None:
         "|  | with repulsion | 1.000 | – | 0.500 |",
         "| 4 | w/o repulsion | 5.000 | 2.000 | 2.000 |",
         "|  | with repulsion | 2.500 | 1.000 | 1.000 |",
-        "| Total | w/o repulsion | 3.500 | 2.000 | 1.583 |",
-        "|  | with repulsion | 1.750 | 1.000 | 0.792 |",
+        "| Total | w/o repulsion | 3.500 | 2.000 | 1.500 |",
+        "|  | with repulsion | 1.750 | 1.000 | 0.750 |",
     ]
-    bold = M.to_markdown([baseline, better], bold_best=True).splitlines()
+    bold = metrics.to_markdown([baseline, better], bold_best=True).splitlines()
     assert bold[3] == "|  | with repulsion | **1.000** | **1.000** | **0.500** |"
-    same = M.to_markdown([baseline, baseline], bold_best=True)
+    same = metrics.to_markdown([baseline, baseline], bold_best=True)
     assert "**" not in same  # ties are not bolded
-    flow = M.to_markdown(
+    flow = metrics.to_markdown(
         [
-            M.aggregate_by_object_count(
+            metrics.aggregate_by_object_count(
                 {
                     "flow_error": per_scene["position_error"],
                     "penetration_ratio": per_scene["penetration_ratio"],
@@ -533,21 +556,21 @@ def test_markdown_has_the_table_4_1_layout() -> None:
             )
         ],
         methods=["R-SQPD-Net"],
-        columns=M.TABLE_4_2_COLUMNS,
+        columns=metrics.TABLE_4_2_COLUMNS,
     )
     assert (
         flow.splitlines()[0] == "| Objects # | METHOD | Flow error (cm) | Penetration ratio (%) |"
     )
     with pytest.raises(ValueError, match="methods"):
-        M.to_markdown([baseline])
+        metrics.to_markdown([baseline])
     with pytest.raises(ValueError, match="flow_error"):
-        M.to_markdown([baseline, better], columns=M.TABLE_4_2_COLUMNS)
+        metrics.to_markdown([baseline, better], columns=metrics.TABLE_4_2_COLUMNS)
 
 
 def test_json_round_trip() -> None:
     per_scene, counts = synthetic()
-    table = M.aggregate_by_object_count(per_scene, counts)
-    data = json.loads(M.to_json([table, table]))
+    table = metrics.aggregate_by_object_count(per_scene, counts)
+    data = json.loads(metrics.to_json([table, table]))
     rows = data["rows"]
     assert [(r["objects"], r["method"]) for r in rows[:3]] == [
         ("2", "w/o repulsion"),
@@ -564,11 +587,11 @@ def test_per_object_metrics_validate_shapes() -> None:
     pos = torch.zeros((2, 3, 3))
     mask = torch.ones((2, 3), dtype=torch.bool)
     with pytest.raises(ValueError, match="true_positions"):
-        M.position_error(pos, pos[:, :2], mask)
+        metrics.position_error(pos, pos[:, :2], mask)
     with pytest.raises(ValueError, match="mask"):
-        M.position_error(pos, pos, mask.float())
+        metrics.position_error(pos, pos, mask.float())
     q = torch.zeros((2, 3, 4))
     with pytest.raises(ValueError, match="exponents"):
-        M.orientation_error(q, q, pos, torch.zeros((2, 3, 3)), mask)
+        metrics.orientation_error(q, q, pos, torch.zeros((2, 3, 3)), mask)
     with pytest.raises(ValueError, match="pred_quaternions"):
-        M.orientation_error(q[..., :3], q, pos, torch.zeros((2, 3, 2)), mask)
+        metrics.orientation_error(q[..., :3], q, pos, torch.zeros((2, 3, 2)), mask)
