@@ -1,0 +1,264 @@
+"""Checkpoints: ``NAME.safetensors`` (the tensors) + ``NAME.json`` (a sidecar describing them).
+
+Nothing is ever unpickled. The sidecar (format version 1) holds::
+
+    {
+      "format": "sqpd-checkpoint", "format_version": 1,
+      "kind": "dynamics",                        # which network
+      "architecture": {"class": "DynamicsNetwork", "config": {...}},
+      "frame_adapter": null | {"official_table_z": 0.243},
+      "data": {"seed": int | null, "hash": str | null},
+      "training": {"command": str | null},
+      "metrics": {...},                          # validation metrics
+      "tensors": {"file": "NAME.safetensors", "sha256": "...", "count": 49,
+                  "parameters": 972356, "shapes": {"ego.layers.0.weight": [64, 13], ...}},
+      "extra": {...}                             # free-form provenance (e.g. an import's source)
+    }
+
+Loading verifies the file's sha256 (a truncated or altered file is reported as corrupted), reads
+it with safetensors, and compares the tensor names, shapes and dtypes with the model before
+``load_state_dict``; every mismatch raises a ``ValueError`` that names the tensors.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+from sqpd.models.dynamics_encoding import FrameAdapter
+from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
+
+FORMAT = "sqpd-checkpoint"
+FORMAT_VERSION = 1
+DYNAMICS_KIND = "dynamics"
+
+
+def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
+    """``(NAME.safetensors, NAME.json)`` for ``path`` given as ``NAME``, ``NAME.safetensors``
+    or ``NAME.json``."""
+    p = Path(path)
+    if p.suffix in (".safetensors", ".json"):
+        p = p.with_suffix("")
+    return p.with_name(p.name + ".safetensors"), p.with_name(p.name + ".json")
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(
+    path: str | Path,
+    state_dict: Mapping[str, Tensor],
+    *,
+    kind: str,
+    architecture: Mapping[str, Any],
+    frame_adapter: Mapping[str, Any] | None = None,
+    data_seed: int | None = None,
+    data_hash: str | None = None,
+    command: str | None = None,
+    metrics: Mapping[str, Any] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> tuple[Path, Path]:
+    """Write ``NAME.safetensors`` and its ``NAME.json`` sidecar (both atomically).
+
+    Args:
+        path: ``NAME`` (with or without a suffix); its folder is created.
+        state_dict: the tensors (copied to contiguous CPU tensors, dtypes kept).
+        kind: which network (e.g. ``"dynamics"``).
+        architecture: ``{"class": ..., "config": {...}}`` to rebuild the network.
+        frame_adapter: see :class:`~sqpd.models.dynamics_encoding.FrameAdapter`.
+        data_seed, data_hash: the training data's seed and content hash.
+        command: the command line that produced the checkpoint.
+        metrics: validation metrics (JSON-serialisable).
+        extra: further provenance (JSON-serialisable).
+
+    Returns:
+        The two paths written.
+    """
+    tensor_path, sidecar_path = checkpoint_paths(path)
+    tensor_path.parent.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in state_dict.items()}
+    tmp = tensor_path.with_name(tensor_path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata={"format": FORMAT, "kind": kind})
+    os.chmod(tmp, 0o644)  # safetensors creates 0600 files
+    os.replace(tmp, tensor_path)
+    sidecar = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "kind": kind,
+        "architecture": dict(architecture),
+        "frame_adapter": dict(frame_adapter) if frame_adapter else None,
+        "data": {"seed": data_seed, "hash": data_hash},
+        "training": {"command": command},
+        "metrics": dict(metrics) if metrics else {},
+        "tensors": {
+            "file": tensor_path.name,
+            "sha256": _sha256(tensor_path),
+            "count": len(tensors),
+            "parameters": sum(t.numel() for t in tensors.values()),
+            "shapes": {k: list(v.shape) for k, v in sorted(tensors.items())},
+        },
+        "extra": dict(extra) if extra else {},
+    }
+    _atomic_write(sidecar_path, (json.dumps(sidecar, indent=2) + "\n").encode())
+    return tensor_path, sidecar_path
+
+
+def read_sidecar(path: str | Path) -> dict[str, Any]:
+    """The sidecar of checkpoint ``path``, checked for format and version.
+
+    Raises:
+        FileNotFoundError: no sidecar.
+        ValueError: not valid JSON, not an sqpd checkpoint, or a newer format version.
+    """
+    _, sidecar_path = checkpoint_paths(path)
+    if not sidecar_path.is_file():
+        raise FileNotFoundError(f"checkpoint sidecar {sidecar_path} not found")
+    try:
+        sidecar = json.loads(sidecar_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{sidecar_path}: corrupted checkpoint sidecar (not JSON: {exc})") from exc
+    if not isinstance(sidecar, dict) or sidecar.get("format") != FORMAT:
+        raise ValueError(f"{sidecar_path}: not an sqpd checkpoint sidecar (format != {FORMAT!r})")
+    version = sidecar.get("format_version")
+    if not isinstance(version, int) or version > FORMAT_VERSION or version < 1:
+        raise ValueError(
+            f"{sidecar_path}: checkpoint format version {version!r} is not supported "
+            f"(this code reads 1..{FORMAT_VERSION})"
+        )
+    return sidecar
+
+
+def read_tensors(path: str | Path, verify_hash: bool = True) -> dict[str, Tensor]:
+    """The tensors of checkpoint ``path`` (CPU), never unpickling anything.
+
+    Args:
+        path: the checkpoint (see :func:`checkpoint_paths`).
+        verify_hash: compare the file's sha256 with the sidecar's first.
+
+    Raises:
+        FileNotFoundError: a file is missing.
+        ValueError: the file is corrupted (hash mismatch, truncated, bad header).
+    """
+    tensor_path, _ = checkpoint_paths(path)
+    sidecar = read_sidecar(path)
+    if not tensor_path.is_file():
+        raise FileNotFoundError(f"checkpoint tensors {tensor_path} not found")
+    if verify_hash:
+        expected = sidecar.get("tensors", {}).get("sha256")
+        actual = _sha256(tensor_path)
+        if expected != actual:
+            raise ValueError(
+                f"{tensor_path}: corrupted checkpoint: sha256 {actual[:16]}… differs from the "
+                f"sidecar's {str(expected)[:16]}… (truncated or modified file)"
+            )
+    try:
+        return load_file(str(tensor_path), device="cpu")
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise ValueError(
+            f"{tensor_path}: corrupted checkpoint, cannot read tensors: {exc}"
+        ) from exc
+
+
+def check_state_dict(
+    loaded: Mapping[str, Tensor], expected: Mapping[str, Tensor], source: str = "checkpoint"
+) -> None:
+    """Raise ValueError naming every missing, unexpected or mis-shaped (or mis-typed) tensor."""
+    missing = sorted(set(expected) - set(loaded))
+    unexpected = sorted(set(loaded) - set(expected))
+    shapes = sorted(
+        f"{k}: {source} {list(loaded[k].shape)} vs model {list(expected[k].shape)}"
+        for k in set(loaded) & set(expected)
+        if loaded[k].shape != expected[k].shape
+    )
+    dtypes = sorted(
+        f"{k}: {source} {loaded[k].dtype} vs model {expected[k].dtype}"
+        for k in set(loaded) & set(expected)
+        if loaded[k].shape == expected[k].shape and loaded[k].dtype != expected[k].dtype
+    )
+    problems = []
+    if missing:
+        problems.append(f"missing tensors {missing}")
+    if unexpected:
+        problems.append(f"unexpected tensors {unexpected}")
+    if shapes:
+        problems.append(f"shape mismatches [{'; '.join(shapes)}]")
+    if dtypes:
+        problems.append(f"dtype mismatches [{'; '.join(dtypes)}]")
+    if problems:
+        raise ValueError(f"{source} does not match the model: " + ", ".join(problems))
+
+
+def load_checkpoint(path: str | Path, model: nn.Module, verify_hash: bool = True) -> dict[str, Any]:
+    """Load checkpoint ``path`` into ``model`` (bit-exact) and return its sidecar.
+
+    Raises:
+        ValueError: corrupted file, or names/shapes/dtypes differ (the message names them).
+    """
+    tensors = read_tensors(path, verify_hash=verify_hash)
+    check_state_dict(tensors, model.state_dict(), source=str(checkpoint_paths(path)[0]))
+    model.load_state_dict(tensors, strict=True)
+    return read_sidecar(path)
+
+
+def save_dynamics(
+    path: str | Path,
+    model: DynamicsModel,
+    *,
+    data_seed: int | None = None,
+    data_hash: str | None = None,
+    command: str | None = None,
+    metrics: Mapping[str, Any] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> tuple[Path, Path]:
+    """Save a :class:`DynamicsModel` (network weights, config and frame adapter)."""
+    return save_checkpoint(
+        path,
+        model.network.state_dict(),
+        kind=DYNAMICS_KIND,
+        architecture={"class": "DynamicsNetwork", "config": model.network.config.to_dict()},
+        frame_adapter=model.adapter.to_sidecar(),
+        data_seed=data_seed,
+        data_hash=data_hash,
+        command=command,
+        metrics=metrics,
+        extra=extra,
+    )
+
+
+def load_dynamics(
+    path: str | Path, device: torch.device | str = "cpu", verify_hash: bool = True
+) -> DynamicsModel:
+    """Rebuild a :class:`DynamicsModel` from its checkpoint (network from the sidecar's config,
+    frame adapter from its ``frame_adapter`` entry), in eval mode on ``device``."""
+    sidecar = read_sidecar(path)
+    if sidecar.get("kind") != DYNAMICS_KIND:
+        raise ValueError(
+            f"{checkpoint_paths(path)[1]}: kind {sidecar.get('kind')!r} is not {DYNAMICS_KIND!r}"
+        )
+    architecture = sidecar.get("architecture") or {}
+    if architecture.get("class") != "DynamicsNetwork":
+        raise ValueError(f"unsupported dynamics architecture {architecture.get('class')!r}")
+    network = DynamicsNetwork(DynamicsConfig.from_dict(architecture.get("config") or {}))
+    load_checkpoint(path, network, verify_hash=verify_hash)
+    model = DynamicsModel(network, FrameAdapter.from_sidecar(sidecar.get("frame_adapter")))
+    return model.to(device).eval()

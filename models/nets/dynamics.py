@@ -1,0 +1,312 @@
+"""The SE(2)-equivariant dynamics (motion) network of SQPD-Net (thesis §2.5.1), 2D variant.
+
+For each ego object the network reads the scene as seen from the ego's planar frame C (spec
+§1.3–1.5, built by :mod:`sqpd.models.dynamics_encoding`) and predicts the ego's planar motion in
+its own processed body frame: (Δx, Δy) in metres and Δθ in radians. Because every input is
+expressed relative to the ego's SE(2) frame, the prediction is SE(2)-equivariant by construction.
+
+Architecture (the official dimensions, spec §1.6), with ``E`` egos and ``M`` object columns:
+
+* ``ego``: MLP 13→64→128→256 on the ego column ``x[:, :, 0]``;
+* ``scene_point``: point-wise MLP 13→64→128→256 (``Conv1d`` with kernel 1, no bias) on every
+  column, then every column whose confidence ``x[:, 0, :]`` is 0 is set to −∞ and the columns are
+  max-pooled → 256; ``scene_global``: MLP 256→256→256→256 on the pooled feature;
+* ``action``: MLP 5→64→128→256 on the push ``a``;
+* concatenation [ego, scene, action] = 768;
+* ``position_head`` 768→256→256→128→128→64→64→2 → (Δx, Δy);
+  ``orientation_head`` of the same shape → 2, L2-normalised to (o₀, o₁), Δθ = atan2(o₀, o₁)
+  (the first component plays sin, the second cos).
+
+Every MLP is Linear layers with LeakyReLU(0.2) between them and none after the last one.
+
+Official checkpoint mapping (``motion_module.`` prefix stripped, then this prefix rename; the
+layer indices inside each block are the same, Linear/Conv1d layers sit at indices 0, 2, 4, …):
+
+======================================  ======================================
+official key                            ours
+======================================  ======================================
+``net_ego.net.{i}.{weight,bias}``       ``ego.layers.{i}.{weight,bias}``
+``net_global_1.net.{i}.weight``         ``scene_point.layers.{i}.weight``
+``net_global_2.net.{i}.{weight,bias}``  ``scene_global.layers.{i}.{weight,bias}``
+``net_action.net.{i}.{weight,bias}``    ``action.layers.{i}.{weight,bias}``
+``net_motion_position.net.{i}.*``       ``position_head.layers.{i}.*``
+``net_motion_orientation.net.{i}.*``    ``orientation_head.layers.{i}.*``
+======================================  ======================================
+
+(:data:`sqpd.models.official_import.OFFICIAL_KEY_PREFIXES` holds this table.) All shapes are
+identical, including the (out, in, 1) Conv1d weights of ``scene_point``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+from sqpd.models.dynamics_encoding import (
+    ACTION_DIM,
+    FEATURE_DIM,
+    DynamicsInputs,
+    FrameAdapter,
+    apply_prediction,
+    encode_push,
+)
+from sqpd.models.scene import SceneBatch
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """Dimensions of :class:`DynamicsNetwork`; the defaults are the official 2D model's.
+
+    Each ``*_dims`` tuple lists the output width of every layer of that block (the input width
+    follows from the block's input). The output is always 2D: (Δx, Δy) and a 2-vector for Δθ.
+
+    Attributes:
+        feature_dim: rows of ``x`` per object column (13, fixed by the encoding).
+        action_dim: entries of ``a`` (5, fixed by the encoding).
+        ego_dims: ego MLP widths.
+        scene_point_dims: point-wise (Conv1d, no bias) MLP widths, applied to every column.
+        scene_global_dims: MLP widths after the masked max-pool.
+        action_dims: action MLP widths.
+        head_hidden_dims: hidden widths of the position and orientation heads (each ends in 2).
+        negative_slope: LeakyReLU slope.
+    """
+
+    feature_dim: int = FEATURE_DIM
+    action_dim: int = ACTION_DIM
+    ego_dims: tuple[int, ...] = (64, 128, 256)
+    scene_point_dims: tuple[int, ...] = (64, 128, 256)
+    scene_global_dims: tuple[int, ...] = (256, 256, 256)
+    action_dims: tuple[int, ...] = (64, 128, 256)
+    head_hidden_dims: tuple[int, ...] = (256, 256, 128, 128, 64, 64)
+    negative_slope: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.feature_dim != FEATURE_DIM:
+            raise ValueError(
+                f"feature_dim must be {FEATURE_DIM} (the encoding's rows), got {self.feature_dim}"
+            )
+        if self.action_dim != ACTION_DIM:
+            raise ValueError(f"action_dim must be {ACTION_DIM}, got {self.action_dim}")
+        for name in ("ego_dims", "scene_point_dims", "scene_global_dims", "action_dims"):
+            dims = getattr(self, name)
+            if not isinstance(dims, tuple) or len(dims) == 0:
+                raise ValueError(f"{name} must be a non-empty tuple of ints, got {dims!r}")
+        for name in (
+            "ego_dims",
+            "scene_point_dims",
+            "scene_global_dims",
+            "action_dims",
+            "head_hidden_dims",
+        ):
+            dims = getattr(self, name)
+            if not isinstance(dims, tuple) or not all(
+                isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in dims
+            ):
+                raise ValueError(f"{name} must be a tuple of positive ints, got {dims!r}")
+        if not 0.0 <= self.negative_slope < 1.0:
+            raise ValueError(f"negative_slope must lie in [0, 1), got {self.negative_slope}")
+
+    @property
+    def head_input_dim(self) -> int:
+        """Width of the concatenated [ego, scene, action] feature (768 for the defaults)."""
+        return self.ego_dims[-1] + self.scene_global_dims[-1] + self.action_dims[-1]
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (tuples become lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> DynamicsConfig:
+        """Inverse of :meth:`to_dict`; unknown keys raise ValueError."""
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown DynamicsConfig keys {sorted(unknown)}")
+        values: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
+        }
+        return cls(**values)
+
+
+class Mlp(nn.Module):
+    """Linear (or Conv1d k=1) layers with LeakyReLU between them, none after the last.
+
+    The layers sit in ``self.layers`` (an ``nn.Sequential``), Linear/Conv1d at indices 0, 2, 4, …
+    so the state-dict keys follow the official ``net.{i}`` numbering.
+
+    Args:
+        in_dim: input width.
+        dims: output width of each layer.
+        negative_slope: LeakyReLU slope.
+        pointwise: use ``Conv1d(kernel_size=1, bias=False)`` on (E, C, M) inputs instead of
+            ``Linear`` on (E, C).
+    """
+
+    def __init__(
+        self, in_dim: int, dims: Sequence[int], negative_slope: float, pointwise: bool = False
+    ) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = in_dim
+        for k, out in enumerate(dims):
+            if k > 0:
+                layers.append(nn.LeakyReLU(negative_slope))
+            layers.append(
+                nn.Conv1d(width, out, 1, bias=False) if pointwise else nn.Linear(width, out)
+            )
+            width = out
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: Tensor) -> Tensor:
+        out: Tensor = self.layers(x)
+        return out
+
+
+class DynamicsNetwork(nn.Module):
+    """The dynamics network on encoded inputs; see the module docstring.
+
+    Args:
+        config: dimensions (default: the official ones).
+    """
+
+    def __init__(self, config: DynamicsConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config if config is not None else DynamicsConfig()
+        slope = config.negative_slope
+        self.ego = Mlp(config.feature_dim, config.ego_dims, slope)
+        self.scene_point = Mlp(config.feature_dim, config.scene_point_dims, slope, pointwise=True)
+        self.scene_global = Mlp(config.scene_point_dims[-1], config.scene_global_dims, slope)
+        self.action = Mlp(config.action_dim, config.action_dims, slope)
+        head = (*config.head_hidden_dims, 2)
+        self.position_head = Mlp(config.head_input_dim, head, slope)
+        self.orientation_head = Mlp(config.head_input_dim, head, slope)
+
+    def forward(self, x: Tensor, a: Tensor) -> Tensor:
+        """Planar motion of each ego in its processed body frame.
+
+        Args:
+            x: (E, 13, M) scene features per ego (column 0 = the ego, row 0 = confidence;
+                columns with confidence 0 are ignored by the max-pool).
+            a: (E, 5) push per ego: start point (m) and (cos, sin) of the direction, ego frame.
+
+        Returns:
+            (E, 3) (Δx, Δy, Δθ): metres, metres, radians. Rows whose columns are all masked
+            (padded egos) get a finite but meaningless prediction.
+        """
+        cfg = self.config
+        if x.ndim != 3 or x.shape[1] != cfg.feature_dim or x.shape[2] < 1:
+            raise ValueError(f"x must have shape (E, {cfg.feature_dim}, M), got {tuple(x.shape)}")
+        if a.ndim != 2 or a.shape != (x.shape[0], cfg.action_dim):
+            raise ValueError(
+                f"a must have shape ({x.shape[0]}, {cfg.action_dim}), got {tuple(a.shape)}"
+            )
+        ego = self.ego(x[:, :, 0])
+        points = self.scene_point(x)  # (E, C, M)
+        padding = (x[:, 0, :] == 0).unsqueeze(1)  # (E, 1, M)
+        pooled = points.masked_fill(padding, float("-inf")).amax(dim=2)
+        pooled = torch.where(torch.isinf(pooled), torch.zeros_like(pooled), pooled)
+        scene = self.scene_global(pooled)
+        action = self.action(a)
+        feature = torch.cat((ego, scene, action), dim=1)
+        position = self.position_head(feature)
+        orientation = nn.functional.normalize(self.orientation_head(feature), dim=1)
+        dtheta = torch.atan2(orientation[:, 0], orientation[:, 1])
+        return torch.cat((position, dtheta.unsqueeze(1)), dim=1)
+
+
+@dataclass(frozen=True)
+class DynamicsPrediction:
+    """Predicted poses after a push, world frame, in the caller's ORIGINAL object axes.
+
+    Attributes:
+        positions: (B, N, 3) centres, metres.
+        quaternions: (B, N, 4) orientations (x, y, z, w), w ≥ 0; padded objects keep their input.
+        delta: (B, N, 3) network output (Δx, Δy, Δθ) in each ego's processed body frame
+            (m, m, rad); zero for padded objects.
+        inputs: the encoded inputs (processed frames included).
+    """
+
+    positions: Tensor
+    quaternions: Tensor
+    delta: Tensor
+    inputs: DynamicsInputs
+
+
+class DynamicsModel(nn.Module):
+    """Scene + push → predicted poses: encoding, network and frame adapter in one module.
+
+    Args:
+        network: the dynamics network.
+        adapter: how table-relative heights enter the network (identity for our models; the
+            imported official network needs ``FrameAdapter(height_offset=0.243)``). It is chosen
+            from the checkpoint's sidecar by :func:`sqpd.models.checkpoints.load_dynamics`.
+    """
+
+    def __init__(self, network: DynamicsNetwork, adapter: FrameAdapter | None = None) -> None:
+        super().__init__()
+        self.network = network
+        self.adapter = adapter if adapter is not None else FrameAdapter()
+
+    def encode(
+        self, scene: SceneBatch, push_start: Tensor, push_direction: Tensor, table_z: Tensor
+    ) -> DynamicsInputs:
+        """Network inputs for the scene and push (see :func:`encode_push`), on the network's
+        device and dtype."""
+        param = next(self.network.parameters())
+        inputs = encode_push(
+            scene, push_start, push_direction, table_z, adapter=self.adapter, dtype=param.dtype
+        )
+        return inputs.to(param.device)
+
+    def forward(
+        self, scene: SceneBatch, push_start: Tensor, push_direction: Tensor, table_z: Tensor
+    ) -> DynamicsPrediction:
+        """Predict every object's pose after the push.
+
+        Args:
+            scene: B scenes of N objects, world frame.
+            push_start: (B, 3) pusher start point, world frame, metres.
+            push_direction: (B, 3) push direction, world frame (its horizontal part is used).
+            table_z: (B,) table-top height, metres.
+
+        Returns:
+            The predicted poses (on the scene's device and dtype) and the raw output.
+        """
+        inputs = self.encode(scene, push_start, push_direction, table_z)
+        delta = self.network(inputs.x, inputs.a)
+        delta = delta.masked_fill(~inputs.ego_mask.unsqueeze(1), 0.0)
+        positions, quaternions = apply_prediction(inputs, delta)
+        b, n = scene.mask.shape
+        return DynamicsPrediction(
+            positions=positions.to(scene.positions.device),
+            quaternions=quaternions.to(scene.positions.device),
+            delta=delta.reshape(b, n, 3),
+            inputs=inputs,
+        )
+
+    def predict(
+        self, scene: SceneBatch, push_start: Tensor, push_direction: Tensor, table_z: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """Inference only (no gradients): ``(positions (B, N, 3), quaternions (B, N, 4))``
+        after the push, world frame, original object axes (arguments as :meth:`forward`)."""
+        with torch.no_grad():
+            prediction = self(scene, push_start, push_direction, table_z)
+        return prediction.positions, prediction.quaternions
+
+    def warm_up(self) -> None:
+        """One small prediction (2 upright boxes) so that the first real call is not slow."""
+        dtype = next(self.network.parameters()).dtype
+        scene = SceneBatch(
+            torch.full((1, 2, 3), 0.03, dtype=dtype),
+            torch.full((1, 2, 2), 0.2, dtype=dtype),
+            torch.tensor([[[0.0, 0.0, 0.03], [0.08, 0.0, 0.03]]], dtype=dtype),
+            torch.tensor([[[0.0, 0.0, 0.0, 1.0]] * 2], dtype=dtype),
+            torch.ones(1, 2, dtype=torch.bool),
+        )
+        start = torch.tensor([[-0.08, 0.0, 0.01]], dtype=dtype)
+        direction = torch.tensor([[1.0, 0.0, 0.0]], dtype=dtype)
+        self.predict(scene, start, direction, torch.zeros(1, dtype=dtype))

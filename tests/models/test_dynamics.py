@@ -1,0 +1,464 @@
+"""Dynamics network, its encoding, checkpoints and the official-checkpoint import."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+from torch import Tensor
+
+from sqpd.models.checkpoints import (
+    checkpoint_paths,
+    load_checkpoint,
+    load_dynamics,
+    read_sidecar,
+    save_checkpoint,
+    save_dynamics,
+)
+from sqpd.models.dynamics_encoding import (
+    FrameAdapter,
+    apply_prediction,
+    encode_push,
+    motion_loss,
+    motion_targets,
+)
+from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
+from sqpd.models.poses import matrix_to_quaternion, quaternion_to_matrix, yaw_matrix
+from sqpd.models.scene import SceneBatch
+from sqpd.models.scene_builder import SceneSpec, random_scenes
+
+F64 = torch.float64
+OFFICIAL_TABLE_Z = 0.243
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _official_dir() -> Path | None:
+    env = os.environ.get("SQPD_OFFICIAL_DIR")
+    root = (
+        Path(env)
+        if env
+        else Path(__file__).resolve().parents[2].parent
+        / "shared"
+        / "reference"
+        / "official-sqpdnet"
+    )
+    needed = ("motion_2d_model_best.pkl", "motion_2d_reference_io.json")
+    return root if all((root / f).is_file() for f in needed) else None
+
+
+def _push_at_first_object(
+    scene: SceneBatch, angles: Tensor, table_z: float
+) -> tuple[Tensor, Tensor]:
+    """(start (B, 3), direction (B, 3)): a push aimed through object 0's centre, 8 cm back."""
+    d = torch.stack((angles.cos(), angles.sin(), torch.zeros_like(angles)), dim=-1).to(scene.dtype)
+    start = scene.positions[:, 0] - 0.08 * d
+    start[:, 2] = table_z + 0.01
+    return start, d
+
+
+def _scenes(seed: int, table_z: float = 0.1, count: int = 6) -> tuple[SceneBatch, Tensor, Tensor]:
+    spec = SceneSpec(min_objects=2, max_objects=4, penetration=None, table_z=table_z)
+    scene = random_scenes(count, spec, seed=seed, dtype=F64)
+    angles = torch.linspace(-3.0, 3.0, count, dtype=F64)
+    start, d = _push_at_first_object(scene, angles, table_z)
+    return scene, start, d
+
+
+def _random_model(seed: int = 0) -> DynamicsModel:
+    torch.manual_seed(seed)
+    return DynamicsModel(DynamicsNetwork()).eval()
+
+
+def _rotation_close(q1: Tensor, q2: Tensor, atol: float) -> None:
+    torch.testing.assert_close(
+        quaternion_to_matrix(q1), quaternion_to_matrix(q2), atol=atol, rtol=0.0
+    )
+
+
+# --------------------------------------------------------------------------- official reference
+
+
+def _reference_scene(ref: dict[str, Any], pad: int = 0) -> tuple[SceneBatch, Tensor, Tensor]:
+    world = ref["scene_world"]
+    sizes, exps = [], []
+    for obj in world["object_info"]:
+        s = obj["size"]
+        if obj["type"] == "box":
+            sizes.append([s[0] / 2, s[1] / 2, s[2] / 2])
+            exps.append([0.2, 0.2])
+        else:  # cylinder, size [r, r, h]
+            sizes.append([s[0], s[1], s[2] / 2])
+            exps.append([0.2, 1.0])
+    positions = list(world["positions_old"])
+    quats = list(world["orientations_old_xyzw"])
+    mask = [True] * len(sizes)
+    for _ in range(pad):  # finite junk in padded slots
+        sizes.append([0.05, 0.02, 0.03])
+        exps.append([0.3, 0.7])
+        positions.append([0.41, 0.01, 0.5])
+        quats.append([0.1, 0.2, 0.3, 0.9])
+        mask.append(False)
+
+    def t(v: list[list[float]]) -> Tensor:
+        return torch.tensor(v, dtype=F64)[None]
+
+    scene = SceneBatch(t(sizes), t(exps), t(positions), t(quats), torch.tensor([mask]))
+    phi, xs, ys, zs = world["action_coord"]["value"]
+    start = torch.tensor([[xs, ys, zs]], dtype=F64)
+    direction = torch.tensor([[math.cos(phi), math.sin(phi), 0.0]], dtype=F64)
+    return scene, start, direction
+
+
+@pytest.fixture(scope="module")
+def official(tmp_path_factory: pytest.TempPathFactory) -> tuple[DynamicsModel, dict[str, Any]]:
+    root = _official_dir()
+    if root is None:
+        pytest.skip("official SQPD-Net reference (../shared/reference/official-sqpdnet) absent")
+    from sqpd.models.official_import import import_official
+
+    out = tmp_path_factory.mktemp("official")
+    import_official(root / "motion_2d_model_best.pkl", out)
+    model = load_dynamics(out / "dynamics")
+    ref = json.loads((root / "motion_2d_reference_io.json").read_text())
+    return model, ref
+
+
+@pytest.mark.official
+def test_official_encoding_matches_reference(
+    official: tuple[DynamicsModel, dict[str, Any]],
+) -> None:
+    model, ref = official
+    assert model.adapter == FrameAdapter(height_offset=OFFICIAL_TABLE_Z)
+    x_ref = torch.tensor(ref["network_input"]["x_padded"]["value"])  # (3, 13, 4)
+    a_ref = torch.tensor(ref["network_input"]["a"]["value"])
+    # Padded to 4 slots like the official loader; slot 3 is a padded object.
+    scene, start, direction = _reference_scene(ref, pad=1)
+    inputs = model.encode(scene, start, direction, torch.tensor([OFFICIAL_TABLE_Z]))
+    assert inputs.x.shape == (4, 13, 4)
+    torch.testing.assert_close(inputs.x[:3], x_ref, atol=1e-6, rtol=0.0)
+    torch.testing.assert_close(inputs.a[:3], a_ref, atol=1e-6, rtol=0.0)
+    assert inputs.ego_mask.tolist() == [True, True, True, False]
+    assert not inputs.x[3].any()
+    assert not inputs.a[3].any()
+    t_old = torch.tensor(ref["processed_world_poses_T_old"], dtype=F64)
+    torch.testing.assert_close(inputs.rotation[0, :3], t_old[:, :3, :3], atol=1e-8, rtol=0.0)
+    params = torch.tensor(ref["processed_dsq_params_first5"]["value"], dtype=F64).T
+    torch.testing.assert_close(inputs.sizes[0, :3], params[:, :3], atol=1e-12, rtol=0.0)
+    # Unpadded (3 slots) gives the first 3 columns.
+    scene3, _, _ = _reference_scene(ref)
+    inputs3 = model.encode(scene3, start, direction, torch.tensor([OFFICIAL_TABLE_Z]))
+    torch.testing.assert_close(inputs3.x, x_ref[:, :, :3], atol=1e-6, rtol=0.0)
+
+
+@pytest.mark.official
+def test_official_network_output_matches_reference(
+    official: tuple[DynamicsModel, dict[str, Any]],
+) -> None:
+    model, ref = official
+    out_ref = torch.tensor(ref["network_output"]["value"])
+    x_ref = torch.tensor(ref["network_input"]["x_padded"]["value"])
+    a_ref = torch.tensor(ref["network_input"]["a"]["value"])
+    scene, start, direction = _reference_scene(ref, pad=1)
+    with torch.no_grad():
+        on_reference_inputs = model.network(x_ref, a_ref)
+        prediction = model(scene, start, direction, torch.tensor([OFFICIAL_TABLE_Z]))
+    torch.testing.assert_close(on_reference_inputs, out_ref, atol=1e-5, rtol=0.0)
+    torch.testing.assert_close(prediction.delta[0, :3].float(), out_ref, atol=1e-5, rtol=0.0)
+    assert not prediction.delta[0, 3].any()
+
+
+@pytest.mark.official
+def test_official_predicted_world_poses_match_reference(
+    official: tuple[DynamicsModel, dict[str, Any]],
+) -> None:
+    model, ref = official
+    scene, start, direction = _reference_scene(ref, pad=1)
+    with torch.no_grad():
+        prediction = model(scene, start, direction, torch.tensor([OFFICIAL_TABLE_Z]))
+    t_new = torch.tensor(ref["predicted_world_poses_T_new"]["value"], dtype=F64)  # processed axes
+    t_old = torch.tensor(ref["processed_world_poses_T_old"], dtype=F64)
+    torch.testing.assert_close(prediction.positions[0, :3], t_new[:, :3, 3], atol=1e-5, rtol=0.0)
+    positions, _ = model.predict(scene, start, direction, torch.tensor([OFFICIAL_TABLE_Z]))
+    assert torch.equal(positions, prediction.positions)
+    model.warm_up()
+    # The reference is in processed axes; map it back to the original axes independently:
+    # P = R_oldᵀ R'_old, R_new = R'_new Pᵀ.
+    r_old = quaternion_to_matrix(scene.quaternions[0, :3])
+    axes = r_old.transpose(-1, -2) @ t_old[:, :3, :3]
+    r_new_original = t_new[:, :3, :3] @ axes.transpose(-1, -2)
+    r_pred = quaternion_to_matrix(prediction.quaternions[0, :3])
+    torch.testing.assert_close(r_pred, r_new_original, atol=1e-5, rtol=0.0)
+    # Padded slot untouched.
+    assert torch.equal(prediction.positions[0, 3], scene.positions[0, 3])
+    assert torch.equal(prediction.quaternions[0, 3], scene.quaternions[0, 3])
+
+
+@pytest.mark.official
+def test_official_import_cli(tmp_path: Path) -> None:
+    root = _official_dir()
+    if root is None:
+        pytest.skip("official SQPD-Net reference absent")
+    from sqpd.service.cli import main
+
+    assert main(["models", "import-official", str(root / "motion_2d_model_best.pkl"),
+                 "--out", str(tmp_path)]) == 0  # fmt: skip
+    sidecar = read_sidecar(tmp_path / "dynamics")
+    assert sidecar["frame_adapter"] == {"official_table_z": OFFICIAL_TABLE_Z}
+    assert sidecar["kind"] == "dynamics"
+    assert sidecar["tensors"]["count"] == 49
+    assert sidecar["tensors"]["parameters"] == 972_356
+    assert "import-official" in sidecar["training"]["command"]
+
+
+# --------------------------------------------------------------------------- properties
+
+
+def test_se2_equivariance() -> None:
+    scene, start, direction = _scenes(seed=3)
+    model = _random_model()
+    alpha, shift = 0.7, torch.tensor([0.13, -0.05, 0.0], dtype=F64)
+    rz = yaw_matrix(torch.tensor(alpha, dtype=F64))
+    rotations = rz @ quaternion_to_matrix(scene.quaternions)
+    moved = scene.with_poses(scene.positions @ rz.T + shift, matrix_to_quaternion(rotations))
+    table = torch.full((scene.num_scenes,), 0.1, dtype=F64)
+    with torch.no_grad():
+        base = model(scene, start, direction, table)
+        turned = model(moved, start @ rz.T + shift, direction @ rz.T, table)
+    m = scene.mask
+    assert float(base.delta[m].abs().max()) > 1e-3  # the random network is not trivial
+    torch.testing.assert_close(turned.delta[m], base.delta[m], atol=1e-4, rtol=0.0)
+    expected_p = base.positions @ rz.T + shift
+    torch.testing.assert_close(turned.positions[m], expected_p[m], atol=1e-4, rtol=0.0)
+    expected_r = rz @ quaternion_to_matrix(base.quaternions)
+    torch.testing.assert_close(
+        quaternion_to_matrix(turned.quaternions)[m], expected_r[m], atol=1e-4, rtol=0.0
+    )
+
+
+def test_padded_and_unpadded_scenes_predict_the_same() -> None:
+    spec = SceneSpec(min_objects=3, max_objects=3, penetration=None)
+    scene = random_scenes(4, spec, seed=5, dtype=F64)
+    start, direction = _push_at_first_object(scene, torch.tensor([0.3, 1.9, -2.2, 2.9]), 0.0)
+    b = scene.num_scenes
+    junk = SceneBatch(
+        torch.full((b, 2, 3), 0.07, dtype=F64),
+        torch.full((b, 2, 2), 0.5, dtype=F64),
+        torch.randn(b, 2, 3, dtype=F64),
+        torch.randn(b, 2, 4, dtype=F64),
+        torch.zeros(b, 2, dtype=torch.bool),
+    )
+
+    def cat(a: Tensor, c: Tensor) -> Tensor:  # padded slots at index 1 and at the end
+        return torch.cat((a[:, :1], c[:, :1], a[:, 1:], c[:, 1:]), dim=1)
+
+    names = ("sizes", "exponents", "positions", "quaternions", "mask")
+    padded = SceneBatch(*(cat(getattr(scene, f), getattr(junk, f)) for f in names))
+    real = torch.tensor([0, 2, 3])
+    model = _random_model(1)
+    with torch.no_grad():
+        plain = model(scene, start, direction, torch.zeros(b, dtype=F64))
+        pad = model(padded, start, direction, torch.zeros(b, dtype=F64))
+    # Bit-identical on our CPU build; the tolerance only allows for BLAS blocking that depends
+    # on the batch size (padding changes the number of egos and columns).
+    torch.testing.assert_close(pad.delta[:, real], plain.delta, atol=1e-7, rtol=0.0)
+    torch.testing.assert_close(pad.positions[:, real], plain.positions, atol=1e-9, rtol=0.0)
+    torch.testing.assert_close(pad.quaternions[:, real], plain.quaternions, atol=1e-9, rtol=0.0)
+    assert torch.equal(pad.positions[:, [1, 4]], padded.positions[:, [1, 4]])
+    assert torch.equal(pad.delta[:, [1, 4]], torch.zeros(b, 2, 3))
+
+
+def test_encoding_is_table_height_invariant() -> None:
+    scene, start, direction = _scenes(seed=7)
+    lift = torch.tensor([0.0, 0.0, 0.05], dtype=F64)
+    lifted = scene.with_poses(scene.positions + lift, scene.quaternions)
+    table = torch.full((scene.num_scenes,), 0.1, dtype=F64)
+    base = encode_push(scene, start, direction, table)
+    high = encode_push(lifted, start + lift, direction, table + 0.05)
+    torch.testing.assert_close(high.x, base.x, atol=1e-7, rtol=0.0)
+    torch.testing.assert_close(high.a, base.a, atol=1e-7, rtol=0.0)
+    # Heights are table-relative: the ego's row 3 is its centre's height above the table.
+    m = scene.mask.reshape(-1)
+    torch.testing.assert_close(
+        base.x[m, 3, 0].double(), (scene.positions[..., 2] - 0.1).reshape(-1)[m], atol=1e-7, rtol=0
+    )
+    model = _random_model(2)
+    with torch.no_grad():
+        p0 = model(scene, start, direction, table)
+        p1 = model(lifted, start + lift, direction, table + 0.05)
+    torch.testing.assert_close(p1.delta, p0.delta, atol=1e-6, rtol=0.0)
+    torch.testing.assert_close(p1.positions, p0.positions + lift, atol=1e-6, rtol=0.0)
+    # The official adapter shifts only the heights.
+    official = encode_push(scene, start, direction, table, adapter=FrameAdapter(0.243))
+    torch.testing.assert_close(official.x[m, 3, 0], base.x[m, 3, 0] + 0.243, atol=1e-6, rtol=0)
+    torch.testing.assert_close(official.a[:, 2][m], base.a[:, 2][m] + 0.243, atol=1e-6, rtol=0)
+
+
+def _lying_box_scene() -> tuple[SceneBatch, Tensor, Tensor]:
+    """One box lying on its side (original y-axis vertical) and one upright cylinder."""
+    tilt = torch.tensor([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]], dtype=F64)
+    r_box = yaw_matrix(torch.tensor(0.4, dtype=F64)) @ tilt  # box y-axis → world z
+    q = torch.stack((matrix_to_quaternion(r_box), torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=F64)))
+    scene = SceneBatch(
+        torch.tensor([[[0.05, 0.02, 0.03], [0.03, 0.03, 0.05]]], dtype=F64),
+        torch.tensor([[[0.2, 0.2], [0.2, 1.0]]], dtype=F64),
+        torch.tensor([[[0.0, 0.0, 0.02], [0.1, 0.05, 0.05]]], dtype=F64),
+        q[None],
+        torch.ones(1, 2, dtype=torch.bool),
+    )
+    direction = torch.tensor([[0.0, 1.0, 0.0]], dtype=F64)
+    return scene, torch.tensor([[0.0, -0.08, 0.01]], dtype=F64), direction
+
+
+def test_axis_permutation_is_undone() -> None:
+    scene, start, direction = _lying_box_scene()
+    inputs = encode_push(scene, start, direction, 0.0)
+    # The lying box's vertical axis is its original y-axis: a'3 = a2.
+    assert float(inputs.sizes[0, 0, 2]) == pytest.approx(0.02)
+    assert float(inputs.rotation[0, 0, 2, 2]) == pytest.approx(1.0)
+    assert torch.allclose(inputs.x[0, 4:8, 0].double(), torch.tensor([0, 0, 0, 1.0], dtype=F64))
+    # A zero prediction returns the input poses, in the original axes.
+    positions, quaternions = apply_prediction(inputs, torch.zeros(2, 3))
+    torch.testing.assert_close(positions, scene.positions)
+    _rotation_close(quaternions, scene.quaternions, atol=1e-12)
+    # Targets and apply_prediction are inverse: moving each object and reading back.
+    shift = torch.tensor([[[0.03, 0.04, 0.0], [-0.01, 0.0, 0.0]]], dtype=F64)
+    turn = yaw_matrix(torch.tensor([[0.3, -0.2]], dtype=F64))
+    r_after = turn @ quaternion_to_matrix(scene.quaternions)
+    q_after = matrix_to_quaternion(r_after)
+    target = motion_targets(inputs, scene.positions + shift, q_after)
+    torch.testing.assert_close(target[:, 2].double(), torch.tensor([0.3, -0.2], dtype=F64))
+    positions, quaternions = apply_prediction(inputs, target.double())
+    torch.testing.assert_close(positions, scene.positions + shift, atol=1e-7, rtol=0.0)
+    _rotation_close(quaternions, q_after, atol=1e-7)
+
+
+def test_shape_checks_name_the_argument() -> None:
+    scene, start, direction = _scenes(seed=1, count=2)
+    with pytest.raises(ValueError, match="push_start"):
+        encode_push(scene, start[:1], direction, 0.0)
+    with pytest.raises(ValueError, match="push_direction"):
+        encode_push(scene, start, torch.tensor([[0.0, 0.0, 1.0]] * 2), 0.0)
+    with pytest.raises(ValueError, match="table_z"):
+        encode_push(scene, start, direction, torch.zeros(3))
+    net = DynamicsNetwork()
+    with pytest.raises(ValueError, match="x must"):
+        net(torch.zeros(2, 12, 3), torch.zeros(2, 5))
+    with pytest.raises(ValueError, match="a must"):
+        net(torch.zeros(2, 13, 3), torch.zeros(2, 4))
+    with pytest.raises(ValueError, match="ego_dims"):
+        DynamicsConfig(ego_dims=(64, 0))
+    with pytest.raises(ValueError, match="unknown"):
+        DynamicsConfig.from_dict({"width": 3})
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def test_checkpoint_round_trip_is_bit_exact(tmp_path: Path) -> None:
+    model = _random_model(4)
+    save_dynamics(tmp_path / "dyn", model, data_seed=11, data_hash="abc", command="sqpd train",
+                  metrics={"val_loss": 0.5})  # fmt: skip
+    loaded = load_dynamics(tmp_path / "dyn.safetensors")
+    for key, value in model.network.state_dict().items():
+        assert torch.equal(value, loaded.network.state_dict()[key]), key
+    assert loaded.network.config == model.network.config
+    assert loaded.adapter == FrameAdapter()
+    sidecar = read_sidecar(tmp_path / "dyn")
+    assert sidecar["format_version"] == 1
+    assert sidecar["data"] == {"seed": 11, "hash": "abc"}
+    assert sidecar["training"]["command"] == "sqpd train"
+    assert sidecar["metrics"] == {"val_loss": 0.5}
+    assert sidecar["architecture"]["config"] == DynamicsConfig().to_dict()
+    scene, start, direction = _scenes(seed=2, count=2)
+    table = torch.full((2,), 0.1, dtype=F64)
+    with torch.no_grad():
+        assert torch.equal(model(scene, start, direction, table).delta,
+                           loaded(scene, start, direction, table).delta)  # fmt: skip
+
+
+def test_mismatched_checkpoint_names_the_tensors(tmp_path: Path) -> None:
+    model = _random_model(5)
+    save_dynamics(tmp_path / "dyn", model)
+    other = DynamicsNetwork(DynamicsConfig(ego_dims=(32, 128, 256)))
+    with pytest.raises(ValueError, match=r"ego\.layers\.0\.weight.*\[64, 13\].*\[32, 13\]"):
+        load_checkpoint(tmp_path / "dyn", other)
+    state = model.network.state_dict()
+    state.pop("action.layers.4.bias")
+    state["extra.weight"] = torch.zeros(2)
+    save_checkpoint(tmp_path / "partial", state, kind="dynamics",
+                    architecture={"class": "DynamicsNetwork", "config": {}})  # fmt: skip
+    with pytest.raises(ValueError, match=r"missing tensors \['action\.layers\.4\.bias'\]") as err:
+        load_dynamics(tmp_path / "partial")
+    assert "extra.weight" in str(err.value)
+    # A sidecar whose config disagrees with the tensors.
+    _, sidecar_path = checkpoint_paths(tmp_path / "dyn")
+    sidecar = json.loads(sidecar_path.read_text())
+    sidecar["architecture"]["config"]["head_hidden_dims"] = [256, 128]
+    sidecar_path.write_text(json.dumps(sidecar))
+    with pytest.raises(ValueError, match="position_head"):
+        load_dynamics(tmp_path / "dyn")
+
+
+def test_corrupted_checkpoint_gives_a_clear_error(tmp_path: Path) -> None:
+    save_dynamics(tmp_path / "dyn", _random_model(6))
+    tensor_path, sidecar_path = checkpoint_paths(tmp_path / "dyn")
+    data = tensor_path.read_bytes()
+    tensor_path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="corrupted"):
+        load_dynamics(tmp_path / "dyn")
+    with pytest.raises(ValueError, match="corrupted"):  # safetensors' own check
+        load_dynamics(tmp_path / "dyn", verify_hash=False)
+    flipped = bytearray(data)
+    flipped[-5] ^= 0xFF
+    tensor_path.write_bytes(bytes(flipped))
+    with pytest.raises(ValueError, match="sha256"):
+        load_dynamics(tmp_path / "dyn")
+    tensor_path.write_bytes(data)
+    sidecar_path.write_text(sidecar_path.read_text()[:40])
+    with pytest.raises(ValueError, match="sidecar"):
+        load_dynamics(tmp_path / "dyn")
+
+
+# --------------------------------------------------------------------------- training
+
+
+def test_training_steps_lower_the_loss() -> None:
+    spec = SceneSpec(min_objects=1, max_objects=4, penetration=None)
+    scene = random_scenes(8, spec, seed=9)
+    angles = torch.linspace(-3.1, 3.1, 8)
+    start, direction = _push_at_first_object(scene, angles, 0.0)
+    # Synthetic outcome: the pushed object slides 5 cm along the push and turns 0.2 rad.
+    shift = torch.zeros_like(scene.positions)
+    shift[:, 0] = 0.05 * direction
+    turn = torch.zeros(scene.mask.shape)
+    turn[:, 0] = 0.2
+    q_after = matrix_to_quaternion(yaw_matrix(turn) @ quaternion_to_matrix(scene.quaternions))
+    torch.manual_seed(0)
+    network = DynamicsNetwork()
+    inputs = encode_push(scene, start, direction, 0.0)
+    target = motion_targets(inputs, scene.positions + shift, q_after)
+    optimiser = torch.optim.Adam(network.parameters(), lr=5e-4)
+    losses = []
+    for _ in range(40):
+        loss = motion_loss(network(inputs.x, inputs.a), target, inputs.ego_mask)
+        optimiser.zero_grad()
+        torch.autograd.backward(loss)
+        optimiser.step()
+        losses.append(float(loss.detach()))
+    assert losses[-1] < 0.3 * losses[0]
+
+
+def test_motion_loss_matches_the_formula() -> None:
+    prediction = torch.tensor([[0.01, 0.02, 0.5], [0.0, 0.0, 0.0], [9.0, 9.0, 9.0]])
+    target = torch.tensor([[0.0, 0.0, 0.0], [0.03, -0.04, math.pi], [0.0, 0.0, 0.0]])
+    mask = torch.tensor([True, True, False])
+    expected = ((0.01**2 + 0.02**2 + 0.1 * (1 - math.cos(0.5)) ** 2)
+                + (0.03**2 + 0.04**2 + 0.1 * 4.0)) / 2  # fmt: skip
+    assert float(motion_loss(prediction, target, mask)) == pytest.approx(expected, rel=1e-6)
