@@ -117,6 +117,89 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     serve.set_defaults(handler=_run_serve)
 
 
+def _run_train(args: argparse.Namespace) -> int:
+    import shlex
+
+    command = shlex.join(["sqpd", *args.argv])
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    if args.network == "dynamics":
+        from sqpd.models.train_dynamics import DynamicsTrainConfig, train_dynamics
+
+        config = DynamicsTrainConfig(
+            data=args.data, out=args.out, epochs=args.epochs, batch_size=args.batch_size,
+            lr=args.lr, seed=args.seed, device=args.device, max_train=args.max_train,
+        )  # fmt: skip
+        best = train_dynamics(config, command=command)
+        print(f"best checkpoint: {best}")
+        return 0
+    if args.network == "repulsion":
+        from sqpd.models.train_repulsion import RepulsionTrainConfig, train_repulsion
+
+        if args.dynamics is None:
+            raise ValueError("--dynamics CHECKPOINT is required to train the repulsion's beta")
+        rconfig = RepulsionTrainConfig(
+            data=args.data, dynamics=args.dynamics, out=args.out, epochs=args.epochs,
+            seed=args.seed,
+        )  # fmt: skip
+        best = train_repulsion(rconfig, command=command)
+        print(f"best checkpoint: {best}")
+        return 0
+    raise ValueError(f"training {args.network!r} is not implemented yet")
+
+
+def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    train = sub.add_parser("train", help="train a network (seeded, resumable, progress bars)")
+    train.add_argument("network", choices=("dynamics", "repulsion"), help="which network")
+    train.add_argument("--data", default="data/push", help="dataset folder")
+    train.add_argument("--out", required=True, help="run folder (best.*, last.*, curves.jsonl)")
+    train.add_argument("--epochs", type=int, default=60)
+    train.add_argument("--batch-size", type=int, default=256)
+    train.add_argument("--lr", type=float, default=1e-3)
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    train.add_argument("--max-train", type=int, default=None, help="cap on training scenes")
+    train.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    train.add_argument("--dynamics", default=None, help="dynamics checkpoint (for repulsion)")
+    train.set_defaults(handler=_run_train)
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    import shlex
+    from pathlib import Path
+
+    from sqpd.models.evaluate import evaluate_gt_path, write_report
+    from sqpd.models.repulsion import RepulsionConfig
+    from sqpd.models.train_repulsion import load_repulsion_config
+
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    repulsion = (
+        load_repulsion_config(args.repulsion) if args.repulsion is not None else RepulsionConfig()
+    )
+    result = evaluate_gt_path(args.data, args.dynamics, repulsion, args.official, args.limit)
+    write_report(result, Path(args.out), shlex.join(["sqpd", *args.argv]))
+    print(result["markdown"])
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    ev = sub.add_parser("eval", help="evaluate the models on the test split (Table 4.1 layout)")
+    ev.add_argument("--data", default="data/push", help="dataset folder")
+    ev.add_argument("--dynamics", required=True, help="dynamics checkpoint (NAME, no suffix)")
+    ev.add_argument("--repulsion", default=None, help="repulsion checkpoint with the learned beta")
+    ev.add_argument("--official", default=None, help="imported official dynamics checkpoint")
+    ev.add_argument("--out", default="models/EVALUATION.md", help="Markdown report (+ .json)")
+    ev.add_argument("--limit", type=int, default=None, help="evaluate at most this many scenes")
+    ev.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    ev.set_defaults(handler=_run_eval)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sqpd", description=__doc__)
     parser.add_argument("--version", action="version", version=f"sqpd {__version__}")
@@ -125,12 +208,16 @@ def build_parser() -> argparse.ArgumentParser:
     add_data_commands(sub)
     _add_models(sub)
     _add_serve(sub)
+    _add_train(sub)
+    _add_eval(sub)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    arguments = list(sys.argv[1:] if argv is None else argv)
+    args = parser.parse_args(arguments)
+    args.argv = arguments
     handler: Handler = args.handler
     try:
         return handler(args)

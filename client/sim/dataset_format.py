@@ -34,6 +34,10 @@ FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 SETTINGS = "generation.json"
 
+TABLE_Z = 0.243
+"""Height of the table top in every scene of format version 1 (world frame, m); it equals
+``sqpd.client.sim.world.TABLE_TOP``."""
+
 STATUS_NAMES = {0: "ok", 1: "tipped", 2: "dropped", 3: "left_workspace", 4: "no_start"}
 KIND_NAMES = {0: "none", 1: "box", 2: "cylinder"}
 
@@ -68,7 +72,7 @@ RECORD_FIELDS: dict[str, tuple[str, str, str]] = {
     "cloud_raw_count_before": ("int32", "()", "points before resampling to P"),
     "visible_points_before": ("int32", "(O,)", "raw points seen of each object before"),
     "cloud_after": ("float32", "(P, 3)", "camera points after the push, world, m"),
-    "labels_after": ("int8", "(P,)", "labels of cloud_after"),
+    "labels_after": ("int8", "(P,)", "labels of cloud_after; all -1 when the scan was empty"),
     "cloud_raw_count_after": ("int32", "()", "points before resampling to P"),
     "visible_points_after": ("int32", "(O,)", "raw points seen of each object after"),
     "surface_points": ("float32", "(O, S, 3)", "true-surface samples, before pose, world, m"),

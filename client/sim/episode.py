@@ -190,7 +190,12 @@ def _surface(
 
 
 def _cloud(scan: _Scan, count: int, rng: np.random.Generator, tag: str) -> Record:
-    pts, lab = resample(scan.points, scan.labels, count, rng)
+    """The resampled cloud; an empty scan (everything fell off the table or out of the crop)
+    is stored as zeros with label -1 and ``cloud_raw_count_<tag>`` = 0."""
+    if len(scan.points) == 0:
+        pts, lab = np.zeros((count, 3)), np.full(count, -1, dtype=np.int16)
+    else:
+        pts, lab = resample(scan.points, scan.labels, count, rng)
     return {
         f"cloud_{tag}": pts.astype(np.float32),
         f"labels_{tag}": lab.astype(np.int8),

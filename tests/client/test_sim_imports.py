@@ -20,3 +20,9 @@ def test_sim_imports_without_torch_and_cli_without_mujoco() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, check=False
     )
     assert result.returncode == 0, result.stderr
+
+
+def test_dataset_table_height_is_the_simulated_one() -> None:
+    from sqpd.client.sim import dataset_format, world
+
+    assert dataset_format.TABLE_Z == world.TABLE_TOP

@@ -166,7 +166,7 @@ def test_result_is_differentiable_in_balance() -> None:
     # And a loss on the result trains β through the module.
     module = Repulsion(config).train()
     loss = module(scene).positions[..., :2].square().sum()
-    loss.backward()
+    torch.autograd.backward(loss)
     assert module.balance.grad is not None
     assert module.balance.grad != 0
 

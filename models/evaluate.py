@@ -1,0 +1,151 @@
+"""``sqpd eval``: the thesis's GT-path evaluation (Table 4.1) on our test split.
+
+Rows, each by object count 2, 3, 4 and Total (scenes with one object are left out, as in the
+thesis): the bundled dynamics network without and with repulsion; optionally the imported
+official network without and with repulsion; and, for scale, "no motion" (every object left
+where it was). Metrics: position error (cm, xy), orientation error (degrees, modulo each box's
+symmetry, over boxes) and penetration ratio (%, 2 mm voxels). Writes Markdown and JSON.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from sqpd.client.sim.dataset_format import TABLE_Z
+from sqpd.models import metrics
+from sqpd.models.checkpoints import load_dynamics
+from sqpd.models.pipeline import GTPipeline
+from sqpd.models.repulsion import RepulsionConfig
+from sqpd.models.scene import SceneBatch
+from sqpd.models.training import SCENE_FIELDS, dataset_hash, load_split_arrays, scenes_from_arrays
+
+#: Voxel edge of the reported penetration ratio (m): within 1e-4 of the exact ratio at 1 mm, a
+#: few % of a shallow contact's ratio at 2 mm (platform notes; tests/models/test_penetration.py).
+METRIC_VOXEL = 0.002
+
+
+@dataclass(frozen=True)
+class TestScenes:
+    """The test split: before scenes, true after poses, pushes."""
+
+    before: SceneBatch
+    after: SceneBatch
+    push_start: Tensor
+    push_direction: Tensor
+
+    @property
+    def object_counts(self) -> Tensor:
+        return self.before.mask.sum(-1)
+
+
+def load_test_scenes(data: str | Path, split: str = "test", limit: int | None = None) -> TestScenes:
+    """Clean pushes of ``split`` with 2 or more objects (at most ``limit``)."""
+    arrays = load_split_arrays(data, split, SCENE_FIELDS)
+    keep = arrays["n_objects"] >= 2
+    arrays = {k: v[keep][:limit] for k, v in arrays.items()}
+    return TestScenes(
+        scenes_from_arrays(arrays, "before"),
+        scenes_from_arrays(arrays, "after"),
+        arrays["push_start"].double(),
+        arrays["push_direction"].double(),
+    )
+
+
+def per_scene_metrics(predicted: SceneBatch, truth: SceneBatch) -> dict[str, Tensor]:
+    """(B,) position error (cm), box orientation error (deg), penetration ratio (%)."""
+    mask = truth.mask
+    return {
+        "position_error": metrics.scene_position_error(predicted.positions, truth.positions, mask),
+        "orientation_error": metrics.scene_orientation_error(
+            predicted.quaternions, truth.quaternions, truth.sizes, truth.exponents, mask
+        ),
+        "penetration_ratio": metrics.penetration_ratio(predicted, METRIC_VOXEL),
+    }
+
+
+def _batched(pipeline: GTPipeline, test: TestScenes, chunk: int = 256) -> tuple[SceneBatch, ...]:
+    """Predicted and repulsed scenes for the whole split, in chunks."""
+    predicted, repulsed = [], []
+    for k in range(0, test.before.num_scenes, chunk):
+        part = slice(k, k + chunk)
+        step = pipeline.predict(
+            test.before.select(part), test.push_start[part], test.push_direction[part], TABLE_Z
+        )
+        predicted.append(step.predicted)
+        assert step.repulsed is not None
+        repulsed.append(step.repulsed)
+    return _cat(predicted), _cat(repulsed)
+
+
+def _cat(parts: list[SceneBatch]) -> SceneBatch:
+    return SceneBatch(
+        torch.cat([p.sizes for p in parts]),
+        torch.cat([p.exponents for p in parts]),
+        torch.cat([p.positions for p in parts]),
+        torch.cat([p.quaternions for p in parts]),
+        torch.cat([p.mask for p in parts]),
+    )
+
+
+def evaluate_gt_path(
+    data: str | Path,
+    dynamics: str | Path,
+    repulsion: RepulsionConfig,
+    official: str | Path | None = None,
+    limit: int | None = None,
+) -> dict[str, Any]:
+    """Run the GT-path evaluation; returns the tables (Markdown and JSON) and provenance."""
+    test = load_test_scenes(data, limit=limit)
+    counts = test.object_counts
+    rows: dict[str, dict[str, Tensor]] = {
+        "no motion": per_scene_metrics(test.before, test.after),
+    }
+    timings: dict[str, float] = {}
+    models = {"ours": dynamics} | ({"official": official} if official is not None else {})
+    for name, path in models.items():
+        pipeline = GTPipeline(load_dynamics(path), repulsion)
+        start = time.perf_counter()
+        predicted, repulsed = _batched(pipeline, test)
+        timings[name] = time.perf_counter() - start
+        rows[f"{name} w/o repulsion"] = per_scene_metrics(predicted, test.after)
+        rows[f"{name} with repulsion"] = per_scene_metrics(repulsed, test.after)
+    tables = [metrics.aggregate_by_object_count(v, counts) for v in rows.values()]
+    methods = list(rows)
+    return {
+        "markdown": metrics.to_markdown(tables, methods, bold_best=False),
+        "json": json.loads(metrics.to_json(tables, methods)),
+        "scenes": int(test.before.num_scenes),
+        "data_hash": dataset_hash(data),
+        "dynamics": str(dynamics),
+        "official": None if official is None else str(official),
+        "repulsion": repr(repulsion),
+        "seconds": timings,
+        "machine": f"{platform.platform()}, torch {torch.__version__}, "
+        f"{torch.get_num_threads()} threads",
+    }
+
+
+def write_report(result: dict[str, Any], out_markdown: Path, command: str) -> None:
+    """Write the Markdown report and a JSON file beside it."""
+    lines = [
+        "# Evaluation of the bundled models",
+        "",
+        f"Produced by `{command}` on {time.strftime('%Y-%m-%d')} ({result['machine']}).",
+        f"Test split: {result['scenes']} clean pushes with 2–4 objects, data hash "
+        f"`{result['data_hash'][:16]}`. Repulsion: `{result['repulsion']}`.",
+        "",
+        "## GT path (Table 4.1 layout)",
+        "",
+        result["markdown"],
+    ]
+    out_markdown.parent.mkdir(parents=True, exist_ok=True)
+    out_markdown.write_text("\n".join(lines))
+    out_markdown.with_suffix(".json").write_text(json.dumps(result["json"], indent=1))

@@ -1,0 +1,166 @@
+"""Shared training plumbing: seeds, resumable training state, curves, dataset identity.
+
+The resumable state is written like checkpoints, as safetensors + JSON (nothing is pickled):
+the model's tensors, the optimiser's per-parameter tensors, and a JSON file with the epoch, the
+best validation metric, the optimiser's hyper-parameters and the RNG state.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+from sqpd.client.sim import dataset_format as fmt
+from sqpd.models.scene import SceneBatch
+
+STATE_VERSION = 1
+
+
+def set_seed(seed: int) -> torch.Generator:
+    """Seed torch (initialisation); return a generator seeded the same way for shuffling.
+
+    Everything else in the project takes explicit generators, so no global numpy or Python
+    random state is involved.
+    """
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
+def dataset_hash(root: str | Path) -> str:
+    """sha256 of the dataset's manifest, which lists every shard's sha256: one content hash."""
+    return hashlib.sha256((Path(root) / fmt.MANIFEST).read_bytes()).hexdigest()
+
+
+def dataset_seed(root: str | Path) -> int:
+    """The seed the dataset was generated with."""
+    return int(fmt.read_manifest(Path(root))["seed"])
+
+
+@dataclass
+class TrainingState:
+    """Where a run stands: its epoch, the best validation metric so far and when it was seen."""
+
+    epoch: int = 0
+    best_metric: float = float("inf")
+    best_epoch: int = -1
+
+
+def save_training_state(
+    folder: Path,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    state: TrainingState,
+    generator: torch.Generator,
+) -> None:
+    """Write ``folder/last.safetensors`` and ``folder/last.json`` (atomically)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    tensors: dict[str, Tensor] = {
+        f"model.{k}": v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()
+    }
+    opt = optimizer.state_dict()
+    for index, entry in opt["state"].items():
+        for key, value in entry.items():
+            if isinstance(value, Tensor):
+                tensors[f"optim.{index}.{key}"] = value.detach().cpu().contiguous().clone()
+    tensors["rng.torch"] = generator.get_state()
+    meta = {
+        "version": STATE_VERSION,
+        "epoch": state.epoch,
+        "best_metric": state.best_metric,
+        "best_epoch": state.best_epoch,
+        "param_groups": opt["param_groups"],
+        "optim_scalars": {
+            str(i): {k: v for k, v in e.items() if not isinstance(v, Tensor)}
+            for i, e in opt["state"].items()
+        },
+    }
+    tmp = folder / "last.safetensors.tmp"
+    save_file(tensors, str(tmp))
+    os.replace(tmp, folder / "last.safetensors")
+    tmp_json = folder / "last.json.tmp"
+    tmp_json.write_text(json.dumps(meta, indent=1))
+    os.replace(tmp_json, folder / "last.json")
+
+
+def load_training_state(
+    folder: Path, model: nn.Module, optimizer: torch.optim.Optimizer, generator: torch.Generator
+) -> TrainingState | None:
+    """Restore a run saved by :func:`save_training_state`; None when there is none."""
+    tensor_path, meta_path = folder / "last.safetensors", folder / "last.json"
+    if not (tensor_path.exists() and meta_path.exists()):
+        return None
+    meta = json.loads(meta_path.read_text())
+    if meta.get("version") != STATE_VERSION:
+        raise ValueError(f"{meta_path}: unsupported training state version {meta.get('version')}")
+    tensors = load_file(str(tensor_path))
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    state: dict[int, dict[str, Any]] = {}
+    for name, value in tensors.items():
+        if name.startswith("optim."):
+            _, index, key = name.split(".", 2)
+            state.setdefault(int(index), {})[key] = value
+    for index, scalars in meta["optim_scalars"].items():
+        state.setdefault(int(index), {}).update(scalars)
+    optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    generator.set_state(tensors["rng.torch"])
+    return TrainingState(meta["epoch"], meta["best_metric"], meta["best_epoch"])
+
+
+def append_curve(folder: Path, row: Mapping[str, Any]) -> None:
+    """Append one JSON line of training/validation figures to ``folder/curves.jsonl``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with (folder / "curves.jsonl").open("a") as f:
+        f.write(json.dumps(dict(row)) + "\n")
+
+
+def load_split_arrays(root: str | Path, split: str, fields: tuple[str, ...]) -> dict[str, Tensor]:
+    """All clean (status ok) records of a split, stacked per field, as tensors.
+
+    Reads the shards directly (they are memory-mapped), which is much faster than going item by
+    item through :class:`~sqpd.models.data.PushDataset` when every record is needed.
+    """
+    manifest = fmt.read_manifest(Path(root))
+    if split not in manifest["splits"]:
+        raise ValueError(f"split {split!r} not in {root} (has {sorted(manifest['splits'])})")
+    chunks: dict[str, list[np.ndarray[Any, Any]]] = {f: [] for f in (*fields, "n_objects")}
+    for shard in manifest["splits"][split]["shards"]:
+        arrays = fmt.read_shard(Path(root) / shard["file"])
+        ok = np.asarray(arrays["status"]) == 0
+        for name in chunks:
+            chunks[name].append(np.asarray(arrays[name])[ok])
+    return {name: torch.from_numpy(np.concatenate(parts)) for name, parts in chunks.items()}
+
+
+def scenes_from_arrays(arrays: Mapping[str, Tensor], when: str = "before") -> SceneBatch:
+    """A :class:`SceneBatch` (float64) of the ground-truth objects ``before`` or ``after``."""
+    slots = arrays["sq_size"].shape[1]
+    mask = torch.arange(slots) < arrays["n_objects"].long()[:, None]
+    identity = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)
+    quaternions = torch.where(mask[..., None], arrays[f"quaternions_{when}"].double(), identity)
+    sizes = torch.where(mask[..., None], arrays["sq_size"].double(), torch.tensor(0.01).double())
+    exponents = torch.where(
+        mask[..., None], arrays["sq_exponents"].double(), torch.tensor(0.2).double()
+    )
+    return SceneBatch(sizes, exponents, arrays[f"positions_{when}"].double(), quaternions, mask)
+
+
+SCENE_FIELDS = (
+    "sq_size",
+    "sq_exponents",
+    "positions_before",
+    "quaternions_before",
+    "positions_after",
+    "quaternions_after",
+    "push_start",
+    "push_direction",
+)
