@@ -59,6 +59,8 @@ class DynamicsTrainConfig:
         seed: seed of initialisation and shuffling.
         device: "cpu" or "cuda".
         max_train: use at most this many training scenes (None: all).
+        stop_after: end this invocation after so many epochs (the run resumes later, with the
+            same schedule, up to ``epochs``); None runs to the end.
     """
 
     data: str
@@ -70,6 +72,7 @@ class DynamicsTrainConfig:
     seed: int = 0
     device: str = "cpu"
     max_train: int | None = None
+    stop_after: int | None = None
 
     def __post_init__(self) -> None:
         if self.epochs < 1:
@@ -171,7 +174,10 @@ def train_dynamics(config: DynamicsTrainConfig, command: str | None = None) -> P
         "command": command,
     }
     steps = math.ceil(len(x_all) / config.batch_size)
-    for epoch in range(state.epoch, config.epochs):
+    last = config.epochs
+    if config.stop_after is not None:
+        last = min(config.epochs, state.epoch + config.stop_after)
+    for epoch in range(state.epoch, last):
         lr = config.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * epoch / config.epochs)))
         for group in optimizer.param_groups:
             group["lr"] = lr
@@ -185,7 +191,7 @@ def train_dynamics(config: DynamicsTrainConfig, command: str | None = None) -> P
             optimizer.zero_grad(set_to_none=True)
             torch.autograd.backward(loss)
             optimizer.step()
-            total += float(loss)
+            total += float(loss.detach())
         seconds = time.perf_counter() - start
         figures = evaluate(network, val, config.device)
         state.epoch = epoch + 1

@@ -105,25 +105,27 @@ def _penetrating(scene: SceneBatch, config: RepulsionConfig) -> Tensor:
     return depth > config.tolerance
 
 
-def train_repulsion(config: RepulsionTrainConfig, command: str | None = None) -> Path:
-    """Learn β; write ``out/best.{safetensors,json}`` and return its path (no suffix)."""
-    out = Path(config.out)
+def fit_balance(
+    train: tuple[SceneBatch, Tensor, Tensor],
+    val: tuple[SceneBatch, Tensor, Tensor],
+    config: RepulsionTrainConfig,
+    base: RepulsionConfig,
+    out: Path | None = None,
+) -> tuple[float, dict[str, float]]:
+    """Learn β on predicted scenes against the true after-push poses.
+
+    Args:
+        train, val: (predicted scenes, true positions (B, N, 3), true quaternions (B, N, 4)).
+        config: epochs, batch size, learning rate, iteration cap, seed.
+        base: the repulsion settings whose β is learned (starting from ``base.balance``).
+        out: folder for ``curves.jsonl``, or None.
+
+    Returns:
+        The β with the lowest validation loss, and its validation figures.
+    """
     generator = set_seed(config.seed)
-    base = RepulsionConfig()
-    train_scene, train_p, train_q = predicted_scenes(
-        config.data, "train", config.dynamics, config.max_scenes
-    )
-    val_scene, val_p, val_q = predicted_scenes(config.data, "val", config.dynamics, 10**9)
-    keep, keep_val = _penetrating(train_scene, base), _penetrating(val_scene, base)
-    train_scene, train_p, train_q = train_scene.select(keep), train_p[keep], train_q[keep]
-    val_scene, val_p, val_q = val_scene.select(keep_val), val_p[keep_val], val_q[keep_val]
-    print(
-        f"penetrating predictions: train {int(keep.sum())}/{len(keep)}, "
-        f"val {int(keep_val.sum())}/{len(keep_val)}",
-        flush=True,
-    )
-    if int(keep.sum()) == 0 or int(keep_val.sum()) == 0:
-        raise ValueError("no penetrating predictions to learn β from")
+    train_scene, train_p, train_q = train
+    val_scene, val_p, val_q = val
     module = Repulsion(replace(base, max_iterations=config.train_iterations))
     optimizer = torch.optim.Adam(module.parameters(), lr=config.lr)
 
@@ -140,7 +142,8 @@ def train_repulsion(config: RepulsionTrainConfig, command: str | None = None) ->
 
     best = validate(module.balance)
     best_beta = float(module.balance.detach())
-    append_curve(out, {"epoch": 0, "beta": best_beta, **best})
+    if out is not None:
+        append_curve(out, {"epoch": 0, "beta": best_beta, **best})
     print(f"epoch 0: beta {best_beta:.3e}, {best}", flush=True)
     count = train_scene.num_scenes
     for epoch in range(config.epochs):
@@ -163,15 +166,42 @@ def train_repulsion(config: RepulsionTrainConfig, command: str | None = None) ->
             total += float(loss.detach())
         figures = validate(module.balance)
         beta = float(module.balance.detach())
-        append_curve(
-            out, {"epoch": epoch + 1, "beta": beta, "train_loss": total / steps, **figures}
-        )
+        if out is not None:
+            append_curve(
+                out, {"epoch": epoch + 1, "beta": beta, "train_loss": total / steps, **figures}
+            )
         print(
             f"epoch {epoch + 1}: beta {beta:.4f}, train loss {total / steps:.4e}, {figures}",
             flush=True,
         )
         if figures["val_loss"] < best["val_loss"]:
             best, best_beta = figures, beta
+    return best_beta, best
+
+
+def train_repulsion(config: RepulsionTrainConfig, command: str | None = None) -> Path:
+    """Learn β; write ``out/best.{safetensors,json}`` and return its path (no suffix)."""
+    out = Path(config.out)
+    base = RepulsionConfig()
+    train_scene, train_p, train_q = predicted_scenes(
+        config.data, "train", config.dynamics, config.max_scenes
+    )
+    val_scene, val_p, val_q = predicted_scenes(config.data, "val", config.dynamics, 10**9)
+    keep, keep_val = _penetrating(train_scene, base), _penetrating(val_scene, base)
+    print(
+        f"penetrating predictions: train {int(keep.sum())}/{len(keep)}, "
+        f"val {int(keep_val.sum())}/{len(keep_val)}",
+        flush=True,
+    )
+    if int(keep.sum()) == 0 or int(keep_val.sum()) == 0:
+        raise ValueError("no penetrating predictions to learn β from")
+    best_beta, best = fit_balance(
+        (train_scene.select(keep), train_p[keep], train_q[keep]),
+        (val_scene.select(keep_val), val_p[keep_val], val_q[keep_val]),
+        config,
+        base,
+        out,
+    )
     learned = replace(base, balance=best_beta)
     save_checkpoint(
         out / "best",

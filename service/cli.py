@@ -131,6 +131,7 @@ def _run_train(args: argparse.Namespace) -> int:
         config = DynamicsTrainConfig(
             data=args.data, out=args.out, epochs=args.epochs, batch_size=args.batch_size,
             lr=args.lr, seed=args.seed, device=args.device, max_train=args.max_train,
+            stop_after=args.stop_after,
         )  # fmt: skip
         best = train_dynamics(config, command=command)
         print(f"best checkpoint: {best}")
@@ -162,6 +163,7 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     train.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
     train.add_argument("--max-train", type=int, default=None, help="cap on training scenes")
     train.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    train.add_argument("--stop-after", type=int, default=None, help="epochs in this invocation")
     train.add_argument("--dynamics", default=None, help="dynamics checkpoint (for repulsion)")
     train.set_defaults(handler=_run_train)
 

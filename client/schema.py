@@ -1,0 +1,569 @@
+"""The wire schema of the sqpd service (API v1), shared by the service and the client SDK.
+
+Units and frames everywhere: lengths in metres, angles in radians, orientations as unit
+quaternions scalar-last (x, y, z, w). Poses are in the request's frame (normally the robot base
+frame) whose z-axis points up, away from the table; ``table_z`` is the height of the table top in
+that frame.
+
+Every model forbids unknown fields and accepts finite numbers only. Bounds (module constants,
+mirrored from the model core so that this module needs no torch):
+
+- superquadric half-lengths ``size`` in (0, :data:`SIZE_MAX`] metres;
+- superquadric exponents in [:data:`EXPONENT_MIN`, :data:`EXPONENT_MAX`];
+- at most :data:`MAX_OBJECTS` objects per scene, :data:`MAX_POINTS` points per cloud and
+  :data:`MAX_PUSHES` pushes per rollout;
+- a push direction with a non-zero component in the table plane, at most
+  :data:`PUSH_MAX_TILT` (as a fraction of its length) out of it; it is normalised, with the
+  vertical component removed.
+
+A service may apply lower caps than these (its settings); it passes them to validation as a
+context mapping (``max_objects``, ``max_points``, ``max_pushes``).
+
+Arrays: ``point_cloud.points`` is an (N, 3) numpy float32 array once validated; on the wire it
+is a list of [x, y, z] triples (JSON) or a binary array ``{dtype, shape, data}`` (msgpack, see
+:mod:`sqpd.client.codec`). Small fixed-size vectors (positions, quaternions, sizes) are plain
+number arrays in both encodings.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    PlainValidator,
+    ValidationInfo,
+    WithJsonSchema,
+    field_validator,
+    model_validator,
+)
+from pydantic_core import PydanticCustomError
+
+API_VERSION = "v1"
+#: Smallest superquadric exponent e1, e2 the models accept (sqpd.models.geometry.EXPONENT_MIN).
+EXPONENT_MIN = 0.1
+#: Largest superquadric exponent (sqpd.models.geometry.EXPONENT_MAX).
+EXPONENT_MAX = 2.0
+#: Largest superquadric half-length, metres (a 2 m object is far outside any tabletop scene).
+SIZE_MAX = 1.0
+#: Most objects in one scene.
+MAX_OBJECTS = 16
+#: Most points in one point cloud.
+MAX_POINTS = 200_000
+#: Most pushes in one rollout.
+MAX_PUSHES = 32
+#: How far every push travels, metres: the distance the dynamics network was trained on.
+PUSH_DISTANCE = 0.10
+#: Largest vertical component of a push direction, as a fraction of its length.
+PUSH_MAX_TILT = 0.01
+#: Smallest norm of a quaternion or of a push direction's planar part.
+MIN_NORM = 1e-6
+
+
+def _plain_sequence(value: Any) -> Any:
+    """Numpy arrays (from binary msgpack arrays) to Python lists for the tuple fields."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return value
+
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Metres = Annotated[float, Field(allow_inf_nan=False, description="metres")]
+HalfLength = Annotated[
+    float, Field(gt=0.0, le=SIZE_MAX, allow_inf_nan=False, description="half-length, metres")
+]
+Exponent = Annotated[float, Field(ge=EXPONENT_MIN, le=EXPONENT_MAX, allow_inf_nan=False)]
+Vector3 = Annotated[tuple[Finite, Finite, Finite], BeforeValidator(_plain_sequence)]
+Quaternion = Annotated[tuple[Finite, Finite, Finite, Finite], BeforeValidator(_plain_sequence)]
+Size3 = Annotated[tuple[HalfLength, HalfLength, HalfLength], BeforeValidator(_plain_sequence)]
+Exponents2 = Annotated[tuple[Exponent, Exponent], BeforeValidator(_plain_sequence)]
+Percent = Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+
+
+def _context_cap(info: ValidationInfo, key: str, hard: int) -> int:
+    context = info.context
+    if isinstance(context, dict):
+        value = context.get(key)
+        if isinstance(value, int) and 0 < value < hard:
+            return value
+    return hard
+
+
+def _validate_points(value: Any, info: ValidationInfo) -> NDArray[np.float32]:
+    try:
+        array = np.asarray(value, dtype=np.float32)
+    except (ValueError, TypeError, OverflowError) as exc:
+        raise PydanticCustomError(
+            "points_type", "points must be an (N, 3) array of numbers (metres): {reason}",
+            {"reason": str(exc)[:200]},
+        ) from None  # fmt: skip
+    if array.size == 0:
+        raise PydanticCustomError("points_empty", "points must hold at least one point")
+    if array.ndim != 2 or array.shape[1] != 3:
+        raise PydanticCustomError(
+            "points_shape", "points must have shape (N, 3), got {shape}",
+            {"shape": str(tuple(array.shape))},
+        )  # fmt: skip
+    cap = _context_cap(info, "max_points", MAX_POINTS)
+    if array.shape[0] > cap:
+        raise PydanticCustomError(
+            "too_many_points", "points must hold at most {cap} points, got {count}",
+            {"cap": cap, "count": int(array.shape[0])},
+        )  # fmt: skip
+    if not bool(np.isfinite(array).all()):
+        raise PydanticCustomError("finite_number", "points must be finite (no NaN or inf)")
+    return array
+
+
+def _serialize_points(array: NDArray[np.float32]) -> list[list[float]]:
+    result: list[list[float]] = array.tolist()
+    return result
+
+
+Points = Annotated[
+    NDArray[np.float32],
+    PlainValidator(_validate_points),
+    PlainSerializer(_serialize_points, when_used="json"),
+    WithJsonSchema(
+        {
+            "type": "array",
+            "description": "(N, 3) points x, y, z in metres; in msgpack also a binary array "
+            "{dtype: 'float32', shape: [N, 3], data: <little-endian row-major bytes>}",
+            "items": {
+                "type": "array",
+                "items": {"type": "number"},
+                "minItems": 3,
+                "maxItems": 3,
+            },
+            "minItems": 1,
+            "maxItems": MAX_POINTS,
+        }
+    ),
+]
+
+
+class WireModel(BaseModel):
+    """Base of every wire model: unknown fields are rejected, numbers must be finite."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+# --------------------------------------------------------------------------------- requests
+
+
+class Shape(WireModel):
+    """A superquadric: half-lengths a1, a2, a3 (metres) and exponents e1, e2 (unitless)."""
+
+    size: Size3 = Field(
+        description=f"half-lengths a1, a2, a3 along the object's x, y, z axes, metres, "
+        f"each in (0, {SIZE_MAX}]"
+    )
+    exponents: Exponents2 = Field(
+        description=f"superquadric exponents e1 (vertical), e2 (horizontal), unitless, each in "
+        f"[{EXPONENT_MIN}, {EXPONENT_MAX}]; a box is about (0.2, 0.2), a cylinder (0.2, 1.0)"
+    )
+
+
+class Pose(WireModel):
+    """A rigid pose: position (metres) and orientation (unit quaternion x, y, z, w)."""
+
+    position: Vector3 = Field(description="object centre x, y, z, metres")
+    orientation: Quaternion = Field(
+        description="unit quaternion (x, y, z, w), scalar last; normalised on validation"
+    )
+
+    @field_validator("orientation")
+    @classmethod
+    def _normalised(
+        cls, value: tuple[float, float, float, float]
+    ) -> tuple[float, float, float, float]:
+        norm = math.sqrt(sum(c * c for c in value))
+        if norm < MIN_NORM:
+            raise PydanticCustomError(
+                "quaternion_zero", "orientation must be a non-zero quaternion (x, y, z, w)"
+            )
+        x, y, z, w = (c / norm for c in value)
+        return (x, y, z, w)
+
+
+class SceneObject(WireModel):
+    """One object of a scene: its superquadric shape and its pose."""
+
+    shape: Shape
+    pose: Pose
+
+
+class PointCloud(WireModel):
+    """A point cloud of the scene (table removed or not), metres, in the request's frame."""
+
+    points: Points = Field(description=f"(N, 3) points x, y, z, metres; 1 <= N <= {MAX_POINTS}")
+
+
+class Push(WireModel):
+    """A straight push: the pusher starts at ``start`` and travels ``PUSH_DISTANCE`` (0.10 m)
+    along ``direction``."""
+
+    start: Vector3 = Field(description="pusher start position x, y, z, metres")
+    direction: Vector3 = Field(
+        description="push direction dx, dy, dz in the table plane (|dz| at most 1 % of its "
+        "length); any non-zero length; normalised on validation with dz set to 0. The push "
+        f"travels {PUSH_DISTANCE} m."
+    )
+
+    @field_validator("direction")
+    @classmethod
+    def _planar_unit(cls, value: tuple[float, float, float]) -> tuple[float, float, float]:
+        dx, dy, dz = value
+        planar = math.hypot(dx, dy)
+        if planar < MIN_NORM:
+            raise PydanticCustomError(
+                "push_direction_zero",
+                "direction must have a non-zero component in the table plane (dx, dy)",
+            )
+        if abs(dz) > PUSH_MAX_TILT * math.sqrt(planar * planar + dz * dz):
+            raise PydanticCustomError(
+                "push_direction_tilted",
+                "direction must lie in the table plane: |dz| at most {tilt} of its length",
+                {"tilt": PUSH_MAX_TILT},
+            )
+        return (dx / planar, dy / planar, 0.0)
+
+
+def _check_objects(value: list[SceneObject] | None, info: ValidationInfo) -> None:
+    if value is None:
+        return
+    cap = _context_cap(info, "max_objects", MAX_OBJECTS)
+    if len(value) > cap:
+        raise PydanticCustomError(
+            "too_many_objects", "at most {cap} objects per scene, got {count}",
+            {"cap": cap, "count": len(value)},
+        )  # fmt: skip
+
+
+Objects = Annotated[list[SceneObject], Field(min_length=1, max_length=MAX_OBJECTS)]
+TableZ = Annotated[
+    float | None,
+    Field(
+        default=None,
+        allow_inf_nan=False,
+        description="height of the table top in the request's frame, metres; the service's "
+        "default (settings) when omitted",
+    ),
+]
+
+
+class _SceneInput(WireModel):
+    """Either ``objects`` (GT path) or ``point_cloud`` (R path), exactly one."""
+
+    objects: Objects | None = Field(
+        default=None,
+        description=f"the scene's objects (the GT path), 1 to {MAX_OBJECTS}",
+    )
+    point_cloud: PointCloud | None = Field(
+        default=None, description="the scene as a point cloud (the R path)"
+    )
+    table_z: TableZ
+
+    @field_validator("objects")
+    @classmethod
+    def _objects_cap(
+        cls, value: list[SceneObject] | None, info: ValidationInfo
+    ) -> list[SceneObject] | None:
+        _check_objects(value, info)
+        return value
+
+    @model_validator(mode="after")
+    def _one_input(self) -> Any:
+        if (self.objects is None) == (self.point_cloud is None):
+            raise PydanticCustomError(
+                "objects_xor_point_cloud", "exactly one of 'objects' and 'point_cloud' is required"
+            )
+        return self
+
+
+class PredictRequest(_SceneInput):
+    """``POST /v1/predict``: the poses of the objects after one push.
+
+    Metres, radians, quaternions (x, y, z, w), request frame (normally the robot base).
+    """
+
+    push: Push
+    repulsion: bool = Field(
+        default=True, description="run the repulsion module on the network's prediction"
+    )
+
+
+class RepulseRequest(WireModel):
+    """``POST /v1/repulse``: push penetrating objects apart (no push, no network).
+
+    Metres, quaternions (x, y, z, w), request frame.
+    """
+
+    objects: Objects = Field(description=f"the scene's objects, 1 to {MAX_OBJECTS}")
+
+    @field_validator("objects")
+    @classmethod
+    def _objects_cap(cls, value: list[SceneObject], info: ValidationInfo) -> list[SceneObject]:
+        _check_objects(value, info)
+        return value
+
+
+class RecognizeRequest(WireModel):
+    """``POST /v1/recognize``: superquadrics and poses of the objects in a point cloud."""
+
+    point_cloud: PointCloud
+    table_z: TableZ
+
+
+class RolloutRequest(_SceneInput):
+    """``POST /v1/rollout``: chained predictions, each push applied to the previous prediction
+    (thesis §5.2.2). Metres, radians, quaternions (x, y, z, w), request frame."""
+
+    pushes: list[Push] = Field(min_length=1, max_length=MAX_PUSHES, description="pushes in order")
+    repulsion: bool = Field(default=True, description="repulse after every step")
+
+    @field_validator("pushes")
+    @classmethod
+    def _pushes_cap(cls, value: list[Push], info: ValidationInfo) -> list[Push]:
+        cap = _context_cap(info, "max_pushes", MAX_PUSHES)
+        if len(value) > cap:
+            raise PydanticCustomError(
+                "too_many_pushes", "at most {cap} pushes per rollout, got {count}",
+                {"cap": cap, "count": len(value)},
+            )  # fmt: skip
+        return value
+
+
+# -------------------------------------------------------------------------------- responses
+
+
+class PenetrationStats(WireModel):
+    """How much one object penetrates the others (measured on voxels)."""
+
+    ratio: Percent = Field(
+        description="share of the object's volume inside other objects, percent (0 to 100)"
+    )
+    max_depth: NonNegative = Field(
+        description="deepest penetration of this object into, or by, any other, metres"
+    )
+
+
+class PredictedPenetration(WireModel):
+    """Penetration of one object at the predicted and at the repulsed pose."""
+
+    predicted: PenetrationStats = Field(description="at the network's predicted pose")
+    repulsed: PenetrationStats | None = Field(
+        default=None, description="at the repulsed pose; null when repulsion was off"
+    )
+
+
+class RepulsedPenetration(WireModel):
+    """Penetration of one object before and after repulsion."""
+
+    before: PenetrationStats = Field(description="at the requested pose")
+    repulsed: PenetrationStats = Field(description="at the repulsed pose")
+
+
+class RepulsionInfo(WireModel):
+    """What the repulsion module did for the scene."""
+
+    iterations: int = Field(ge=0, description="gradient steps taken")
+    converged: bool = Field(
+        description="true when the deepest penetration reached the tolerance; false when the "
+        "iteration cap stopped first"
+    )
+
+
+class Timing(WireModel):
+    """Where the request's time went inside the service, milliseconds."""
+
+    queue: NonNegative = Field(description="waiting in the micro-batcher's queue, ms")
+    compute: NonNegative = Field(description="the model call of the request's batch, ms")
+
+
+class PredictedObject(WireModel):
+    """One object of a prediction; poses in the request's frame."""
+
+    shape: Shape
+    pose_before: Pose = Field(description="pose before the push (given or recognised)")
+    pose_predicted: Pose = Field(description="the dynamics network's pose after the push")
+    pose_repulsed: Pose | None = Field(
+        default=None, description="the predicted pose after repulsion; null when it was off"
+    )
+    penetration: PredictedPenetration
+
+
+class RepulsedObject(WireModel):
+    """One object of a repulsion answer; poses in the request's frame."""
+
+    shape: Shape
+    pose_before: Pose = Field(description="the requested pose")
+    pose_repulsed: Pose = Field(description="the pose after repulsion")
+    penetration: RepulsedPenetration
+
+
+class RecognizedObject(WireModel):
+    """One object found in a point cloud."""
+
+    shape: Shape
+    pose: Pose
+    num_points: int = Field(ge=0, description="points of the cloud assigned to the object")
+
+
+ModelVersions = Annotated[
+    dict[str, str], Field(description="name → version of every model that served the request")
+]
+BatchSize = Annotated[
+    int, Field(ge=1, description="how many requests shared the model call of this request")
+]
+
+
+class PredictResponse(WireModel):
+    """Answer of ``/v1/predict``."""
+
+    objects: list[PredictedObject]
+    repulsion: RepulsionInfo | None = Field(default=None, description="null when repulsion was off")
+    models: ModelVersions
+    timing_ms: Timing
+    batch_size: BatchSize = 1
+
+
+class RepulseResponse(WireModel):
+    """Answer of ``/v1/repulse``; objects in the order of the request."""
+
+    objects: list[RepulsedObject]
+    repulsion: RepulsionInfo
+    models: ModelVersions
+    timing_ms: Timing
+    batch_size: BatchSize = 1
+
+
+class RecognizeResponse(WireModel):
+    """Answer of ``/v1/recognize``."""
+
+    objects: list[RecognizedObject]
+    models: ModelVersions
+    timing_ms: Timing
+    batch_size: BatchSize = 1
+
+
+class RolloutStep(WireModel):
+    """One step of a rollout: the push and the objects after it."""
+
+    push: Push
+    objects: list[PredictedObject]
+    repulsion: RepulsionInfo | None = None
+
+
+class RolloutResponse(WireModel):
+    """Answer of ``/v1/rollout``: one step per push, in order."""
+
+    steps: list[RolloutStep]
+    models: ModelVersions
+    timing_ms: Timing
+    batch_size: BatchSize = 1
+
+
+class ModelInfo(WireModel):
+    """One model of the service (``GET /v1/models``)."""
+
+    name: str = Field(description="'dynamics', 'recognition', 'segmentation', 'repulsion'")
+    loaded: bool
+    version: str | None = None
+    architecture: str | None = None
+    training_data_hash: str | None = None
+    metrics: dict[str, float] = Field(default_factory=dict)
+    input_shapes: dict[str, list[int | str]] = Field(
+        default_factory=dict, description="input name → shape (symbolic dims as strings)"
+    )
+    output_shapes: dict[str, list[int | str]] = Field(default_factory=dict)
+    detail: str | None = Field(default=None, description="why a model is not loaded, or notes")
+
+
+class ModelsResponse(WireModel):
+    """Answer of ``GET /v1/models``."""
+
+    api_version: str = API_VERSION
+    models: list[ModelInfo]
+
+
+# ------------------------------------------------------------------------------------ errors
+
+ErrorCode = Literal[
+    "validation_error",
+    "decode_error",
+    "unsupported_media_type",
+    "not_acceptable",
+    "payload_too_large",
+    "unauthorized",
+    "not_found",
+    "method_not_allowed",
+    "queue_full",
+    "not_ready",
+    "model_not_loaded",
+    "timeout",
+    "internal_error",
+]
+
+
+class ErrorDetail(WireModel):
+    """One problem with a request: which field, which rule, in words."""
+
+    field: str = Field(description="dotted path of the field, e.g. 'objects.0.shape.size.1'")
+    rule: str = Field(description="the rule broken, e.g. 'finite_number', 'too_many_points'")
+    message: str
+
+
+class ErrorInfo(WireModel):
+    """What went wrong."""
+
+    status: int = Field(description="the HTTP status (also on Zenoh)")
+    code: ErrorCode
+    message: str
+    details: list[ErrorDetail] = Field(default_factory=list)
+    model: str | None = Field(default=None, description="the missing model (model_not_loaded)")
+
+
+class ErrorBody(WireModel):
+    """Body of every error answer (HTTP 4xx/5xx and Zenoh error replies)."""
+
+    error: ErrorInfo
+
+
+def error_details(errors: list[Any], prefix: tuple[str | int, ...] = ()) -> list[ErrorDetail]:
+    """ErrorDetails from ``ValidationError.errors(include_url=False, include_context=False,
+    include_input=False)``; ``prefix`` is dropped from each location."""
+    details = []
+    for error in errors:
+        loc = tuple(error.get("loc", ()))
+        if prefix and loc[: len(prefix)] == prefix:
+            loc = loc[len(prefix) :]
+        field = ".".join(str(part) for part in loc) or "<body>"
+        details.append(
+            ErrorDetail(field=field, rule=str(error.get("type", "invalid")), message=error["msg"])
+        )
+    return details
+
+
+OPERATIONS = ("predict", "repulse", "recognize", "rollout")
+Operation = Literal["predict", "repulse", "recognize", "rollout"]
+REQUEST_MODELS: dict[str, type[WireModel]] = {
+    "predict": PredictRequest,
+    "repulse": RepulseRequest,
+    "recognize": RecognizeRequest,
+    "rollout": RolloutRequest,
+}
+RESPONSE_MODELS: dict[str, type[WireModel]] = {
+    "predict": PredictResponse,
+    "repulse": RepulseResponse,
+    "recognize": RecognizeResponse,
+    "rollout": RolloutResponse,
+}

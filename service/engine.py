@@ -1,0 +1,306 @@
+"""The request path shared by HTTP and Zenoh: codec → schema → batcher → core → schema.
+
+HTTP and Zenoh differ only in how bytes arrive and leave; both call :class:`Engine`:
+:meth:`Engine.parse` (bytes → validated request, or :class:`RequestError`),
+:meth:`Engine.submit` (→ a future of the response model, timing filled in), and
+:func:`error_body` (any exception → HTTP status + :class:`ErrorBody`).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
+from typing import Any
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
+from pydantic import ValidationError
+
+from sqpd.client import codec
+from sqpd.client.schema import (
+    REQUEST_MODELS,
+    ErrorBody,
+    ErrorCode,
+    ErrorDetail,
+    ErrorInfo,
+    Timing,
+    WireModel,
+    error_details,
+)
+from sqpd.service.batcher import BatcherClosed, Completed, MicroBatcher, QueueFull
+from sqpd.service.core import ModelCore, ModelNotLoaded, repulsion_config
+from sqpd.service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+CoreFactory = Callable[[Settings], ModelCore]
+
+
+class RequestError(Exception):
+    """A request the service refuses, with its HTTP status and error body."""
+
+    def __init__(
+        self,
+        status: int,
+        code: ErrorCode,
+        message: str,
+        details: Sequence[ErrorDetail] = (),
+        model: str | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.status = status
+        self.code: ErrorCode = code
+        self.message = message
+        self.details = list(details)
+        self.model = model
+
+    def body(self) -> ErrorBody:
+        return ErrorBody(
+            error=ErrorInfo(
+                status=self.status,
+                code=self.code,
+                message=self.message,
+                details=self.details,
+                model=self.model,
+            )
+        )
+
+
+class NotReady(RuntimeError):  # noqa: N818 - the name the API documents
+    """The models are still loading or warming up."""
+
+
+def error_body(exc: BaseException) -> tuple[int, ErrorBody]:
+    """The HTTP status and error body for any exception of the request path."""
+    if isinstance(exc, RequestError):
+        return exc.status, exc.body()
+    if isinstance(exc, ModelNotLoaded):
+        err = RequestError(
+            503,
+            "model_not_loaded",
+            str(exc),
+            [ErrorDetail(field="model", rule="model_not_loaded", message=exc.reason)],
+            model=exc.model,
+        )
+    elif isinstance(exc, QueueFull):
+        err = RequestError(503, "queue_full", f"overloaded, retry later: {exc}")
+    elif isinstance(exc, NotReady | BatcherClosed):
+        err = RequestError(503, "not_ready", str(exc))
+    elif isinstance(exc, TimeoutError):
+        err = RequestError(504, "timeout", "no answer within the service's request timeout")
+    elif isinstance(exc, codec.CodecError):
+        err = RequestError(
+            400,
+            "decode_error",
+            f"cannot decode the body: {exc}",
+            [ErrorDetail(field=exc.field or "<body>", rule=exc.rule, message=exc.reason)],
+        )
+    else:
+        log.error("internal error", exc_info=exc)
+        err = RequestError(500, "internal_error", f"internal error: {type(exc).__name__}")
+    return err.status, err.body()
+
+
+class Metrics:
+    """The service's Prometheus metrics (one registry per engine) and the batch observer."""
+
+    def __init__(self) -> None:
+        self.registry = CollectorRegistry()
+        r = self.registry
+        self.requests = Counter(
+            "sqpd_requests", "Requests answered", ["transport", "operation", "status"],
+            registry=r,
+        )  # fmt: skip
+        self.latency = Histogram(
+            "sqpd_request_seconds", "Time from a request's arrival to its answer, seconds",
+            ["transport", "operation"], registry=r,
+            buckets=(0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1, 2, 5, 10),
+        )  # fmt: skip
+        self.batch_size = Histogram(
+            "sqpd_batch_size", "Requests per model call", ["operation"], registry=r,
+            buckets=(1, 2, 4, 8, 16, 32, 64, 128, 256),
+        )  # fmt: skip
+        self.queue_time = Histogram(
+            "sqpd_queue_seconds", "Time requests wait in the batcher queue, seconds",
+            ["operation"], registry=r,
+            buckets=(0.0001, 0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.5, 1),
+        )  # fmt: skip
+        self.compute_time = Histogram(
+            "sqpd_compute_seconds", "Model call time per batch, seconds", ["operation"],
+            registry=r,
+            buckets=(0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1, 2, 5),
+        )  # fmt: skip
+        self.queue_depth = Gauge("sqpd_queue_depth", "Requests waiting", registry=r)
+        self.ready = Gauge("sqpd_ready", "1 when the models are loaded and warm", registry=r)
+
+    # BatchObserver
+    def batch(self, operation: str, size: int, compute_s: float) -> None:
+        self.batch_size.labels(operation).observe(size)
+        self.compute_time.labels(operation).observe(compute_s)
+
+    def queued(self, operation: str, queue_s: float) -> None:
+        self.queue_time.labels(operation).observe(queue_s)
+
+    def depth(self, depth: int) -> None:
+        self.queue_depth.set(depth)
+
+    def answered(self, transport: str, operation: str, status: int, seconds: float) -> None:
+        self.requests.labels(transport, operation, str(status)).inc()
+        self.latency.labels(transport, operation).observe(seconds)
+
+
+def default_core(settings: Settings) -> ModelCore:
+    """The core with the models of ``settings.models_dir`` (or the bundled ones)."""
+    return ModelCore.load(
+        settings.models_dir,
+        repulsion_config(settings.repulsion),
+        measure_voxel_size=settings.repulsion.measure_voxel_size,
+        table_z=settings.table_z,
+    )
+
+
+class Engine:
+    """Core + batcher + metrics; started once per process by the app's lifespan.
+
+    Args:
+        settings: the service settings.
+        core_factory: builds the core (loading checkpoints); runs in a background thread so
+            that ``/livez`` answers while the models load and warm up.
+    """
+
+    def __init__(self, settings: Settings, core_factory: CoreFactory | None = None) -> None:
+        self.settings = settings
+        self.metrics = Metrics()
+        self._core_factory = core_factory or default_core
+        self.core: ModelCore | None = None
+        self.load_error: str | None = None
+        self._ready = threading.Event()
+        self._loader: threading.Thread | None = None
+        self.batcher = MicroBatcher(
+            self._handle,
+            max_batch_size=settings.max_batch_size,
+            max_delay_s=settings.max_delay_ms / 1000.0,
+            queue_size=settings.queue_size,
+            observer=self.metrics,
+        )
+        self._context = {
+            "max_points": settings.max_points,
+            "max_objects": settings.max_objects,
+            "max_pushes": settings.max_pushes,
+        }
+        self.limits = codec.Limits(max_bytes=settings.max_body_bytes)
+
+    # ---------------------------------------------------------------------- lifecycle
+
+    @property
+    def ready(self) -> bool:
+        return self._ready.is_set()
+
+    def start(self) -> None:
+        """Set torch threads, start the batcher, load and warm the core in the background."""
+        import torch
+
+        torch.set_num_threads(self.settings.torch_threads)
+        self.batcher.start()
+        self._loader = threading.Thread(target=self._load, name="sqpd-loader", daemon=True)
+        self._loader.start()
+
+    def _load(self) -> None:
+        start = time.perf_counter()
+        try:
+            core = self._core_factory(self.settings)
+            core.warm_up()
+        except Exception as exc:
+            log.exception("loading the models failed")
+            self.load_error = f"{type(exc).__name__}: {exc}"
+            return
+        self.core = core
+        self._ready.set()
+        self.metrics.ready.set(1)
+        log.info("models loaded and warm in %.2f s", time.perf_counter() - start)
+
+    def wait_ready(self, timeout: float | None = None) -> bool:
+        return self._ready.wait(timeout)
+
+    def stop(self) -> None:
+        self.batcher.stop()
+
+    # ------------------------------------------------------------------- request path
+
+    def _handle(self, operation: str, requests: Sequence[Any]) -> Sequence[Any]:
+        if self.core is None:
+            raise NotReady("the models are still loading")
+        return self.core.run(operation, requests)
+
+    def decode(self, body: bytes, media: str) -> Any:
+        """Body bytes → plain data (CodecError → 400 RequestError)."""
+        try:
+            return codec.decode(body, media, self.limits)
+        except codec.CodecError as exc:
+            raise RequestError(
+                400,
+                "decode_error",
+                f"cannot decode the {media} body: {exc}",
+                [ErrorDetail(field=exc.field or "<body>", rule=exc.rule, message=exc.reason)],
+            ) from None
+
+    def validate(self, operation: str, data: Any) -> WireModel:
+        """Plain data → the operation's validated request (422 RequestError naming fields)."""
+        model = REQUEST_MODELS.get(operation)
+        if model is None:
+            raise RequestError(404, "not_found", f"unknown operation {operation!r}")
+        try:
+            return model.model_validate(data, context=self._context)
+        except ValidationError as exc:
+            errors = exc.errors(include_url=False, include_context=False, include_input=False)
+            details = error_details(list(errors))
+            summary = "; ".join(f"{d.field}: {d.message}" for d in details[:5])
+            raise RequestError(
+                422, "validation_error", f"invalid request: {summary}", details
+            ) from None
+
+    def parse(self, operation: str, body: bytes, media: str) -> WireModel:
+        return self.validate(operation, self.decode(body, media))
+
+    def submit(self, operation: str, request: WireModel) -> Future[WireModel]:
+        """Queue a validated request; the future gives the response with ``timing_ms`` set.
+
+        Raises:
+            NotReady, QueueFull, BatcherClosed (all 503).
+        """
+        if not self.ready:
+            raise NotReady(
+                "the models are still loading" if self.load_error is None
+                else f"the models failed to load: {self.load_error}"
+            )  # fmt: skip
+        inner = self.batcher.submit(operation, request)
+        outer: Future[WireModel] = Future()
+
+        def done(f: Future[Completed]) -> None:
+            if f.cancelled():
+                outer.cancel()
+                return
+            exc = f.exception()
+            if exc is not None:
+                if outer.set_running_or_notify_cancel():
+                    outer.set_exception(exc)
+                return
+            c = f.result()
+            response = c.value.model_copy(
+                update={
+                    "timing_ms": Timing(queue=1e3 * c.queue_s, compute=1e3 * c.compute_s),
+                    "batch_size": c.batch_size,
+                }
+            )
+            if outer.set_running_or_notify_cancel():
+                outer.set_result(response)
+
+        def cancel_inner(f: Future[WireModel]) -> None:
+            if f.cancelled():
+                inner.cancel()
+
+        inner.add_done_callback(done)
+        outer.add_done_callback(cancel_inner)
+        return outer

@@ -1,0 +1,109 @@
+"""Service settings (pydantic-settings): environment variables ``SQPD_*``, nested with ``__``.
+
+Examples: ``SQPD_PORT=8080``, ``SQPD_MAX_DELAY_MS=2``, ``SQPD_ZENOH_MODE=client``,
+``SQPD_ZENOH_CONNECT='["tcp/router:7447"]'``, ``SQPD_REPULSION__MAX_ITERATIONS=100``,
+``SQPD_AUTH_TOKEN=...``. Units: metres, seconds or milliseconds as named.
+
+Zenoh TLS and access control are session/router configuration, not settings of this service:
+point ``zenoh_config_file`` at a Zenoh JSON5 configuration (``transport/link/tls``,
+``access_control``) and use ``tls/`` endpoints; the explicit endpoint settings are applied on
+top of that file.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from sqpd.client.schema import MAX_OBJECTS, MAX_POINTS, MAX_PUSHES
+
+
+class RepulsionSettings(BaseModel):
+    """The repulsion module's settings (see ``sqpd.models.repulsion.RepulsionConfig``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    voxel_size: float = Field(default=0.005, gt=0, description="voxel edge, metres")
+    step_weight: float = Field(default=200.0, gt=0, description="gradient step weight ε, 1/m²")
+    balance: float = Field(default=1e-10, gt=-1, lt=1, description="β: translation vs yaw steps")
+    tolerance: float = Field(
+        default=0.005, ge=0, description="deepest penetration accepted, metres"
+    )
+    max_iterations: int = Field(default=50, ge=0, description="cap on gradient steps per scene")
+    max_translation_step: float | None = Field(default=0.005, gt=0, description="metres per step")
+    max_rotation_step: float | None = Field(default=0.2, gt=0, description="radians per step")
+    distance: Literal["radial", "normalized"] = "normalized"
+    measure_voxel_size: float = Field(
+        default=0.005,
+        gt=0,
+        description="voxel edge of the reported penetration ratio/depth, metres",
+    )
+
+
+class Settings(BaseSettings):
+    """Everything ``sqpd serve`` can be told; every field is also ``SQPD_<NAME>``."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="SQPD_", env_nested_delimiter="__", extra="forbid", validate_default=True
+    )
+
+    # HTTP
+    host: str = Field(default="127.0.0.1", description="HTTP bind address")
+    port: int = Field(default=8000, ge=0, le=65535, description="HTTP port")
+    auth_token: SecretStr | None = Field(
+        default=None, description="bearer token required on /v1/* when set (HTTP)"
+    )
+    max_body_bytes: int = Field(
+        default=16 * 1024 * 1024, gt=0, description="request body cap, bytes (413 beyond it)"
+    )
+
+    # Models
+    models_dir: Path | None = Field(
+        default=None, description="folder with the checkpoints; the bundled models when unset"
+    )
+    torch_threads: int = Field(
+        default=1, ge=1, description="torch intra-op threads for the model core"
+    )
+
+    # Micro-batcher
+    max_batch_size: int = Field(default=32, ge=1, description="requests per model call")
+    max_delay_ms: float = Field(
+        default=0.0, ge=0, description="how long a batch waits for more requests, from the first"
+    )
+    queue_size: int = Field(default=256, ge=1, description="queued requests; beyond it 503")
+    request_timeout_s: float = Field(default=30.0, gt=0, description="longest wait for an answer")
+
+    # Request limits and defaults
+    max_points: int = Field(default=MAX_POINTS, ge=1, le=MAX_POINTS, description="points per cloud")
+    max_objects: int = Field(
+        default=MAX_OBJECTS, ge=1, le=MAX_OBJECTS, description="objects per scene"
+    )
+    max_pushes: int = Field(
+        default=MAX_PUSHES, ge=1, le=MAX_PUSHES, description="pushes per rollout"
+    )
+    table_z: float = Field(
+        default=0.0, allow_inf_nan=False, description="table-top height when a request omits it, m"
+    )
+    repulsion: RepulsionSettings = Field(default_factory=lambda: RepulsionSettings())
+
+    # Zenoh
+    zenoh_enabled: bool = Field(default=True, description="serve the Zenoh queryables and stream")
+    zenoh_mode: Literal["peer", "client"] = Field(default="peer", description="Zenoh session mode")
+    zenoh_listen: list[str] = Field(
+        default_factory=lambda: ["tcp/127.0.0.1:7447"],
+        description="Zenoh listen endpoints (peer mode; loopback by default)",
+    )
+    zenoh_connect: list[str] = Field(
+        default_factory=list, description="Zenoh connect endpoints (the router in client mode)"
+    )
+    zenoh_prefix: str = Field(default="sqpd/v1", min_length=1, description="key-expression prefix")
+    zenoh_multicast_scouting: bool = Field(default=False, description="multicast scouting (off)")
+    zenoh_config_file: Path | None = Field(
+        default=None, description="Zenoh JSON5 config (TLS, access control) applied first"
+    )
+    zenoh_workers: int = Field(
+        default=4, ge=1, description="threads decoding and replying to queries"
+    )

@@ -1,0 +1,100 @@
+"""Training runs end to end on a tiny simulated dataset: loss falls, resume is exact, β trains,
+the evaluation writes its tables."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from sqpd.client.sim.generate import GenerateConfig, generate
+from sqpd.models.checkpoints import read_sidecar
+from sqpd.models.evaluate import evaluate_gt_path, write_report
+from sqpd.models.repulsion import RepulsionConfig, repulse
+from sqpd.models.scene_builder import SceneSpec, random_scenes
+from sqpd.models.train_dynamics import DynamicsTrainConfig, train_dynamics
+from sqpd.models.train_repulsion import RepulsionTrainConfig, fit_balance
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("push_train")
+    # Four objects per scene, so that a barely trained network's predictions penetrate.
+    generate(GenerateConfig(out=out, seed=3, train=40, val=12, test=12, shard_size=20,
+                            object_counts=(2, 4), progress=False))  # fmt: skip
+    return out
+
+
+@pytest.fixture(scope="module")
+def dynamics_run(data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("dyn")
+    train_dynamics(DynamicsTrainConfig(data=str(data), out=str(out), epochs=6, batch_size=32))
+    return out
+
+
+def _curves(folder: Path) -> list[dict[str, float]]:
+    return [json.loads(line) for line in (folder / "curves.jsonl").read_text().splitlines()]
+
+
+def test_dynamics_training_lowers_the_loss_and_keeps_the_best(dynamics_run: Path) -> None:
+    curves = _curves(dynamics_run)
+    assert [c["epoch"] for c in curves] == [1, 2, 3, 4, 5, 6]
+    assert curves[-1]["train_loss"] < 0.7 * curves[0]["train_loss"]
+    sidecar = read_sidecar(dynamics_run / "best")
+    best = min(curves, key=lambda c: c["val_position_error_cm"])
+    assert sidecar["metrics"]["epoch"] == best["epoch"]
+    assert sidecar["data"]["hash"] is not None
+
+
+def test_resuming_gives_the_same_weights_as_one_run(data: Path, tmp_path: Path) -> None:
+    straight, resumed = tmp_path / "straight", tmp_path / "resumed"
+
+    def config(out: Path, stop_after: int | None = None) -> DynamicsTrainConfig:
+        return DynamicsTrainConfig(data=str(data), out=str(out), epochs=3, batch_size=32,
+                                   stop_after=stop_after)  # fmt: skip
+
+    train_dynamics(config(straight))
+    train_dynamics(config(resumed, stop_after=2))
+    assert len(_curves(resumed)) == 2
+    train_dynamics(config(resumed))
+    one = load_file(str(straight / "last.safetensors"))
+    two = load_file(str(resumed / "last.safetensors"))
+    assert one.keys() == two.keys()
+    for key in one:
+        assert torch.equal(one[key], two[key]), key
+
+
+def test_beta_is_learned_back_from_repulsed_truth() -> None:
+    """Truth made by repulsing with β = 0.6: fitting from β = 1e-10 moves β towards 0.6."""
+    scenes = random_scenes(48, SceneSpec(min_objects=2, max_objects=3), seed=8).to(torch.float64)
+    target = RepulsionConfig(balance=0.6)
+    truth = repulse(scenes, target)
+    train = (scenes.select(slice(0, 32)), truth.positions[:32], truth.quaternions[:32])
+    val = (scenes.select(slice(32, 48)), truth.positions[32:], truth.quaternions[32:])
+    config = RepulsionTrainConfig(data="-", dynamics="-", out="-", epochs=4, batch_size=8,
+                                  lr=0.1, train_iterations=50)  # fmt: skip
+    beta, figures = fit_balance(train, val, config, RepulsionConfig())
+    assert beta > 0.3
+    assert figures["val_loss"] < figures["val_loss_without_repulsion"]
+
+
+def test_evaluation_writes_the_table_4_1_layout(
+    data: Path, dynamics_run: Path, tmp_path: Path
+) -> None:
+    result = evaluate_gt_path(data, dynamics_run / "best", RepulsionConfig())
+    write_report(result, tmp_path / "EVALUATION.md", "sqpd eval (test)")
+    text = (tmp_path / "EVALUATION.md").read_text()
+    assert "| Total | no motion |" in text
+    assert "ours with repulsion" in text
+    rows = json.loads((tmp_path / "EVALUATION.json").read_text())["rows"]
+    assert {r["method"] for r in rows} == {"no motion", "ours w/o repulsion", "ours with repulsion"}
+
+
+def test_bad_training_settings_fail_clearly(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="data"):
+        DynamicsTrainConfig(data=str(tmp_path), out=str(tmp_path / "x"))
+    with pytest.raises(ValueError, match="epochs"):
+        DynamicsTrainConfig(data=str(tmp_path), out=str(tmp_path / "x"), epochs=0)

@@ -1,0 +1,104 @@
+"""The micro-batcher on its own: batch-size cap, delay from the first request, full queue."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import pytest
+
+from sqpd.service.batcher import BatcherClosed, MicroBatcher, QueueFull
+
+
+def _echo(calls: list[int]) -> Any:
+    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+        calls.append(len(payloads))
+        return [(operation, p) for p in payloads]
+
+    return handler
+
+
+def test_delay_is_counted_from_the_first_request() -> None:
+    calls: list[int] = []
+    batcher = MicroBatcher(_echo(calls), max_batch_size=8, max_delay_s=0.2)
+    batcher.start()
+    start = time.perf_counter()
+    first = batcher.submit("a", 0)
+    time.sleep(0.1)
+    second = batcher.submit("a", 1)
+    assert first.result(5).value == ("a", 0)
+    assert second.result(5).value == ("a", 1)
+    assert calls == [2]
+    elapsed = time.perf_counter() - start
+    assert 0.18 < elapsed < 0.35  # one deadline from the first request, not two
+    assert first.result().queue_s > second.result().queue_s
+    batcher.stop()
+
+
+def test_batch_size_cap_and_operation_groups() -> None:
+    calls: list[int] = []
+    gate = threading.Event()
+
+    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+        gate.wait(5)
+        return _echo(calls)(operation, payloads)  # type: ignore[no-any-return]
+
+    batcher = MicroBatcher(handler, max_batch_size=3, max_delay_s=0.0)
+    batcher.start()
+    futures = [batcher.submit("a", 0)]
+    time.sleep(0.05)  # the worker now waits in the handler with a batch of one
+    futures += [batcher.submit("a" if i % 2 else "b", i) for i in range(1, 6)]
+    gate.set()
+    results = [f.result(5) for f in futures]
+    assert [r.value[1] for r in results] == list(range(6))
+    assert calls[0] == 1
+    assert sum(calls) == 6
+    assert max(r.batch_size for r in results) <= 3
+    batcher.stop()
+
+
+def test_full_queue_raises_queue_full_and_errors_reach_callers() -> None:
+    gate = threading.Event()
+
+    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+        gate.wait(5)
+        return [ValueError(f"bad {p}") if p == "bad" else p for p in payloads]
+
+    batcher = MicroBatcher(handler, max_batch_size=1, queue_size=1)
+    batcher.start()
+    running = batcher.submit("a", "bad")
+    time.sleep(0.05)
+    waiting = batcher.submit("a", "ok")
+    with pytest.raises(QueueFull):
+        batcher.submit("a", "more")
+    gate.set()
+    with pytest.raises(ValueError, match="bad bad"):
+        running.result(5)
+    assert waiting.result(5).value == "ok"
+    batcher.stop()
+    with pytest.raises(BatcherClosed):
+        batcher.submit("a", 1)
+
+
+def test_cancelled_requests_are_skipped() -> None:
+    calls: list[int] = []
+    gate = threading.Event()
+
+    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+        gate.wait(5)
+        return _echo(calls)(operation, payloads)  # type: ignore[no-any-return]
+
+    batcher = MicroBatcher(handler, max_batch_size=4)
+    batcher.start()
+    first = batcher.submit("a", 0)
+    time.sleep(0.05)
+    dropped = batcher.submit("a", 1)
+    kept = batcher.submit("a", 2)
+    assert dropped.cancel()
+    gate.set()
+    assert first.result(5).value == ("a", 0)
+    assert kept.result(5).value == ("a", 2)
+    assert calls == [1, 1]
+    batcher.stop()
