@@ -15,10 +15,10 @@ Run: ``python bench/repulsion.py [--quick]``. Prints Markdown tables:
 
 Scenes come from :func:`sqpd.models.scene_builder.random_scenes` with fixed seeds and exactly n
 objects each (penetration 2–20 mm as placed). Ours is :func:`sqpd.models.repulsion.repulse` with
-``RepulsionConfig(voxel_size=...)`` (other settings default: normalized distance, tolerance
-5 mm, ε = 50, caps 1 cm / 0.2 rad, at most 50 steps). Times are wall-clock
-(``time.perf_counter``), after a warm-up. The full run takes about 8 minutes on 2 cores;
-``--quick`` about 40 s.
+``RepulsionConfig(voxel_size=...)``, the other settings at their defaults (printed in the
+header). Times are wall-clock
+(``time.perf_counter``), after a warm-up. The full run takes about 2 minutes on 2 cores;
+``--quick`` about 40 s (60 s when another process shares the cores).
 """
 
 from __future__ import annotations
@@ -57,6 +57,8 @@ VOXEL_SIZES = (0.005, 0.010)
 THREADS = (1, 2)
 TARGET_LATENCY_S = 0.002
 TARGET_THROUGHPUT = 2000.0
+#: The tolerance of the extra 'ours, tol 0.5 mm' quality rows, metres (MuJoCo's threshold).
+STRICT_TOLERANCE = 0.0005
 
 
 @dataclass(frozen=True)
@@ -72,8 +74,37 @@ class Sizes:
     batch_repeats: int
 
 
-FULL = Sizes(scenes=20, repeats=3, loop_scenes=6, batches=(1, 64, 1024), batch_repeats=2)
-QUICK = Sizes(scenes=4, repeats=1, loop_scenes=2, batches=(1, 64, 256), batch_repeats=1)
+FULL = Sizes(scenes=30, repeats=3, loop_scenes=6, batches=(1, 64, 1024), batch_repeats=2)
+QUICK = Sizes(scenes=3, repeats=1, loop_scenes=1, batches=(1, 64, 256), batch_repeats=1)
+
+
+class OtherLoad:
+    """Average CPU use (in cores) of everything except this process since construction.
+
+    From /proc/stat (machine busy time) minus this process's own CPU time (``os.times``). A value
+    near 1 means another process kept one of the two cores busy: 2-thread timings are then
+    disturbed (an OpenMP thread waits for a descheduled peer), 1-thread ones less so.
+    """
+
+    def __init__(self) -> None:
+        self.start = self._sample()
+
+    @staticmethod
+    def _sample() -> tuple[float, float, float]:
+        try:
+            fields = [float(v) for v in Path("/proc/stat").read_text().split("\n")[0].split()[1:]]
+            busy = (sum(fields) - fields[3] - fields[4]) / os.sysconf("SC_CLK_TCK")
+        except (OSError, ValueError, IndexError):
+            busy = float("nan")
+        own = os.times()
+        return time.perf_counter(), busy, own.user + own.system
+
+    def cores(self) -> float:
+        """Other processes' average CPU use since construction, cores."""
+        wall, busy, own = self._sample()
+        elapsed = wall - self.start[0]
+        other = (busy - self.start[1]) - (own - self.start[2])
+        return max(0.0, other / elapsed) if elapsed > 0 else float("nan")
 
 
 def seed_for(objects: int) -> int:
@@ -133,6 +164,7 @@ class MethodRecord:
     converged: list[bool] = field(default_factory=list)
     steps: list[int] = field(default_factory=list)
     depth: list[float] = field(default_factory=list)
+    build: list[float] = field(default_factory=list)
 
 
 def one_scene(batch: SceneBatch, b: int) -> SceneBatch:
@@ -144,7 +176,6 @@ def run_ours(scenes: list[SceneBatch], cfg: RepulsionConfig, repeats: int) -> Me
     record = MethodRecord()
     for s in scenes:
         times = []
-        result = repulse(s, cfg)
         for _ in range(repeats):
             start = time.perf_counter()
             result = repulse(s, cfg)
@@ -183,6 +214,7 @@ def run_mujoco(scenes: list[SceneBatch]) -> MethodRecord:
     for s in scenes:
         result = mujoco_depenetrate(s)
         record.seconds.append(result.seconds)
+        record.build.append(result.build_seconds)
         record.translation.append(planar_translation(s.positions[0], result.positions, s.mask[0]))
         record.yaw.append(float("nan"))
         record.converged.append(result.separated)
@@ -221,13 +253,13 @@ def latency_section(
 ) -> tuple[
     str,
     dict[tuple[int, float, int], MethodRecord],
-    dict[int, tuple[MethodRecord, MethodRecord, Bound]],
+    dict[int, tuple[MethodRecord, MethodRecord, MethodRecord, Bound]],
 ]:
     """Table (a); also returns our records per (objects, voxel, threads) and, per object count,
     the MuJoCo record, the loop record at 5 mm / 1 thread and the fcl bounds, for table (c)."""
     rows = []
     ours_records: dict[tuple[int, float, int], MethodRecord] = {}
-    extra: dict[int, tuple[MethodRecord, MethodRecord, Bound]] = {}
+    extra: dict[int, tuple[MethodRecord, MethodRecord, MethodRecord, Bound]] = {}
     for n in OBJECT_COUNTS:
         batch = random_scenes(sizes.scenes, SceneSpec(min_objects=n, max_objects=n), seed_for(n))
         scenes = [one_scene(batch, b) for b in range(sizes.scenes)]
@@ -240,7 +272,9 @@ def latency_section(
                 cfg = RepulsionConfig(voxel_size=voxel)
                 repulse(scenes[0], cfg)  # warm-up
                 algorithm1_loop(scenes[0], cfg)
+                meter = OtherLoad()
                 ours = run_ours(scenes, cfg, sizes.repeats)
+                ours_load = meter.cores()
                 loop = run_loop(scenes[: sizes.loop_scenes], cfg)
                 ours_records[(n, voxel, threads)] = ours
                 if threads == 1 and voxel == VOXEL_SIZES[0]:
@@ -257,10 +291,13 @@ def latency_section(
                         f"{median_ratio(loop.seconds, ours.seconds):.1f}",
                         ms(quantile(mj.seconds, 0.5)),
                         f"{median_ratio(mj.seconds, ours.seconds):.2f}",
+                        f"{ours_load:.2f}",
                     ]
                 )
                 print(f"  done: {n} objects, {1e3 * voxel:.0f} mm, {threads} thread(s)", flush=True)
-        extra[n] = (mj, loop_5mm_1t, bounds(scenes))
+        torch.set_num_threads(1)
+        strict = run_ours(scenes, RepulsionConfig(tolerance=STRICT_TOLERANCE), 1)
+        extra[n] = (mj, loop_5mm_1t, strict, bounds(scenes))
     header = [
         "objects",
         "voxel mm",
@@ -272,6 +309,7 @@ def latency_section(
         "loop / ours",
         "MuJoCo p50 ms",
         "MuJoCo / ours",
+        "other load (cores)",
     ]
     return table(header, rows), ours_records, extra
 
@@ -292,8 +330,9 @@ def throughput_section(
         torch.set_num_threads(threads)
         repulse(pool.select(slice(0, 8)), cfg)  # warm-up
         for size in sizes.batches:
+            meter = OtherLoad()
             if size == 1:
-                count = min(32, largest)
+                count = min(max(8, sizes.scenes), largest)
                 singles = [one_scene(pool, b) for b in range(count)]
                 total = sum(time_repulse(s, cfg) for s in singles)
                 rates = [count / total]
@@ -321,6 +360,7 @@ def throughput_section(
                     f"{loop_rate:.1f}",
                     f"{rate / loop_rate:.1f}",
                     note,
+                    f"{meter.cores():.2f}",
                 ]
             )
             print(f"  done: batch {size}, {threads} thread(s)", flush=True)
@@ -332,6 +372,7 @@ def throughput_section(
         "loop scenes/s*",
         "ours / loop",
         "runs",
+        "other load (cores)",
     ]
     return table(header, rows), best_batched, pool, last
 
@@ -373,18 +414,21 @@ def main() -> None:
     print(f"- machine: {machine()}")
     print(f"- load average at start (1/5/15 min): {os.getloadavg()}")
     print(f"- command: python bench/repulsion.py{' --quick' if args.quick else ''}")
-    print(f"- torch threads: {THREADS} (torch.set_num_threads); MuJoCo {mujoco_version()}\n")
+    print(f"- torch threads: {THREADS} (torch.set_num_threads); MuJoCo {mujoco_version()}")
+    print(f"- ours: {RepulsionConfig()} (voxel_size varied)\n")
 
     print("Running latency ...", flush=True)
     latency, ours_records, extra = latency_section(sizes)
     loop_4 = extra[4][1]
+    print(f"  load average after latency: {os.getloadavg()}", flush=True)
     print("Running throughput ...", flush=True)
     throughput, best_batched, pool, last = throughput_section(sizes, loop_4.seconds)
 
     print("Running quality ...", flush=True)
     quality: list[list[str]] = []
+    strict_p50: dict[int, float] = {}
     for n in OBJECT_COUNTS:
-        mj, loop, bound = extra[n]
+        mj, loop, strict, bound = extra[n]
         initial = MethodRecord(
             translation=[0.0] * len(bound.pair_sum),
             yaw=[0.0] * len(bound.pair_sum),
@@ -396,6 +440,8 @@ def main() -> None:
         quality.append(quality_rows(f"{n} obj: ours", ours_records[(n, 0.005, 1)], bound))
         quality.append(quality_rows(f"{n} obj: loop", loop, bound))
         quality.append(quality_rows(f"{n} obj: MuJoCo", mj, bound))
+        quality.append(quality_rows(f"{n} obj: ours, tol 0.5 mm", strict, bound))
+        strict_p50[n] = quantile(strict.seconds, 0.5)
     result = last
     if result is not None:
         size = max(sizes.batches)
@@ -432,9 +478,12 @@ def main() -> None:
         f"p50/p90 over scenes. Loop (Algorithm 1 transcribed, Python loops over objects, dense "
         f"over voxels) on the first {sizes.loop_scenes} of the same scenes, once each. MuJoCo "
         f"(MJCF build + compile + steps until no object contact deeper than 0.5 mm; "
-        f"single-threaded, no voxels) on all {sizes.scenes} scenes, once; the same MuJoCo "
+        f"single-threaded, no voxels; MJCF build + compile alone p50 "
+        f"{1e3 * quantile(extra[4][0].build, 0.5):.1f} ms at 4 objects) on all "
+        f"{sizes.scenes} scenes, once; the same MuJoCo "
         f"numbers repeat across voxel sizes and threads. Ratios: median over common scenes of "
-        f"baseline time / our time (> 1: ours faster)."
+        f"baseline time / our time (> 1: ours faster). 'other load': average CPU use of other "
+        f"processes while ours was timed (from /proc/stat), in cores of 2."
     )
     print("\n## (b) Throughput, 4-object scenes, voxel 5 mm\n")
     print(throughput)
@@ -472,7 +521,11 @@ def main() -> None:
         "(deepest voxel depth ≤ 5 mm); MuJoCo: no object contact deeper than 0.5 mm; "
         "'before': no fcl penetration. 'fcl depth left': deepest exact pairwise penetration "
         "depth after the method (MuJoCo poses include its small tilts and sinking); p99 of "
-        f"{sizes.scenes} scenes is close to the max."
+        f"{sizes.scenes} scenes is close to the max. 'ours, tol 0.5 mm': "
+        f"RepulsionConfig(tolerance=0.0005), MuJoCo's threshold, to compare like with like; "
+        f"its p50 latency (1 thread, one run per scene) is "
+        + ", ".join(f"{ms(v)} ms at {n} objects" for n, v in strict_p50.items())
+        + "."
     )
     best_label = f"best of batch {', '.join(str(b) for b in sizes.batches if b > 1)}"
     print("\n## (d) Targets\n")
