@@ -105,8 +105,10 @@ def normalized_distance(points: Tensor, size: Tensor, exponents: Tensor) -> Tens
     ``x · ∇F = F``, so ``cos φ = F / (‖x‖ ‖∇F‖)`` and ``δ_n = (F − 1) / ‖∇F‖``: the first-order
     (Taubin) estimate of the Euclidean distance. It is exact on the flat faces of box-like
     shapes, where the radial distance ``δ_s`` overstates a shallow penetration near the long
-    face of an elongated box by the ratio of its lengths. Same sign convention as
-    :func:`radial_distance`; shapes as there.
+    face of an elongated box by the ratio of its lengths. Inside, the depth is also capped by
+    the distance to the bounding box, ``min_k (a_k − |x_k|)``, a true upper bound on the depth
+    (exact for boxes), which removes the estimate's overshoot deep inside elongated shapes.
+    Same sign convention as :func:`radial_distance`; shapes as there.
     """
     _check_shape_args(points, size, exponents)
     e1 = exponents[..., 0]
@@ -123,8 +125,13 @@ def normalized_distance(points: Tensor, size: Tensor, exponents: Tensor) -> Tens
     g = torch.cat((w.unsqueeze(-1) * s_xy, (1 - w).unsqueeze(-1)), dim=-1) / clamped
     norm = torch.sqrt((clamped * clamped).sum(-1))
     cosine = 1.0 / (norm * g.norm(dim=-1))
-    distance: Tensor = radial_distance(points, size, exponents) * cosine
-    return distance
+    distance = radial_distance(points, size, exponents) * cosine
+    # Deep inside, the first-order estimate measures to the face that dominates F, not to the
+    # nearest one. A superquadric with exponents ≤ 2 lies inside its box |x_k| ≤ a_k, so the
+    # depth of an inside point is at most min_k (a_k − |x_k|): cap it there.
+    box_depth = (size - points.abs()).amin(-1).clamp_min(0.0)
+    capped: Tensor = torch.where(distance < 0, torch.maximum(distance, -box_depth), distance)
+    return capped
 
 
 def penetration_distance(points: Tensor, size: Tensor, exponents: Tensor) -> Tensor:

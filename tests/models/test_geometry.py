@@ -126,6 +126,16 @@ def test_normalized_distance_is_euclidean_near_a_long_face() -> None:
     assert float(radial_distance(point, a, e)) < -0.005
 
 
+def test_normalized_distance_deep_inside_an_elongated_box_is_capped_by_the_box() -> None:
+    """Deep inside, the first-order estimate alone gives -72 mm for a point 11.5 mm deep."""
+    a, e = t64([0.0601, 0.0121, 0.0672]), t64([0.2, 0.2])
+    point = t64([0.0067, -0.0006, -0.0073])
+    depth = -float(normalized_distance(point, a, e))
+    euclidean_box = min(0.0601 - 0.0067, 0.0121 - 0.0006, 0.0672 - 0.0073)
+    assert depth == pytest.approx(euclidean_box, abs=1e-9)
+    assert -float(radial_distance(point, a, e)) > 0.07
+
+
 def test_wrong_shapes_raise_naming_the_argument() -> None:
     a, e = torch.ones(3), torch.ones(2)
     with pytest.raises(ValueError, match="points"):
