@@ -59,6 +59,12 @@ class DynamicsTrainConfig:
         seed: seed of initialisation and shuffling.
         device: "cpu" or "cuda".
         max_train: use at most this many training scenes (None: all).
+        length_scale: the network's input length scale (see ``DynamicsConfig``).
+        orientation_loss: ``"squared_cosine"`` is eq. 2.5.9 as written, α (1 − cos Δθ)², whose
+            gradient vanishes like Δθ³ so that yaw errors of a few degrees are barely trained;
+            ``"cosine"`` uses α (1 − cos Δθ), which near zero is α Δθ² / 2.
+        orientation_weight: α. With ``"cosine"``, α = 2 r² with r = 5 cm weighs a yaw error
+            like the displacement it causes 5 cm from the centre: 0.005.
         stop_after: end this invocation after so many epochs (the run resumes later, with the
             same schedule, up to ``epochs``); None runs to the end.
     """
@@ -73,6 +79,9 @@ class DynamicsTrainConfig:
     device: str = "cpu"
     max_train: int | None = None
     stop_after: int | None = None
+    length_scale: float = 10.0
+    orientation_loss: str = "cosine"
+    orientation_weight: float = 0.005
 
     def __post_init__(self) -> None:
         if self.epochs < 1:
@@ -85,6 +94,11 @@ class DynamicsTrainConfig:
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
         if self.device == "cuda" and not torch.cuda.is_available():
             raise ValueError("device 'cuda' asked for but torch sees no GPU")
+        if self.orientation_loss not in ("squared_cosine", "cosine"):
+            raise ValueError(
+                f"orientation_loss must be 'squared_cosine' or 'cosine', got "
+                f"{self.orientation_loss!r}"
+            )
         if not (Path(self.data) / "manifest.json").exists():
             raise ValueError(f"data: no dataset at {self.data} (run `sqpd data generate`)")
 
@@ -143,6 +157,15 @@ def evaluate(network: DynamicsNetwork, split: EncodedSplit, device: str) -> dict
     }
 
 
+def training_loss(prediction: Tensor, target: Tensor, config: DynamicsTrainConfig) -> Tensor:
+    """Mean over egos of ‖Δp − Δp̂‖² plus the orientation term chosen by ``config``."""
+    if config.orientation_loss == "squared_cosine":
+        return motion_loss(prediction, target, orientation_weight=config.orientation_weight)
+    position = (prediction[:, :2] - target[:, :2]).square().sum(-1)
+    orientation = 1.0 - torch.cos(prediction[:, 2] - target[:, 2])
+    return (position + config.orientation_weight * orientation).mean()
+
+
 def train_dynamics(config: DynamicsTrainConfig, command: str | None = None) -> Path:
     """Train (or resume) a dynamics network; return the path of the best checkpoint (no suffix)."""
     out = Path(config.out)
@@ -157,7 +180,8 @@ def train_dynamics(config: DynamicsTrainConfig, command: str | None = None) -> P
         f"val: {val.scenes.num_scenes} scenes",
         flush=True,
     )
-    network = DynamicsNetwork(DynamicsConfig()).to(config.device)
+    network = DynamicsNetwork(DynamicsConfig(length_scale=config.length_scale))
+    network = network.to(config.device)
     optimizer = torch.optim.AdamW(
         network.parameters(), lr=config.lr, weight_decay=config.weight_decay
     )
@@ -187,7 +211,7 @@ def train_dynamics(config: DynamicsTrainConfig, command: str | None = None) -> P
         for k in tqdm(range(steps), desc=f"epoch {epoch + 1}/{config.epochs}", leave=False):
             idx = order[k * config.batch_size : (k + 1) * config.batch_size]
             x, a = x_all[idx].to(config.device), a_all[idx].to(config.device)
-            loss = motion_loss(network(x, a), y_all[idx].to(config.device))
+            loss = training_loss(network(x, a), y_all[idx].to(config.device), config)
             optimizer.zero_grad(set_to_none=True)
             torch.autograd.backward(loss)
             optimizer.step()

@@ -131,7 +131,8 @@ def _run_train(args: argparse.Namespace) -> int:
         config = DynamicsTrainConfig(
             data=args.data, out=args.out, epochs=args.epochs, batch_size=args.batch_size,
             lr=args.lr, seed=args.seed, device=args.device, max_train=args.max_train,
-            stop_after=args.stop_after,
+            stop_after=args.stop_after, orientation_loss=args.orientation_loss,
+            orientation_weight=args.orientation_weight, length_scale=args.length_scale,
         )  # fmt: skip
         best = train_dynamics(config, command=command)
         print(f"best checkpoint: {best}")
@@ -164,6 +165,9 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     train.add_argument("--max-train", type=int, default=None, help="cap on training scenes")
     train.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     train.add_argument("--stop-after", type=int, default=None, help="epochs in this invocation")
+    train.add_argument("--orientation-loss", default="cosine", choices=("cosine", "squared_cosine"))
+    train.add_argument("--orientation-weight", type=float, default=0.005, help="alpha")
+    train.add_argument("--length-scale", type=float, default=10.0, help="input length scale")
     train.add_argument("--dynamics", default=None, help="dynamics checkpoint (for repulsion)")
     train.set_defaults(handler=_run_train)
 

@@ -280,18 +280,19 @@ class ModelCore:
     ) -> ModelCore:
         """The core with whatever models ``models_dir`` (or the bundled folder) provides.
 
-        The checkpoint loaders of the dynamics and recognition networks are not part of the
-        project yet, so this finds none and says so in :attr:`missing`.
+        A ``dynamics`` checkpoint enables predict and rollout (GT path); a ``repulsion``
+        checkpoint supplies the learned β. The R path needs segmentation and recognition
+        checkpoints, which are not part of the project yet.
         """
-        where = str(models_dir) if models_dir is not None else "the bundled models folder"
-        if models_dir is not None and not models_dir.is_dir():
-            raise FileNotFoundError(f"models folder {models_dir} does not exist")
-        reason = f"no checkpoint loader for it yet (looked in {where})"
+        from sqpd.service.loading import find_models
+
+        dynamics, config, missing = find_models(models_dir, repulsion or RepulsionConfig())
         return cls(
-            repulsion,
+            config,
             measure_voxel_size=measure_voxel_size,
             table_z=table_z,
-            missing={"dynamics": reason, "recognition": reason},
+            dynamics=dynamics,
+            missing=missing,
         )
 
     # --------------------------------------------------------------------------- info

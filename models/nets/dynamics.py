@@ -73,6 +73,10 @@ class DynamicsConfig:
         action_dims: action MLP widths.
         head_hidden_dims: hidden widths of the position and orientation heads (each ends in 2).
         negative_slope: LeakyReLU slope.
+        length_scale: lengths (positions, sizes, the push start) are multiplied by this before
+            entering the network and the predicted (Δx, Δy) divided by it. 1 for the official
+            network (metres); our networks use 10 (decimetres), which puts the inputs near unit
+            scale and trains markedly faster. Not a learned parameter.
     """
 
     feature_dim: int = FEATURE_DIM
@@ -83,8 +87,11 @@ class DynamicsConfig:
     action_dims: tuple[int, ...] = (64, 128, 256)
     head_hidden_dims: tuple[int, ...] = (256, 256, 128, 128, 64, 64)
     negative_slope: float = 0.2
+    length_scale: float = 1.0
 
     def __post_init__(self) -> None:
+        if not self.length_scale > 0:
+            raise ValueError(f"length_scale must be positive, got {self.length_scale}")
         if self.feature_dim != FEATURE_DIM:
             raise ValueError(
                 f"feature_dim must be {FEATURE_DIM} (the encoding's rows), got {self.feature_dim}"
@@ -204,6 +211,11 @@ class DynamicsNetwork(nn.Module):
             raise ValueError(
                 f"a must have shape ({x.shape[0]}, {cfg.action_dim}), got {tuple(a.shape)}"
             )
+        if cfg.length_scale != 1.0:
+            scale = x.new_ones(cfg.feature_dim)
+            scale[1:4] = scale[8:11] = cfg.length_scale
+            x = x * scale[None, :, None]
+            a = torch.cat((a[:, :3] * cfg.length_scale, a[:, 3:]), dim=1)
         ego = self.ego(x[:, :, 0])
         points = self.scene_point(x)  # (E, C, M)
         padding = (x[:, 0, :] == 0).unsqueeze(1)  # (E, 1, M)
@@ -212,7 +224,7 @@ class DynamicsNetwork(nn.Module):
         scene = self.scene_global(pooled)
         action = self.action(a)
         feature = torch.cat((ego, scene, action), dim=1)
-        position = self.position_head(feature)
+        position = self.position_head(feature) / cfg.length_scale
         orientation = nn.functional.normalize(self.orientation_head(feature), dim=1)
         dtheta = torch.atan2(orientation[:, 0], orientation[:, 1])
         return torch.cat((position, dtheta.unsqueeze(1)), dim=1)

@@ -4,8 +4,10 @@ router session) and the test's own Zenoh sessions."""
 from __future__ import annotations
 
 import multiprocessing as mp
+import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -29,8 +31,11 @@ class Services:
 def services() -> Iterator[Services]:
     a_zenoh = f"tcp/127.0.0.1:{free_port()}"
     router = f"tcp/127.0.0.1:{free_port()}"
+    # Service a runs on an empty models folder: the state of a service without checkpoints.
+    empty_models = Path(tempfile.mkdtemp(prefix="sqpd-no-models-"))
     a = ServiceProcess(
         Settings(
+            models_dir=empty_models,
             port=free_port(),
             zenoh_listen=[a_zenoh],
             max_delay_ms=20.0,
