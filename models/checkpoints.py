@@ -262,3 +262,31 @@ def load_dynamics(
     load_checkpoint(path, network, verify_hash=verify_hash)
     model = DynamicsModel(network, FrameAdapter.from_sidecar(sidecar.get("frame_adapter")))
     return model.to(device).eval()
+
+
+def copy_checkpoint(
+    source: str | Path, destination: str | Path, note: str | None = None
+) -> tuple[Path, Path]:
+    """Copy a checkpoint under another name (e.g. a run's ``best`` into ``models/weights``).
+
+    The tensors are verified and rewritten unchanged; the sidecar keeps everything (command,
+    data hash, metrics) and records the source and ``note`` under ``extra``.
+    """
+    sidecar = read_sidecar(source)
+    tensors = read_tensors(source)
+    extra = dict(sidecar.get("extra") or {})
+    extra["copied_from"] = str(checkpoint_paths(source)[0])
+    if note is not None:
+        extra["note"] = note
+    return save_checkpoint(
+        destination,
+        tensors,
+        kind=sidecar["kind"],
+        architecture=sidecar["architecture"],
+        frame_adapter=sidecar.get("frame_adapter"),
+        data_seed=(sidecar.get("data") or {}).get("seed"),
+        data_hash=(sidecar.get("data") or {}).get("hash"),
+        command=(sidecar.get("training") or {}).get("command"),
+        metrics=sidecar.get("metrics"),
+        extra=extra,
+    )

@@ -16,23 +16,33 @@ from sqpd.client.sim.cli import add_data_commands
 Handler = Callable[[argparse.Namespace], int]
 
 
-def _run_repulse_demo(args: argparse.Namespace) -> int:
-    from sqpd.models.demo import run_repulsion_demo
+def _run_demo(args: argparse.Namespace) -> int:
+    if args.repulsion_only:
+        from sqpd.models.demo import run_repulsion_demo
 
-    return run_repulsion_demo(
-        scenes=args.scenes, objects=args.objects, seed=args.seed, out=args.out
-    )
+        return run_repulsion_demo(
+            scenes=args.scenes, objects=args.objects, seed=args.seed, out=args.out
+        )
+    from sqpd.models.demo import run_gt_demo
+
+    return run_gt_demo(scenes=args.scenes, seed=args.seed, models=args.models, out=args.out)
 
 
 def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     demo = sub.add_parser(
-        "demo", help="repulse random penetrating scenes and print the penetration before/after"
+        "demo",
+        help="predict live MuJoCo pushes with the bundled models, with and without repulsion",
     )
-    demo.add_argument("--scenes", type=int, default=64, help="number of random scenes")
-    demo.add_argument("--objects", type=int, default=4, help="objects per scene (2..16)")
+    demo.add_argument("--scenes", type=int, default=24, help="number of scenes")
     demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--out", default=None, help="optional JSON file for the per-scene results")
-    demo.set_defaults(handler=_run_repulse_demo)
+    demo.add_argument("--models", default=None, help="models folder (default: bundled)")
+    demo.add_argument("--out", default=None, help="optional JSON file for the results")
+    demo.add_argument(
+        "--repulsion-only", action="store_true",
+        help="repulse random penetrating scenes instead (no network, no simulator)",
+    )  # fmt: skip
+    demo.add_argument("--objects", type=int, default=4, help="objects per scene (repulsion-only)")
+    demo.set_defaults(handler=_run_demo)
 
 
 def _run_import_official(args: argparse.Namespace) -> int:
@@ -57,6 +67,21 @@ def _add_models(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
     imp.add_argument("--out", required=True, help="folder for NAME.safetensors + NAME.json")
     imp.add_argument("--name", default="dynamics", help="checkpoint name (default: dynamics)")
     imp.set_defaults(handler=_run_import_official)
+    copy = models_sub.add_parser(
+        "copy", help="copy a checkpoint under another name (e.g. a run's best into models/weights)"
+    )
+    copy.add_argument("source", help="checkpoint NAME (without suffix)")
+    copy.add_argument("destination", help="new checkpoint NAME (without suffix)")
+    copy.add_argument("--note", default=None, help="a note recorded in the sidecar")
+    copy.set_defaults(handler=_run_copy_checkpoint)
+
+
+def _run_copy_checkpoint(args: argparse.Namespace) -> int:
+    from sqpd.models.checkpoints import copy_checkpoint
+
+    tensors, sidecar = copy_checkpoint(args.source, args.destination, note=args.note)
+    print(f"wrote {tensors} and {sidecar}")
+    return 0
 
 
 def _run_serve(args: argparse.Namespace) -> int:
