@@ -8,7 +8,9 @@ that frame.
 Every model forbids unknown fields and accepts finite numbers only. Bounds (module constants,
 mirrored from the model core so that this module needs no torch):
 
-- superquadric half-lengths ``size`` in (0, :data:`SIZE_MAX`] metres;
+- superquadric half-lengths ``size`` in [:data:`SIZE_MIN`, :data:`SIZE_MAX`] metres, and at most
+  :data:`MAX_TOTAL_VOLUME` m³ of bounding boxes per scene (bounds the voxel work);
+- coordinates within ±:data:`COORDINATE_MAX` metres;
 - superquadric exponents in [:data:`EXPONENT_MIN`, :data:`EXPONENT_MAX`];
 - at most :data:`MAX_OBJECTS` objects per scene, :data:`MAX_POINTS` points per cloud and
   :data:`MAX_PUSHES` pushes per rollout;
@@ -51,8 +53,16 @@ API_VERSION = "v1"
 EXPONENT_MIN = 0.1
 #: Largest superquadric exponent (sqpd.models.geometry.EXPONENT_MAX).
 EXPONENT_MAX = 2.0
-#: Largest superquadric half-length, metres (a 2 m object is far outside any tabletop scene).
-SIZE_MAX = 1.0
+#: Largest superquadric half-length, metres: a 60 cm object, far beyond the 19 cm of the
+#: training data; larger objects would make the voxel work of one request unbounded.
+SIZE_MAX = 0.3
+#: Smallest superquadric half-length, metres (below it float32 rounding takes over).
+SIZE_MIN = 1e-3
+#: Largest sum over a scene's objects of their bounding-box volumes 8·a1·a2·a3, m³ (50 litres;
+#: 16 of the largest training boxes make 46): it bounds the voxels one request costs.
+MAX_TOTAL_VOLUME = 0.05
+#: Largest absolute coordinate, metres (1 km): well inside float32, far beyond any workspace.
+COORDINATE_MAX = 1e3
 #: Most objects in one scene.
 MAX_OBJECTS = 16
 #: Most points in one point cloud.
@@ -74,10 +84,14 @@ def _plain_sequence(value: Any) -> Any:
     return value
 
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Metres = Annotated[float, Field(allow_inf_nan=False, description="metres")]
+Finite = Annotated[float, Field(ge=-COORDINATE_MAX, le=COORDINATE_MAX, allow_inf_nan=False)]
+Metres = Annotated[
+    float,
+    Field(ge=-COORDINATE_MAX, le=COORDINATE_MAX, allow_inf_nan=False, description="metres"),
+]
 HalfLength = Annotated[
-    float, Field(gt=0.0, le=SIZE_MAX, allow_inf_nan=False, description="half-length, metres")
+    float,
+    Field(ge=SIZE_MIN, le=SIZE_MAX, allow_inf_nan=False, description="half-length, metres"),
 ]
 Exponent = Annotated[float, Field(ge=EXPONENT_MIN, le=EXPONENT_MAX, allow_inf_nan=False)]
 Vector3 = Annotated[tuple[Finite, Finite, Finite], BeforeValidator(_plain_sequence)]
@@ -246,6 +260,13 @@ def _check_objects(value: list[SceneObject] | None, info: ValidationInfo) -> Non
             "too_many_objects", "at most {cap} objects per scene, got {count}",
             {"cap": cap, "count": len(value)},
         )  # fmt: skip
+    total = sum(8 * math.prod(o.shape.size) for o in value)
+    if total > MAX_TOTAL_VOLUME:
+        raise PydanticCustomError(
+            "objects_too_large",
+            "the objects' bounding boxes add up to {total:.4f} m³, more than {cap} m³",
+            {"total": total, "cap": MAX_TOTAL_VOLUME},
+        )
 
 
 Objects = Annotated[list[SceneObject], Field(min_length=1, max_length=MAX_OBJECTS)]

@@ -196,6 +196,14 @@ class MicroBatcher:
             if isinstance(item, _Job) and item.future.set_running_or_notify_cancel():
                 item.future.set_exception(BatcherClosed("the service is shutting down"))
 
+    def _alone(self, operation: str, job: _Job) -> Any:
+        """The result of one request run by itself (an exception is returned, not raised)."""
+        try:
+            results = self._handler(operation, [job.payload])
+            return results[0] if len(results) == 1 else RuntimeError("handler result count")
+        except Exception as exc:
+            return exc
+
     def _execute(self, batch: list[_Job]) -> None:
         live = [job for job in batch if job.future.set_running_or_notify_cancel()]
         groups: dict[str, list[_Job]] = {}
@@ -209,8 +217,9 @@ class MicroBatcher:
                     raise RuntimeError(
                         f"handler returned {len(results)} results for {len(jobs)} requests"
                     )
-            except BaseException as exc:
-                results = [exc] * len(jobs)
+            except Exception as exc:
+                # One bad request must not fail its batch-mates: retry each alone.
+                results = [exc] if len(jobs) == 1 else [self._alone(operation, j) for j in jobs]
             compute = time.perf_counter() - start
             self.batches += 1
             self.largest_batch = max(self.largest_batch, len(jobs))

@@ -102,3 +102,25 @@ def test_cancelled_requests_are_skipped() -> None:
     assert kept.result(5).value == ("a", 2)
     assert calls == [1, 1]
     batcher.stop()
+
+
+def test_a_request_that_breaks_the_batch_does_not_fail_its_batch_mates() -> None:
+    """The handler raises for a whole batch holding "poison"; the others are retried alone."""
+    calls: list[int] = []
+
+    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+        calls.append(len(payloads))
+        if "poison" in payloads:
+            raise ValueError("poisoned batch")
+        return list(payloads)
+
+    batcher = MicroBatcher(handler, max_batch_size=8, queue_size=16, max_delay_s=0.2)
+    batcher.start()
+    futures = [batcher.submit("a", p) for p in ("x", "poison", "y")]
+    assert futures[0].result(5).value == "x"
+    assert futures[2].result(5).value == "y"
+    with pytest.raises(ValueError, match="poisoned"):
+        futures[1].result(5)
+    assert calls[0] == 3  # one batch first, then each request alone
+    assert calls[1:] == [1, 1, 1]
+    batcher.stop()

@@ -1,0 +1,397 @@
+"""Benchmark of the prediction service end to end: latency and throughput per transport.
+
+Run: ``python bench/service.py [--quick]``. Starts the service (``tests.service.helpers``:
+uvicorn + Zenoh in a spawned process, peer mode on loopback, 1 torch thread) twice, batching off
+(``max_delay_ms=0``) and on (``max_delay_ms=2``), and drives it from this process with 1, 8 and
+64 concurrent client threads over HTTP-JSON, HTTP-msgpack and Zenoh (msgpack query/reply):
+
+- ``/v1/repulse``: 4-object penetrating scenes (``tests.service.helpers.scene_objects``);
+- ``/v1/predict`` GT path (objects + push, repulsion on, as the API defaults): with the bundled
+  dynamics model when ``models/weights/dynamics.json`` exists, else with the test double
+  ``tests.service.helpers:fake_dynamics_core`` (labelled as such: network time excluded);
+- R path (point cloud): not measured, no recognition model exists yet.
+
+Prints Markdown tables (p50/p99 latency in ms, answers/s, mean batch size from the answers,
+errors, other load) and the targets with measured / target. Latency is client-side wall time
+per request; throughput is answers / wall time of the cell. The client threads share the
+2 cores with the service, so at concurrency 64 the client's own CPU use is part of the result.
+'other load' is the CPU (in cores) used by processes other than this benchmark and its
+services while a cell ran (/proc/stat): above about 0.3 the cell was disturbed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import os
+import platform
+import statistics
+import sys
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+if __package__ in (None, ""):  # run as a script: make ``bench`` and ``tests`` importable
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import httpx
+import torch
+
+from sqpd.client import codec
+from sqpd.service.loading import BUNDLED
+from sqpd.service.settings import Settings
+from tests.service.helpers import ServiceProcess, free_port, scene_objects, zenoh_session
+
+TRANSPORTS = ("http-json", "http-msgpack", "zenoh")
+CONCURRENCY = (1, 8, 64)
+DELAYS_MS = (0.0, 2.0)
+TARGET_HTTP_P50_MS = 5.0
+TARGET_ZENOH_P50_MS = 3.0
+TARGET_GT_THROUGHPUT = 500.0
+SCENES = 16  # distinct request bodies per operation, cycled
+PUSH = {"start": [-0.25, 0.0, 0.02], "direction": [1.0, 0.0, 0.0]}
+
+
+# ------------------------------------------------------------------------------ CPU load
+
+
+def _cpu_jiffies() -> tuple[int, int]:
+    """(busy, total) jiffies of the whole machine."""
+    with open("/proc/stat") as f:
+        fields = [int(x) for x in f.readline().split()[1:]]
+    idle = fields[3] + fields[4]
+    return sum(fields) - idle, sum(fields)
+
+
+def _process_jiffies(pids: list[int]) -> int:
+    total = 0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as f:
+                parts = f.read().rsplit(")", 1)[1].split()
+            total += int(parts[11]) + int(parts[12])  # utime, stime
+        except (FileNotFoundError, IndexError, ValueError):
+            pass
+    return total
+
+
+class LoadMeter:
+    """CPU used by other processes (in cores) between start() and stop()."""
+
+    def __init__(self, pids: list[int]) -> None:
+        self.pids = pids
+        self.hz = os.sysconf("SC_CLK_TCK")
+        self._start = (0, 0, 0, 0.0)
+
+    def start(self) -> None:
+        busy, total = _cpu_jiffies()
+        self._start = (busy, total, _process_jiffies(self.pids), time.monotonic())
+
+    def stop(self) -> float:
+        busy, _total = _cpu_jiffies()
+        ours = _process_jiffies(self.pids)
+        busy0, _t0, ours0, t0 = self._start
+        seconds = max(time.monotonic() - t0, 1e-6)
+        return max(0.0, ((busy - busy0) - (ours - ours0)) / self.hz / seconds)
+
+
+# ------------------------------------------------------------------------------ requests
+
+
+@dataclass
+class Cell:
+    operation: str
+    label: str
+    transport: str
+    concurrency: int
+    delay_ms: float
+    latencies_ms: list[float]
+    batch_sizes: list[int]
+    errors: int
+    seconds: float
+    other_load: float
+
+    @property
+    def p50(self) -> float:
+        return statistics.median(self.latencies_ms) if self.latencies_ms else float("nan")
+
+    @property
+    def p99(self) -> float:
+        if not self.latencies_ms:
+            return float("nan")
+        ordered = sorted(self.latencies_ms)
+        return ordered[min(len(ordered) - 1, round(0.99 * (len(ordered) - 1)))]
+
+    @property
+    def throughput(self) -> float:
+        return len(self.latencies_ms) / self.seconds if self.seconds > 0 else 0.0
+
+
+def bodies(operation: str) -> list[dict[str, Any]]:
+    if operation == "repulse":
+        return [{"objects": scene_objects(4, seed=100 + i)} for i in range(SCENES)]
+    return [
+        {"objects": scene_objects(4, seed=200 + i, penetrating=False), "push": PUSH}
+        for i in range(SCENES)
+    ]
+
+
+Call = Callable[[int], tuple[bool, int]]
+
+
+def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Call]:
+    """A factory of per-thread callers (one httpx.Client per thread)."""
+    local = threading.local()
+
+    def make() -> Call:
+        def call(i: int) -> tuple[bool, int]:
+            client = getattr(local, "client", None)
+            if client is None:
+                client = httpx.Client(timeout=60.0)
+                local.client = client
+            r = client.post(
+                url,
+                content=payloads[i % len(payloads)],
+                headers={"content-type": media, "accept": media},
+            )
+            if r.status_code != 200:
+                return False, 0
+            answer = codec.decode(r.content, r.headers.get("content-type", media))
+            return True, int(answer.get("batch_size") or 1)
+
+        return call
+
+    return make
+
+
+def zenoh_caller(session: Any, key: str, payloads: list[bytes]) -> Callable[[], Call]:
+    def make() -> Call:
+        def call(i: int) -> tuple[bool, int]:
+            replies = list(session.get(key, payload=payloads[i % len(payloads)], timeout=60.0))
+            if len(replies) != 1 or replies[0].ok is None:
+                return False, 0
+            answer = codec.decode(replies[0].ok.payload.to_bytes())
+            return True, int(answer.get("batch_size") or 1)
+
+        return call
+
+    return make
+
+
+def run_cell(
+    make: Callable[[], Call], concurrency: int, seconds: float
+) -> tuple[list[float], list[int], int, float]:
+    """Closed loop: ``concurrency`` threads send back-to-back for ``seconds`` (after a warm-up of
+    a few requests per thread). Returns latencies (ms), batch sizes, errors, wall seconds."""
+    latencies: list[float] = []
+    batches: list[int] = []
+    errors = 0
+    lock = threading.Lock()
+    stop_at = 0.0
+    counter = iter(range(10**9))
+
+    def worker(warm: int) -> None:
+        nonlocal errors
+        call = make()
+        for _ in range(warm):
+            call(next(counter))
+        while time.perf_counter() < stop_at:
+            i = next(counter)
+            t = time.perf_counter()
+            ok, batch = call(i)
+            ms = 1e3 * (time.perf_counter() - t)
+            with lock:
+                if ok:
+                    latencies.append(ms)
+                    batches.append(batch)
+                else:
+                    errors += 1
+
+    with ThreadPoolExecutor(concurrency) as pool:
+        # Warm-up: every thread makes its client and sends 2 requests, not timed.
+        stop_at = 0.0
+        list(pool.map(worker, [2] * concurrency))
+        start = time.perf_counter()
+        stop_at = start + seconds
+        list(pool.map(worker, [0] * concurrency))
+        wall = time.perf_counter() - start
+    return latencies, batches, errors, wall
+
+
+# ------------------------------------------------------------------------------ printing
+
+
+def fmt(x: float, digits: int = 2) -> str:
+    if x != x:  # NaN
+        return "-"
+    return f"{x:.{digits}f}" if abs(x) < 100 else f"{x:.0f}"
+
+
+def table(cells: list[Cell]) -> str:
+    lines = [
+        "| operation | transport | concurrency | max_delay_ms | p50 ms | p99 ms | answers/s "
+        "| mean batch | answers | errors | other load (cores) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in cells:
+        mean_batch = statistics.fmean(c.batch_sizes) if c.batch_sizes else float("nan")
+        lines.append(
+            f"| {c.label} | {c.transport} | {c.concurrency} | {c.delay_ms:g} | {fmt(c.p50)} "
+            f"| {fmt(c.p99)} | {fmt(c.throughput, 0)} | {fmt(mean_batch, 1)} "
+            f"| {len(c.latencies_ms)} | {c.errors} | {fmt(c.other_load)} |"
+        )
+    return "\n".join(lines)
+
+
+def targets(cells: list[Cell], gt_label: str) -> str:
+    def pick(transport: str | None, concurrency: int) -> list[Cell]:
+        return [
+            c
+            for c in cells
+            if c.operation == "predict"
+            and c.concurrency == concurrency
+            and (transport is None or c.transport == transport)
+            and c.latencies_ms
+        ]
+
+    rows = [
+        "| target | measured (best cell) | target value | measured / target | met |",
+        "|---|---|---|---|---|",
+    ]
+    for transport, limit in (
+        ("http-json", TARGET_HTTP_P50_MS),
+        ("http-msgpack", TARGET_HTTP_P50_MS),
+        ("zenoh", TARGET_ZENOH_P50_MS),
+    ):
+        found = pick(transport, 1)
+        if not found:
+            continue
+        best = min(found, key=lambda c: c.p50)
+        rows.append(
+            f"| {gt_label} p50, {transport}, concurrency 1 | {fmt(best.p50)} ms "
+            f"(max_delay_ms {best.delay_ms:g}) | ≤ {limit:g} ms | {best.p50 / limit:.2f}× "
+            f"| {'yes' if best.p50 <= limit else 'no'} |"
+        )
+    found = pick(None, 64)
+    if found:
+        best = max(found, key=lambda c: c.throughput)
+        rows.append(
+            f"| {gt_label} throughput, concurrency 64 | {best.throughput:.0f} scenes/s "
+            f"({best.transport}, max_delay_ms {best.delay_ms:g}) | ≥ {TARGET_GT_THROUGHPUT:g} "
+            f"scenes/s | {best.throughput / TARGET_GT_THROUGHPUT:.2f}× "
+            f"| {'yes' if best.throughput >= TARGET_GT_THROUGHPUT else 'no'} |"
+        )
+    rows.append(
+        "| R path p50 (2048 points, 4 objects) | not available: no recognition model yet "
+        "| ≤ 150 ms | - | no |"
+    )
+    return "\n".join(rows)
+
+
+# ------------------------------------------------------------------------------ main
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="short cells (under a minute)")
+    parser.add_argument("--seconds", type=float, default=None, help="seconds per cell")
+    args = parser.parse_args(argv)
+    seconds = args.seconds if args.seconds is not None else (0.3 if args.quick else 2.0)
+    torch.set_num_threads(1)
+
+    has_model = (BUNDLED / "dynamics.json").exists()
+    factory = None if has_model else "tests.service.helpers:fake_dynamics_core"
+    gt_label = "predict (GT)" if has_model else "predict (GT, test double)"
+    began = time.perf_counter()
+    started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    print("# Service benchmark\n")
+    print(f"- date: {started}")
+    print(
+        f"- machine: {platform.platform()}; {os.cpu_count()} CPU cores; Python "
+        f"{platform.python_version()}; torch {torch.__version__}"
+    )
+    print(
+        f"- command: `python bench/service.py{' --quick' if args.quick else ''}` "
+        f"({seconds:g} s per cell, closed loop, after a warm-up of 2 requests per thread)"
+    )
+    print(
+        "- service: uvicorn + Zenoh (peer, loopback) in a spawned process, torch_threads 1, "
+        "max_batch_size 32; client threads in this process on the same 2 cores"
+    )
+    if has_model:
+        print(f"- predict: the bundled dynamics model ({BUNDLED / 'dynamics.json'})")
+    else:
+        print(
+            "- predict: **test double** `tests.service.helpers:fake_dynamics_core` (no "
+            f"{BUNDLED / 'dynamics.json'} yet): the network's time is not included"
+        )
+    print("- R path: not measured, no recognition model exists yet\n")
+
+    operations = [("repulse", "repulse"), ("predict", gt_label)]
+    encoded = {
+        op: {
+            media: [codec.encode(b, media) for b in bodies(op)]
+            for media in (codec.JSON, codec.MSGPACK)
+        }
+        for op, _ in operations
+    }
+    cells: list[Cell] = []
+    for delay in DELAYS_MS:
+        zenoh_endpoint = f"tcp/127.0.0.1:{free_port()}"
+        settings = Settings(
+            port=free_port(),
+            zenoh_listen=[zenoh_endpoint],
+            max_delay_ms=delay,
+            max_batch_size=32,
+            torch_threads=1,
+        )
+        service = ServiceProcess(settings, factory=factory).start().wait()
+        session = zenoh_session("peer", [zenoh_endpoint])
+        try:
+            time.sleep(0.5)  # let the Zenoh peers finish declaring
+            pid = service.process.pid
+            meter = LoadMeter([os.getpid(), *([pid] if pid is not None else [])])
+            for op, label in operations:
+                for transport in TRANSPORTS:
+                    if transport == "zenoh":
+                        make = zenoh_caller(session, f"sqpd/v1/{op}", encoded[op][codec.MSGPACK])
+                    else:
+                        media = codec.JSON if transport == "http-json" else codec.MSGPACK
+                        make = http_caller(f"{service.url}/v1/{op}", encoded[op][media], media)
+                    for concurrency in CONCURRENCY:
+                        meter.start()
+                        lat, batches, errors, wall = run_cell(make, concurrency, seconds)
+                        load = meter.stop()
+                        cell = Cell(op, label, transport, concurrency, delay, lat, batches,
+                                    errors, wall, load)  # fmt: skip
+                        cells.append(cell)
+                        print(
+                            f"<!-- {label} {transport} c={concurrency} delay={delay:g}: "
+                            f"p50 {fmt(cell.p50)} ms, {cell.throughput:.0f}/s -->",
+                            flush=True,
+                        )
+        finally:
+            session.close()
+            service.stop()
+
+    print("\n## Latency and throughput\n")
+    print(table(cells))
+    print(
+        "\nLatency: client-side wall time per request (encode, send, queue, compute, decode). "
+        "'mean batch': the `batch_size` the answers report (requests per model call). "
+        "Throughput at concurrency 64 includes the cost of 64 client threads on the same "
+        "2 cores."
+    )
+    print("\n## Targets\n")
+    print(targets(cells, gt_label))
+    finished = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    print(f"\n(finished {finished}, {time.perf_counter() - began:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
