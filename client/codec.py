@@ -245,6 +245,32 @@ def _decode_array(node: Mapping[str, Any], where: tuple[str | int, ...], limits:
     return array
 
 
+def _check_container(
+    value: dict[Any, Any] | list[Any],
+    kind: str,
+    where: tuple[str | int, ...],
+    depth: int,
+    budget: int,
+    limits: Limits,
+) -> int:
+    """Depth, length and total-size checks of one map or list; returns the budget left."""
+    if depth >= limits.max_depth:
+        raise CodecError(f"nested deeper than {limits.max_depth} levels", _path(where), "max_depth")
+    if len(value) > limits.max_length:
+        what = "entries" if kind == "map" else "items"
+        raise CodecError(
+            f"{kind} has {len(value)} {what}, more than {limits.max_length}",
+            _path(where),
+            "max_length",
+        )
+    budget -= len(value)
+    if budget < 0:
+        raise CodecError(
+            f"payload holds more than {limits.max_elements} values", "", "max_elements"
+        )
+    return budget
+
+
 def _restore(root: Any, limits: Limits) -> Any:
     """Check depth, lengths and types; turn binary-array maps into numpy arrays (iterative)."""
     budget = limits.max_elements
@@ -255,21 +281,7 @@ def _restore(root: Any, limits: Limits) -> Any:
         container, key, value, where, depth = stack.pop()
         kind = type(value)
         if kind is dict:
-            if depth >= limits.max_depth:
-                raise CodecError(
-                    f"nested deeper than {limits.max_depth} levels", _path(where), "max_depth"
-                )
-            if len(value) > limits.max_length:
-                raise CodecError(
-                    f"map has {len(value)} entries, more than {limits.max_length}",
-                    _path(where),
-                    "max_length",
-                )
-            budget -= len(value)
-            if budget < 0:
-                raise CodecError(
-                    f"payload holds more than {limits.max_elements} values", "", "max_elements"
-                )
+            budget = _check_container(value, "map", where, depth, budget, limits)
             if value.keys() == _ARRAY_KEYS and isinstance(value.get("data"), bytes | bytearray):
                 container[key] = _decode_array(value, where, limits)
                 continue
@@ -282,21 +294,7 @@ def _restore(root: Any, limits: Limits) -> Any:
                     )
                 stack.append((value, k, v, (*where, k), depth + 1))
         elif kind is list:
-            if depth >= limits.max_depth:
-                raise CodecError(
-                    f"nested deeper than {limits.max_depth} levels", _path(where), "max_depth"
-                )
-            if len(value) > limits.max_length:
-                raise CodecError(
-                    f"list has {len(value)} items, more than {limits.max_length}",
-                    _path(where),
-                    "max_length",
-                )
-            budget -= len(value)
-            if budget < 0:
-                raise CodecError(
-                    f"payload holds more than {limits.max_elements} values", "", "max_elements"
-                )
+            budget = _check_container(value, "list", where, depth, budget, limits)
             for i, v in enumerate(value):
                 t = type(v)
                 if t is float or t is int or t is str or t is bool or v is None:

@@ -26,7 +26,7 @@ from sqpd.models.pipeline import GTPipeline
 from sqpd.models.repulsion import RepulsionConfig, repulse
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
-from sqpd.models.training import scenes_from_arrays
+from sqpd.models.training import SCENE_FIELDS, scenes_from_arrays
 
 #: The bundled checkpoints.
 WEIGHTS = Path(__file__).resolve().parent / "weights"
@@ -43,17 +43,7 @@ def _simulate(scenes: int, seed: int) -> dict[str, torch.Tensor]:
         index += 1
         if int(record["status"]) == 0:
             records.append(record)
-    fields = (
-        "sq_size",
-        "sq_exponents",
-        "positions_before",
-        "quaternions_before",
-        "positions_after",
-        "quaternions_after",
-        "push_start",
-        "push_direction",
-        "n_objects",
-    )
+    fields = (*SCENE_FIELDS, "n_objects")
     return {f: torch.from_numpy(np.stack([r[f] for r in records])) for f in fields}  # fmt: skip
 
 
