@@ -240,51 +240,51 @@ class VoxelGrid:
         return torch.bincount(self.owner, minlength=self.object_column_count.shape[0])
 
 
-def voxelize_batch(sizes: Tensor, exponents: Tensor, voxel_size: float) -> VoxelGrid:
-    """Object-centric voxels of many superquadrics at once, as one ragged list.
+@dataclass(frozen=True)
+class ColumnGrid:
+    """Every (x, y) column of each object's voxel grid, empty ones included, without voxels.
 
-    Each object gets a grid symmetric about its centre, with voxel centres at
-    ``(k + 1/2) · voxel_size`` along each axis, so that the volume estimate ``K · d³`` is
-    unbiased for shapes aligned with their axes. The voxels kept are those whose centre lies
-    inside the shape. Vectorised over objects, and column by column: for each (x, y) column the
-    inside interval in z follows in closed form from eq. 2.1.2,
-    ``|z| < a3 (1 − g^(e2/e1))^(e1/2)`` with ``g = |x/a1|^(2/e2) + |y/a2|^(2/e2)``, so the cost is
-    the number of columns plus the number of voxels kept, not the bounding box volume.
-    A shape with no voxel centre inside (thinner than a voxel) keeps the voxels at z = ±d/2 of
-    its columns that are inside (or of its innermost column, if none is), so that it still has
-    voxels; its volume estimate is then too large, as it must be at that resolution.
+    Object m's columns form a ``2 h_x × 2 h_y`` rectangle, row-major: column ``(ix, iy)`` is
+    ``first[m] + ix · 2 h_y + iy``, centred at ``x = (ix − h_x + 1/2) d``,
+    ``y = (iy − h_y + 1/2) d`` in the object's frame. The voxels are those of
+    :func:`voxelize_batch`: a column with ``n`` layers holds the 2n centres
+    ``z = (k − n + 1/2) d``, ``0 ≤ k < 2n``; ``n = 0`` marks a column outside the shape.
 
-    Args:
-        sizes: (M, 3) half-lengths, metres.
-        exponents: (M, 2) exponents e1, e2.
-        voxel_size: voxel edge ``d``, metres.
-
-    Returns:
-        The voxels, grouped by column, columns grouped by object. Every object has at least
-        two voxels.
+    Attributes:
+        half: (M, 2) long, ``(h_x, h_y)``.
+        first: (M,) long, each object's first column.
+        layers: (C,) long, ``n`` of each column.
+        voxel_size: the voxel edge d, metres.
     """
+
+    half: Tensor
+    first: Tensor
+    layers: Tensor
+    voxel_size: float
+
+
+def _check_voxel_args(sizes: Tensor, exponents: Tensor, voxel_size: float) -> None:
     if sizes.ndim != 2 or sizes.shape[-1] != 3:
         raise ValueError(f"sizes must have shape (M, 3), got {tuple(sizes.shape)}")
     if exponents.shape != (sizes.shape[0], 2):
         raise ValueError(f"exponents must have shape (M, 2), got {tuple(exponents.shape)}")
     if not voxel_size > 0:
         raise ValueError(f"voxel_size must be positive, got {voxel_size}")
-    a, e = sizes.detach(), exponents.detach()
+
+
+def _column_layout(
+    a: Tensor, e: Tensor, d: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """All rectangle columns of M ≥ 1 objects (see :class:`ColumnGrid`), in object order.
+
+    Args:
+        a: (M, 3) half-lengths, metres (no grad). e: (M, 2) exponents. d: voxel edge, metres.
+
+    Returns:
+        half (M, 2) long, columns per object (M,) long, and per column (C,): owner (long),
+        x and y (metres, object frame), layers n (long, after the thin-shape rescue).
+    """
     count = a.shape[0]
-    if count == 0:
-        empty_long = torch.zeros(0, dtype=torch.long)
-        return VoxelGrid(
-            a.new_zeros((0, 3)),
-            empty_long,
-            a.new_zeros((0, 2)),
-            empty_long,
-            empty_long,
-            empty_long,
-            torch.zeros(count, dtype=torch.long),
-            torch.zeros(count, dtype=torch.long),
-            voxel_size,
-        )
-    d = voxel_size
     half = torch.ceil(a[:, :2] / d).long().clamp_min(1)  # n per axis in x, y: 2n columns
     columns = (2 * half).prod(-1)
     owner = torch.repeat_interleave(torch.arange(count), columns)
@@ -308,6 +308,70 @@ def voxelize_batch(sizes: Tensor, exponents: Tensor, voxel_size: float) -> Voxel
     empty = torch.zeros(count, dtype=torch.long).scatter_add(0, owner, layers) == 0
     rescue = empty[owner] & ((radial < 1) | (radial <= innermost[owner]))
     layers = torch.where(rescue, torch.ones_like(layers), layers)
+    return half, columns, owner, x, y, layers
+
+
+def voxel_columns(sizes: Tensor, exponents: Tensor, voxel_size: float) -> ColumnGrid:
+    """The columns of :func:`voxelize_batch`'s voxels, without building the voxels.
+
+    Args:
+        sizes: (M, 3) half-lengths, metres.
+        exponents: (M, 2) exponents e1, e2.
+        voxel_size: voxel edge ``d``, metres.
+
+    Returns:
+        Every column of every object's rectangle, with its layer count (0 where empty).
+    """
+    _check_voxel_args(sizes, exponents, voxel_size)
+    a, e = sizes.detach(), exponents.detach()
+    if a.shape[0] == 0:
+        empty_long = torch.zeros(0, dtype=torch.long)
+        return ColumnGrid(torch.zeros((0, 2), dtype=torch.long), empty_long, empty_long, voxel_size)
+    half, columns, _, _, _, layers = _column_layout(a, e, voxel_size)
+    return ColumnGrid(half, torch.cumsum(columns, 0) - columns, layers, voxel_size)
+
+
+def voxelize_batch(sizes: Tensor, exponents: Tensor, voxel_size: float) -> VoxelGrid:
+    """Object-centric voxels of many superquadrics at once, as one ragged list.
+
+    Each object gets a grid symmetric about its centre, with voxel centres at
+    ``(k + 1/2) · voxel_size`` along each axis, so that the volume estimate ``K · d³`` is
+    unbiased for shapes aligned with their axes. The voxels kept are those whose centre lies
+    inside the shape. Vectorised over objects, and column by column: for each (x, y) column the
+    inside interval in z follows in closed form from eq. 2.1.2,
+    ``|z| < a3 (1 − g^(e2/e1))^(e1/2)`` with ``g = |x/a1|^(2/e2) + |y/a2|^(2/e2)``, so the cost is
+    the number of columns plus the number of voxels kept, not the bounding box volume.
+    A shape with no voxel centre inside (thinner than a voxel) keeps the voxels at z = ±d/2 of
+    its columns that are inside (or of its innermost column, if none is), so that it still has
+    voxels; its volume estimate is then too large, as it must be at that resolution.
+
+    Args:
+        sizes: (M, 3) half-lengths, metres.
+        exponents: (M, 2) exponents e1, e2.
+        voxel_size: voxel edge ``d``, metres.
+
+    Returns:
+        The voxels, grouped by column, columns grouped by object. Every object has at least
+        two voxels.
+    """
+    _check_voxel_args(sizes, exponents, voxel_size)
+    a, e = sizes.detach(), exponents.detach()
+    count = a.shape[0]
+    if count == 0:
+        empty_long = torch.zeros(0, dtype=torch.long)
+        return VoxelGrid(
+            a.new_zeros((0, 3)),
+            empty_long,
+            a.new_zeros((0, 2)),
+            empty_long,
+            empty_long,
+            empty_long,
+            torch.zeros(count, dtype=torch.long),
+            torch.zeros(count, dtype=torch.long),
+            voxel_size,
+        )
+    d = voxel_size
+    _, _, owner, x, y, layers = _column_layout(a, e, d)
     kept = layers > 0
     owner, x, y, layers = owner[kept], x[kept], y[kept], layers[kept]
     per_column = 2 * layers

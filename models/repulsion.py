@@ -22,11 +22,18 @@ import torch
 from torch import Tensor, nn
 
 from sqpd.models.penetration import (
+    ColumnObjects,
     Distance,
     FlatObjects,
     PairEntries,
+    candidate_points,
+    column_candidates,
     entry_depths,
     inside_entries,
+    planar_gradient,
+    upright_objects,
+    voxel_depth_gradient,
+    voxel_depths,
 )
 from sqpd.models.poses import quaternion_to_matrix, yaw_matrix
 from sqpd.models.scene import SceneBatch
@@ -137,6 +144,8 @@ def repulse(
             when None. It is clamped to [−0.999, 0.999].
         differentiable: keep the graph of every step so that the result is differentiable in
             ``balance`` (and in the input poses). Costs second derivatives; for training.
+            Otherwise ∇V comes in closed form (:func:`~sqpd.models.penetration.planar_gradient`)
+            from voxels culled column by column, with the same result up to float rounding.
 
     Returns:
         The adjusted poses, per-object displacements, iterations, convergence flags and the
@@ -148,31 +157,111 @@ def repulse(
     if beta.ndim != 0 or not bool(torch.isfinite(beta)):
         raise ValueError(f"balance must be a finite scalar, got {beta}")
     beta = beta.clamp(-0.999, 0.999)
+    if differentiable:
+        return _repulse_autograd(scene, cfg, beta)
+    with torch.no_grad():
+        return _repulse_analytic(scene, cfg, beta.detach())
+
+
+@dataclass
+class _LoopState:
+    """The bookkeeping of the repulsion loop; (B,) per scene, poses (M, 2) and (M,).
+
+    xy: planar offsets, metres. yaw: turns about world z, radians. active: scenes still moving.
+    """
+
+    xy: Tensor
+    yaw: Tensor
+    active: Tensor
+    iterations: Tensor
+    converged: Tensor
+    depth_now: Tensor
+    initial_depth: Tensor
+
+    @staticmethod
+    def start(m: int, b: int, like: Tensor) -> _LoopState:
+        """Zero offsets for M objects of B scenes, dtype of ``like``."""
+        return _LoopState(
+            xy=like.new_zeros((m, 2)),
+            yaw=like.new_zeros(m),
+            active=torch.ones(b, dtype=torch.bool),
+            iterations=torch.zeros(b, dtype=torch.long),
+            converged=torch.zeros(b, dtype=torch.bool),
+            depth_now=like.new_zeros(b),
+            initial_depth=like.new_zeros(b),
+        )
+
+    def check(self, deepest: Tensor, step: int, cfg: RepulsionConfig) -> bool:
+        """Record the (B,) deepest penetration of this step; True when the loop must stop."""
+        self.depth_now = torch.where(self.active, deepest, self.depth_now)
+        if step == 0:
+            self.initial_depth = self.depth_now.clone()
+        done = self.active & (self.depth_now <= cfg.tolerance)
+        self.converged |= done
+        self.active &= ~done
+        return step == cfg.max_iterations or not bool(self.active.any())
+
+    def descend(
+        self, grad_xy: Tensor, grad_yaw: Tensor, beta: Tensor, moving: Tensor, cfg: RepulsionConfig
+    ) -> None:
+        """One capped gradient step of the (M,) ``moving`` objects; (M, 2) and (M,) gradients."""
+        delta_xy = _clip_norm((1 + beta) * cfg.step_weight * grad_xy, cfg.max_translation_step)
+        delta_yaw = _clip_norm(
+            ((1 - beta) * cfg.step_weight * grad_yaw)[:, None], cfg.max_rotation_step
+        )[:, 0]
+        self.xy = self.xy - torch.where(moving[:, None], delta_xy, torch.zeros_like(delta_xy))
+        self.yaw = self.yaw - torch.where(moving, delta_yaw, torch.zeros_like(delta_yaw))
+        self.iterations += self.active.long()
+
+
+def _repulse_analytic(scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor) -> RepulsionResult:
+    """:func:`repulse` without a graph: column-culled voxels, closed-form ∇V (no autograd)."""
+    objects = ColumnObjects.from_scene(scene, cfg.voxel_size)
+    m = objects.sizes.shape[0]
+    b = scene.num_scenes
+    base_rotation = quaternion_to_matrix(scene.quaternions[objects.scene, objects.slot])
+    base_position = scene.positions[objects.scene, objects.slot]
+    upright = upright_objects(base_rotation)
+    state = _LoopState.start(m, b, base_position)
+    volume_element = cfg.voxel_size**3
+
+    for step in range(cfg.max_iterations + 1):
+        rotations = yaw_matrix(state.yaw) @ base_rotation
+        positions = base_position + torch.nn.functional.pad(state.xy, (0, 1))
+        pairs = objects.candidate_pairs(positions, state.active)
+        pairs, candidates = column_candidates(objects, pairs, rotations, positions, upright)
+        voxel_pair, points, shape = candidate_points(candidates, cfg.voxel_size)
+        terms = voxel_depths(points, shape, cfg.distance)
+        entry_scene = objects.scene[pairs[:, 0]][voxel_pair]
+        deepest = base_position.new_zeros(b).scatter_reduce(
+            0, entry_scene, terms.depth, reduce="amax"
+        )
+        if state.check(deepest, step, cfg):
+            break
+        grad = planar_gradient(
+            pairs, rotations, positions, voxel_pair, points, voxel_depth_gradient(terms), m
+        )
+        grad = grad * volume_element
+        state.descend(grad[:, :2], grad[:, 2], beta, state.active[objects.scene], cfg)
+
+    return _result(scene, objects, state)
+
+
+def _repulse_autograd(scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor) -> RepulsionResult:
+    """:func:`repulse` with the graph of every step kept (∇V by autograd, create_graph)."""
     objects = FlatObjects.from_scene(scene, cfg.voxel_size)
     m = objects.sizes.shape[0]
     b = scene.num_scenes
     base_rotation = quaternion_to_matrix(scene.quaternions[objects.scene, objects.slot])
     base_position = scene.positions[objects.scene, objects.slot]
-    xy = base_position.new_zeros((m, 2))
-    yaw = base_position.new_zeros(m)
-    if differentiable:
-        xy, yaw = xy.requires_grad_(), yaw.requires_grad_()
-    active = torch.ones(b, dtype=torch.bool)
-    iterations = torch.zeros(b, dtype=torch.long)
-    converged = torch.zeros(b, dtype=torch.bool)
-    depth_now = base_position.new_zeros(b)
-    initial_depth = base_position.new_zeros(b)
+    state = _LoopState.start(m, b, base_position)
+    state.xy, state.yaw = state.xy.requires_grad_(), state.yaw.requires_grad_()
     volume_element = cfg.voxel_size**3
 
     for step in range(cfg.max_iterations + 1):
-        step_xy, step_yaw = (
-            (xy, yaw)
-            if differentiable
-            else (xy.detach().requires_grad_(), yaw.detach().requires_grad_())
-        )
-        rotations = yaw_matrix(step_yaw) @ base_rotation
-        positions = base_position + torch.nn.functional.pad(step_xy, (0, 1))
-        pairs = objects.candidate_pairs(positions, active)
+        rotations = yaw_matrix(state.yaw) @ base_rotation
+        positions = base_position + torch.nn.functional.pad(state.xy, (0, 1))
+        pairs = objects.candidate_pairs(positions, state.active)
         entries = PairEntries.expand(objects, pairs, rotations, positions)
         entries = entries.select(inside_entries(objects, entries, rotations, positions))
         depth = entry_depths(objects, entries, rotations, positions, cfg.distance)
@@ -180,45 +269,25 @@ def repulse(
         deepest = base_position.new_zeros(b).scatter_reduce(
             0, entry_scene, depth.detach(), reduce="amax"
         )
-        depth_now = torch.where(active, deepest, depth_now)
-        if step == 0:
-            initial_depth = depth_now.clone()
-        done = active & (depth_now <= cfg.tolerance)
-        converged |= done
-        active &= ~done
-        if step == cfg.max_iterations or not bool(active.any()):
+        if state.check(deepest, step, cfg):
             break
         potential = (depth * volume_element).sum()
         grad_xy, grad_yaw = torch.autograd.grad(
-            potential, (step_xy, step_yaw), create_graph=differentiable, allow_unused=True
+            potential, (state.xy, state.yaw), create_graph=True, allow_unused=True
         )
-        grad_xy = torch.zeros_like(xy) if grad_xy is None else grad_xy
-        grad_yaw = torch.zeros_like(yaw) if grad_yaw is None else grad_yaw
-        delta_xy = _clip_norm((1 + beta) * cfg.step_weight * grad_xy, cfg.max_translation_step)
-        delta_yaw = _clip_norm(
-            ((1 - beta) * cfg.step_weight * grad_yaw)[:, None], cfg.max_rotation_step
-        )[:, 0]
-        moving = active[objects.scene]
-        xy = xy - torch.where(moving[:, None], delta_xy, torch.zeros_like(delta_xy))
-        yaw = yaw - torch.where(moving, delta_yaw, torch.zeros_like(delta_yaw))
-        if not differentiable:
-            xy, yaw = xy.detach(), yaw.detach()
-        iterations += active.long()
+        grad_xy = torch.zeros_like(state.xy) if grad_xy is None else grad_xy
+        grad_yaw = torch.zeros_like(state.yaw) if grad_yaw is None else grad_yaw
+        state.descend(grad_xy, grad_yaw, beta, state.active[objects.scene], cfg)
 
-    return _result(scene, objects, xy, yaw, iterations, converged, depth_now, initial_depth)
+    return _result(scene, objects, state)
 
 
 def _result(
-    scene: SceneBatch,
-    objects: FlatObjects,
-    xy: Tensor,
-    yaw: Tensor,
-    iterations: Tensor,
-    converged: Tensor,
-    depth: Tensor,
-    initial_depth: Tensor,
+    scene: SceneBatch, objects: FlatObjects | ColumnObjects, state: _LoopState
 ) -> RepulsionResult:
+    """The result of the loop: offsets applied to the input poses (bit-identical if none)."""
     s, k = objects.scene, objects.slot
+    xy, yaw = state.xy, state.yaw
     displacement = scene.positions.new_zeros((*scene.mask.shape, 3))
     displacement = displacement.index_put((s, k), torch.cat((xy, yaw[:, None]), dim=-1))
     moved = (displacement != 0).any(-1)
@@ -228,10 +297,10 @@ def _result(
         positions=torch.where(moved[..., None], shifted, scene.positions),
         quaternions=torch.where(moved[..., None], turned, scene.quaternions),
         displacement=displacement,
-        iterations=iterations,
-        converged=converged,
-        max_depth=depth,
-        initial_max_depth=initial_depth,
+        iterations=state.iterations,
+        converged=state.converged,
+        max_depth=state.depth_now,
+        initial_max_depth=state.initial_depth,
     )
 
 

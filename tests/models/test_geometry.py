@@ -65,7 +65,8 @@ def normalized_radius(u: torch.Tensor, a: torch.Tensor, e: torch.Tensor) -> torc
 
 
 @settings(max_examples=200, deadline=None)
-@given(sizes, exponents, directions, st.floats(0.0, 3.0), st.floats(0.1, 10.0))
+# Lengths below 1 µm are left out: there the 1e-12 m clamp, not the shape, decides.
+@given(sizes, exponents, directions, st.just(0.0) | st.floats(1e-6, 3.0), st.floats(0.1, 10.0))
 def test_scale_law(
     size: tuple[float, ...],
     exps: tuple[float, ...],

@@ -7,9 +7,14 @@ import math
 import pytest
 import torch
 
-from sqpd.models.penetration import measure_penetration
+from sqpd.models.penetration import (
+    Distance,
+    measure_penetration,
+    penetration_potential,
+    potential_and_planar_gradient,
+)
 from sqpd.models.poses import quaternion_to_matrix, yaw_from_quaternion
-from sqpd.models.repulsion import Repulsion, RepulsionConfig, repulse
+from sqpd.models.repulsion import Repulsion, RepulsionConfig, _yaw_quaternion_product, repulse
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 from tests.models.test_penetration import BOX, CYLINDER, scene_of
@@ -186,3 +191,72 @@ def test_bad_config_raises_naming_the_setting() -> None:
     scene = scene_of([((0.05, 0.04, 0.03), BOX, (0.0, 0.0, 0.03), 0.0)])
     with pytest.raises(ValueError, match="balance"):
         repulse(scene, balance=torch.tensor(float("nan")))
+
+
+def _tilted(scene: SceneBatch, angle: float, seed: int) -> SceneBatch:
+    """``scene`` with about half its objects tilted by ``angle`` rad about a horizontal axis."""
+    gen = torch.Generator().manual_seed(seed)
+    b, n = scene.mask.shape
+    heading = torch.rand((b, n), generator=gen, dtype=F64) * 2 * math.pi
+    half = angle / 2
+    tilt = torch.stack(
+        (
+            torch.cos(heading) * math.sin(half),
+            torch.sin(heading) * math.sin(half),
+            torch.zeros((b, n), dtype=F64),
+            torch.full((b, n), math.cos(half), dtype=F64),
+        ),
+        dim=-1,
+    ).to(scene.dtype)
+    x1, y1, z1, w1 = scene.quaternions.unbind(-1)
+    x2, y2, z2, w2 = tilt.unbind(-1)
+    product = torch.stack(
+        (
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+        ),
+        dim=-1,
+    )
+    pick = torch.rand((b, n), generator=gen) < 0.5
+    quaternions = torch.where(pick[..., None], product, scene.quaternions)
+    return scene.with_poses(scene.positions, quaternions)
+
+
+@pytest.mark.parametrize("distance", ["normalized", "radial"])
+@pytest.mark.parametrize("tilt", [0.0, 0.3])
+def test_analytic_planar_gradient_matches_autograd(distance: Distance, tilt: float) -> None:
+    """The closed-form ∇V of the fast path against autograd of the dense potential (float64)."""
+    scene = random_scenes(12, SceneSpec(min_objects=2, max_objects=6), seed=5, dtype=F64)
+    if tilt:
+        scene = _tilted(scene, tilt, seed=1)
+    potential, gradient = potential_and_planar_gradient(scene, 0.005, distance)
+    xy = torch.zeros((*scene.mask.shape, 2), dtype=F64, requires_grad=True)
+    yaw = torch.zeros(scene.mask.shape, dtype=F64, requires_grad=True)
+    moved = scene.with_poses(
+        scene.positions + torch.nn.functional.pad(xy, (0, 1)),
+        _yaw_quaternion_product(yaw, scene.quaternions),
+    )
+    dense = penetration_potential(moved, 0.005, distance)
+    grad_xy, grad_yaw = torch.autograd.grad(dense.sum(), (xy, yaw))
+    expected = torch.cat((grad_xy, grad_yaw[..., None]), dim=-1)
+    assert (dense > 0).all()
+    assert torch.allclose(potential, dense.detach(), rtol=1e-12, atol=0)
+    assert torch.allclose(gradient, expected, rtol=0, atol=1e-9 * float(expected.abs().max()))
+
+
+@pytest.mark.parametrize("tilt", [0.0, 0.2])
+def test_fast_path_matches_the_autograd_path(tilt: float) -> None:
+    """differentiable=False (column culling, closed-form ∇V) against differentiable=True."""
+    scene = random_scenes(10, SceneSpec(min_objects=2, max_objects=5), seed=8, dtype=F64)
+    if tilt:
+        scene = _tilted(scene, tilt, seed=2)
+    config = RepulsionConfig(voxel_size=0.01)
+    fast = repulse(scene, config)
+    slow = repulse(scene, config, differentiable=True)
+    assert torch.equal(fast.iterations, slow.iterations)
+    assert torch.equal(fast.converged, slow.converged)
+    assert torch.allclose(fast.positions, slow.positions.detach(), atol=1e-9, rtol=0)
+    assert torch.allclose(fast.quaternions, slow.quaternions.detach(), atol=1e-9, rtol=0)
+    assert torch.allclose(fast.max_depth, slow.max_depth.detach(), atol=1e-12, rtol=0)
