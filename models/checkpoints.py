@@ -36,10 +36,14 @@ from torch import Tensor, nn
 
 from sqpd.models.dynamics_encoding import FrameAdapter
 from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
+from sqpd.models.nets.recognition import RecognitionConfig, RecognitionNetwork
+from sqpd.models.nets.segmentation import SegmentationConfig, SegmentationNetwork
 
 FORMAT = "sqpd-checkpoint"
 FORMAT_VERSION = 1
 DYNAMICS_KIND = "dynamics"
+SEGMENTATION_KIND = "segmentation"
+RECOGNITION_KIND = "recognition"
 
 
 def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
@@ -262,6 +266,71 @@ def load_dynamics(
     load_checkpoint(path, network, verify_hash=verify_hash)
     model = DynamicsModel(network, FrameAdapter.from_sidecar(sidecar.get("frame_adapter")))
     return model.to(device).eval()
+
+
+def save_point_network(
+    path: str | Path,
+    network: SegmentationNetwork | RecognitionNetwork,
+    *,
+    data_seed: int | None = None,
+    data_hash: str | None = None,
+    command: str | None = None,
+    metrics: Mapping[str, Any] | None = None,
+    extra: Mapping[str, Any] | None = None,
+) -> tuple[Path, Path]:
+    """Save a segmentation or recognition network (kind ``"segmentation"``/``"recognition"``;
+    the sidecar's architecture holds the class name and the nested config)."""
+    kind = SEGMENTATION_KIND if isinstance(network, SegmentationNetwork) else RECOGNITION_KIND
+    return save_checkpoint(
+        path,
+        network.state_dict(),
+        kind=kind,
+        architecture={"class": type(network).__name__, "config": network.config.to_dict()},
+        data_seed=data_seed,
+        data_hash=data_hash,
+        command=command,
+        metrics=metrics,
+        extra=extra,
+    )
+
+
+def _load_point_network(
+    path: str | Path, kind: str, device: torch.device | str, verify_hash: bool
+) -> SegmentationNetwork | RecognitionNetwork:
+    sidecar = read_sidecar(path)
+    if sidecar.get("kind") != kind:
+        raise ValueError(
+            f"{checkpoint_paths(path)[1]}: kind {sidecar.get('kind')!r} is not {kind!r}"
+        )
+    architecture = sidecar.get("architecture") or {}
+    config = architecture.get("config") or {}
+    network: SegmentationNetwork | RecognitionNetwork
+    if kind == SEGMENTATION_KIND and architecture.get("class") == "SegmentationNetwork":
+        network = SegmentationNetwork(SegmentationConfig.from_dict(config))
+    elif kind == RECOGNITION_KIND and architecture.get("class") == "RecognitionNetwork":
+        network = RecognitionNetwork(RecognitionConfig.from_dict(config))
+    else:
+        raise ValueError(f"unsupported {kind} architecture {architecture.get('class')!r}")
+    load_checkpoint(path, network, verify_hash=verify_hash)
+    return network.to(device).eval()
+
+
+def load_segmentation(
+    path: str | Path, device: torch.device | str = "cpu", verify_hash: bool = True
+) -> SegmentationNetwork:
+    """Rebuild a :class:`SegmentationNetwork` from its checkpoint, in eval mode on ``device``."""
+    network = _load_point_network(path, SEGMENTATION_KIND, device, verify_hash)
+    assert isinstance(network, SegmentationNetwork)
+    return network
+
+
+def load_recognition(
+    path: str | Path, device: torch.device | str = "cpu", verify_hash: bool = True
+) -> RecognitionNetwork:
+    """Rebuild a :class:`RecognitionNetwork` from its checkpoint, in eval mode on ``device``."""
+    network = _load_point_network(path, RECOGNITION_KIND, device, verify_hash)
+    assert isinstance(network, RecognitionNetwork)
+    return network
 
 
 def copy_checkpoint(

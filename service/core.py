@@ -403,17 +403,24 @@ class ModelCore:
         return ratio, depth
 
     def _before_after(
-        self, batch: SceneBatch, result: RepulsionResult
+        self, batch: SceneBatch, result: RepulsionResult, subset: Tensor | None = None
     ) -> tuple[list[list[float]], list[list[float]], list[list[float]], list[list[float]]]:
-        """Per-object penetration before and after repulsion, in one measurement call: the
-        scenes repulsion moved are measured again, the others keep their values."""
+        """Per-object penetration before and after repulsion, in one measurement call.
+
+        ``result`` is the repulsion of ``batch`` (or of ``batch.select(subset)``). Returns the
+        figures of every scene of ``batch`` before, and of the repulsed scenes after: the ones
+        repulsion moved are measured again, the others keep their values.
+        """
+        rows = torch.arange(batch.num_scenes) if subset is None else subset
+        repulsed = batch.select(rows).with_poses(result.positions, result.quaternions)
         moved = (result.displacement != 0).any(-1).any(-1).nonzero().flatten()
-        after = batch.with_poses(result.positions, result.quaternions).select(moved)
+        after = repulsed.select(moved)
         both = SceneBatch(*(torch.cat((getattr(batch, n), getattr(after, n))) for n in _FIELDS))
         ratio, depth = self._penetration(both)
         b = batch.num_scenes
         ratio0, depth0 = ratio[:b], depth[:b]
-        ratio1, depth1 = list(ratio0), list(depth0)
+        ratio1 = [ratio0[s] for s in rows.tolist()]
+        depth1 = [depth0[s] for s in rows.tolist()]
         for k, s in enumerate(moved.tolist()):
             ratio1[s], depth1[s] = ratio[b + k], depth[b + k]
         return ratio0, depth0, ratio1, depth1
@@ -535,18 +542,20 @@ class ModelCore:
                 batch, start, direction, torch.tensor(table_z, dtype=DTYPE)
             )
         predicted = batch.with_poses(positions.to(DTYPE), quaternions.to(DTYPE))
-        ratio_p, depth_p = self._penetration(predicted)
         predicted_poses = _poses(predicted.positions, predicted.quaternions, packed.counts)
         want = [s for s, flag in enumerate(repulsion) if flag]
         repulsed_poses: dict[int, list[Pose]] = {}
         infos: list[RepulsionInfo | None] = [None] * len(scenes)
         ratio_r: dict[int, list[float]] = {}
         depth_r: dict[int, list[float]] = {}
-        if want:
+        if not want:
+            ratio_p, depth_p = self._penetration(predicted)
+        else:
             index = torch.tensor(want, dtype=torch.long)
             sub = predicted.select(index)
             result = self._repulse(sub)
-            _, _, r_ratio, r_depth = self._before_after(sub, result)
+            # One measurement for the predicted scenes and the repulsed ones that moved.
+            ratio_p, depth_p, r_ratio, r_depth = self._before_after(predicted, result, index)
             sub_poses = _poses(
                 result.positions, result.quaternions, [packed.counts[s] for s in want]
             )
