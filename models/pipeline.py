@@ -2,6 +2,9 @@
 
 Used by the service and by the evaluation alike, so both measure the same thing. Frames: world
 (robot base) frame, metres, quaternions (x, y, z, w); ``table_z`` is the table top's height.
+
+:class:`RPipeline` is the recognition path in front of it: a scene cloud → segmentation →
+recognition → the recognised objects → :class:`GTPipeline`.
 """
 
 from __future__ import annotations
@@ -12,8 +15,12 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+from sqpd.models.geometry import EXPONENT_MAX, EXPONENT_MIN
 from sqpd.models.nets.dynamics import DynamicsModel
+from sqpd.models.nets.recognition import RecognitionNetwork
+from sqpd.models.nets.segmentation import SegmentationNetwork
 from sqpd.models.penetration import PenetrationReport, measure_penetration
+from sqpd.models.poses import yaw_from_quaternion
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.scene import SceneBatch
 
@@ -120,3 +127,147 @@ class GTPipeline:
             steps.append(step)
             current = step.final
         return steps
+
+
+class RPipeline:
+    """Scene clouds → recognised superquadrics → (via :class:`GTPipeline`) predicted poses.
+
+    ``recognize`` segments each cloud (arg-max object slot per point), keeps the slots with at
+    least ``min_points`` points, resamples each kept object's points to ``recognition_points``
+    (a generator seeded with ``seed`` on every call, so the answer is reproducible) and
+    recognises one superquadric per object. The objects are then stood upright on the table,
+    as the GT path assumes: only the **yaw** of the recognised quaternion is kept (roll and
+    pitch are dropped, sizes are not permuted between axes) and the centre's height is set to
+    ``z = table_z + a3`` (the object rests on the table); x and y are the recognised ones.
+
+    Args:
+        segmentation: the segmentation network (K object slots).
+        recognition: the recognition network.
+        gt: the GT pipeline run on the recognised scene (its behaviour is unchanged).
+        min_points: drop segmented objects with fewer points.
+        recognition_points: points per object fed to the recognition network.
+        seed: seed of the resampling.
+    """
+
+    def __init__(
+        self,
+        segmentation: SegmentationNetwork,
+        recognition: RecognitionNetwork,
+        gt: GTPipeline,
+        min_points: int = 50,
+        recognition_points: int = 512,
+        seed: int = 0,
+    ) -> None:
+        if min_points < 1 or recognition_points < 1:
+            raise ValueError("min_points and recognition_points must be >= 1")
+        self.segmentation = segmentation.eval()
+        self.recognition = recognition.eval()
+        self.gt = gt
+        self.min_points = min_points
+        self.recognition_points = recognition_points
+        self.seed = seed
+
+    def _device(self, network: torch.nn.Module) -> torch.device:
+        return next(network.parameters()).device
+
+    def recognize(
+        self, clouds: Tensor, table_z: Tensor | float, mask: Tensor | None = None
+    ) -> SceneBatch:
+        """Recognise the objects of B scene clouds.
+
+        Args:
+            clouds: (B, P, 3) scene points, world frame, metres, table points removed.
+            table_z: (B,) or one table-top height, metres.
+            mask: optional (B, P) bool, True for real points (padding is ignored).
+
+        Returns:
+            A float64 :class:`SceneBatch` of (B, K) slots (K = the segmentation's slots), the
+            recognised objects first in slot order, the rest masked out (padded with a 1 cm
+            sphere-like placeholder at the origin). Objects are upright (yaw only) and rest on
+            the table (see the class docstring).
+        """
+        if clouds.ndim != 3 or clouds.shape[-1] != 3:
+            raise ValueError(f"clouds must have shape (B, P, 3), got {tuple(clouds.shape)}")
+        b, p = clouds.shape[:2]
+        if mask is None:
+            mask = torch.ones(b, p, dtype=torch.bool, device=clouds.device)
+        elif mask.shape != (b, p) or mask.dtype != torch.bool:
+            raise ValueError(f"mask must be a bool tensor of shape ({b}, {p})")
+        table = torch.as_tensor(table_z, dtype=torch.float64).cpu().reshape(-1).expand(b)
+        seg_device = self._device(self.segmentation)
+        with torch.no_grad():
+            probabilities = self.segmentation(
+                clouds.to(seg_device, torch.float32), mask.to(seg_device)
+            )
+        labels = probabilities.argmax(-1).cpu().masked_fill(~mask.cpu(), -1)
+        k = probabilities.shape[-1]
+        cpu_clouds = clouds.detach().to("cpu", torch.float32)
+        generator = torch.Generator().manual_seed(self.seed)
+        objects: list[Tensor] = []
+        where: list[tuple[int, int]] = []
+        for scene in range(b):
+            slot = 0
+            for channel in range(k):
+                points = cpu_clouds[scene][labels[scene] == channel]
+                if len(points) < self.min_points:
+                    continue
+                n = len(points)
+                order = torch.randperm(n, generator=generator)
+                take = order[torch.arange(self.recognition_points) % n]
+                objects.append(points[take])
+                where.append((scene, slot))
+                slot += 1
+        sizes = torch.full((b, k, 3), 0.01, dtype=torch.float64)
+        exponents = torch.ones(b, k, 2, dtype=torch.float64)
+        positions = torch.zeros(b, k, 3, dtype=torch.float64)
+        quaternions = torch.zeros(b, k, 4, dtype=torch.float64)
+        quaternions[..., 3] = 1.0
+        scene_mask = torch.zeros(b, k, dtype=torch.bool)
+        if objects:
+            rec_device = self._device(self.recognition)
+            with torch.no_grad():
+                out = self.recognition(torch.stack(objects).to(rec_device))
+            rows = torch.tensor([w[0] for w in where])
+            cols = torch.tensor([w[1] for w in where])
+            size = out.size.double().cpu()
+            yaw = yaw_from_quaternion(out.quaternion.double().cpu())
+            upright = torch.zeros(len(objects), 4, dtype=torch.float64)
+            upright[:, 2], upright[:, 3] = torch.sin(yaw / 2), torch.cos(yaw / 2)
+            position = out.position.double().cpu().clone()
+            position[:, 2] = table[rows] + size[:, 2]
+            sizes[rows, cols] = size
+            exponents[rows, cols] = out.exponents.double().cpu().clamp(EXPONENT_MIN, EXPONENT_MAX)
+            positions[rows, cols] = position
+            quaternions[rows, cols] = upright
+            scene_mask[rows, cols] = True
+        return SceneBatch(sizes, exponents, positions, quaternions, scene_mask)
+
+    def predict(
+        self,
+        clouds: Tensor,
+        push_start: Tensor,
+        push_direction: Tensor,
+        table_z: Tensor | float,
+        use_repulsion: bool = True,
+        mask: Tensor | None = None,
+    ) -> GTPrediction:
+        """Recognise B scenes (:meth:`recognize`), then one push each via the GT pipeline.
+
+        Args:
+            clouds: (B, P, 3) scene points, world frame, metres (table removed).
+            push_start: (B, 3) pusher start, metres. push_direction: (B, 3) direction.
+            table_z: (B,) or one table-top height, metres.
+            use_repulsion: run the repulsion module on the network's prediction.
+            mask: optional (B, P) bool of the real points.
+
+        Raises:
+            ValueError: no object was recognised in any of the B scenes (a scene without
+                objects is fine as long as another scene of the batch has one).
+        """
+        scene = self.recognize(clouds, table_z, mask)
+        if not bool(scene.mask.any()):
+            raise ValueError(
+                f"no object recognised in any scene (each object needs >= {self.min_points} "
+                "segmented points)"
+            )
+        return self.gt.predict(scene, push_start, push_direction, table_z, use_repulsion)
