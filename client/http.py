@@ -33,6 +33,7 @@ from sqpd.client._common import (
     encode_request,
     parse_response,
 )
+from sqpd.client._operations import Objects, SyncOperations
 from sqpd.client.schema import (
     ModelsResponse,
     Operation,
@@ -44,7 +45,6 @@ from sqpd.client.schema import (
     RepulseResponse,
     RolloutRequest,
     RolloutResponse,
-    SceneObject,
     WireModel,
 )
 
@@ -52,7 +52,6 @@ __all__ = ["RETRY_CODES", "AsyncSqpdClient", "RetryPolicy", "SqpdClient", "SqpdE
 
 R = TypeVar("R", bound=WireModel)
 Media = Literal["msgpack", "json"]
-Objects = Sequence[SceneObject | Mapping[str, Any]]
 #: Connection-level errors worth retrying. A read timeout is not retried: the request arrived
 #: and the service may still be computing; waiting again would multiply the timeout.
 _RETRY_TRANSPORT = (
@@ -117,7 +116,7 @@ class _Base:
         return SqpdError(None, code, f"{type(exc).__name__}: {exc}", attempts=attempt + 1)
 
 
-class SqpdClient(_Base):
+class SqpdClient(_Base, SyncOperations):
     """Synchronous HTTP client (``httpx.Client``); use it as a context manager or ``close()``.
 
     Args:
@@ -190,67 +189,6 @@ class SqpdClient(_Base):
     ) -> R:
         built = build_request(operation, request, fields, self.validate)
         return self._send("POST", f"/v1/{operation}", encode_request(built, self.media), model)
-
-    def predict(
-        self,
-        request: PredictRequest | Mapping[str, Any] | None = None,
-        *,
-        objects: Objects | None = None,
-        point_cloud: Any = None,
-        push: Any = None,
-        table_z: float | None = None,
-        repulsion: bool | None = None,
-    ) -> PredictResponse:
-        """Poses after one push (``POST /v1/predict``).
-
-        Args:
-            request: a :class:`PredictRequest` (or its dict); or the keyword fields:
-            objects: the scene's superquadrics and poses (GT path), or
-            point_cloud: (N, 3) float array, metres, request frame (R path);
-            push: a :class:`Push`, its dict, or ``(start, direction)``: start (3,) metres,
-                direction (3,) in the table plane; it travels 0.10 m;
-            table_z: table-top height, metres (the service's default when None);
-            repulsion: repulse the prediction (the service's default, on, when None).
-        """
-        fields = {"objects": objects, "point_cloud": point_cloud, "push": push,
-                  "table_z": table_z, "repulsion": repulsion}  # fmt: skip
-        return self._op("predict", request, fields, PredictResponse)
-
-    def repulse(
-        self,
-        request: RepulseRequest | Mapping[str, Any] | None = None,
-        *,
-        objects: Objects | None = None,
-    ) -> RepulseResponse:
-        """Push penetrating objects apart (``POST /v1/repulse``); poses in metres, (x, y, z, w)."""
-        return self._op("repulse", request, {"objects": objects}, RepulseResponse)
-
-    def recognize(
-        self,
-        request: RecognizeRequest | Mapping[str, Any] | None = None,
-        *,
-        point_cloud: Any = None,
-        table_z: float | None = None,
-    ) -> RecognizeResponse:
-        """Superquadrics and poses in a point cloud ((N, 3) metres) (``POST /v1/recognize``)."""
-        fields = {"point_cloud": point_cloud, "table_z": table_z}
-        return self._op("recognize", request, fields, RecognizeResponse)
-
-    def rollout(
-        self,
-        request: RolloutRequest | Mapping[str, Any] | None = None,
-        *,
-        objects: Objects | None = None,
-        point_cloud: Any = None,
-        pushes: Sequence[Any] | None = None,
-        table_z: float | None = None,
-        repulsion: bool | None = None,
-    ) -> RolloutResponse:
-        """Chained predictions, one step per push (``POST /v1/rollout``); fields as
-        :meth:`predict`, ``pushes`` a list of pushes in order."""
-        fields = {"objects": objects, "point_cloud": point_cloud, "pushes": pushes,
-                  "table_z": table_z, "repulsion": repulsion}  # fmt: skip
-        return self._op("rollout", request, fields, RolloutResponse)
 
     def models(self) -> ModelsResponse:
         """Every model of the service (``GET /v1/models``): name, version, metrics, shapes."""

@@ -35,19 +35,13 @@ from sqpd.client._common import (
     encode_request,
     parse_response,
 )
+from sqpd.client._operations import SyncOperations
 from sqpd.client.schema import (
     ErrorBody,
     ModelsResponse,
     Operation,
     PredictRequest,
     PredictResponse,
-    RecognizeRequest,
-    RecognizeResponse,
-    RepulseRequest,
-    RepulseResponse,
-    RolloutRequest,
-    RolloutResponse,
-    SceneObject,
     WireModel,
 )
 
@@ -55,7 +49,6 @@ __all__ = ["DEFAULT_PREFIX", "Subscription", "ZenohClient", "open_session"]
 
 DEFAULT_PREFIX = "sqpd/v1"
 R = TypeVar("R", bound=WireModel)
-Objects = Sequence[SceneObject | Mapping[str, Any]]
 PredictionCallback = Callable[[str, "PredictResponse | SqpdError"], None]
 
 
@@ -109,7 +102,7 @@ class Subscription:
         self.close()
 
 
-class ZenohClient:
+class ZenohClient(SyncOperations):
     """The sqpd operations over Zenoh queryables, plus the stream mode.
 
     Args:
@@ -210,56 +203,6 @@ class ZenohClient:
     ) -> R:
         built = build_request(operation, request, fields, self.validate)
         return self._query(operation, encode_request(built, codec.MSGPACK), model)
-
-    def predict(
-        self,
-        request: PredictRequest | Mapping[str, Any] | None = None,
-        *,
-        objects: Objects | None = None,
-        point_cloud: Any = None,
-        push: Any = None,
-        table_z: float | None = None,
-        repulsion: bool | None = None,
-    ) -> PredictResponse:
-        """Poses after one push; arguments as :meth:`sqpd.client.http.SqpdClient.predict`."""
-        fields = {"objects": objects, "point_cloud": point_cloud, "push": push,
-                  "table_z": table_z, "repulsion": repulsion}  # fmt: skip
-        return self._op("predict", request, fields, PredictResponse)
-
-    def repulse(
-        self,
-        request: RepulseRequest | Mapping[str, Any] | None = None,
-        *,
-        objects: Objects | None = None,
-    ) -> RepulseResponse:
-        """Push penetrating objects apart; poses in metres, quaternions (x, y, z, w)."""
-        return self._op("repulse", request, {"objects": objects}, RepulseResponse)
-
-    def recognize(
-        self,
-        request: RecognizeRequest | Mapping[str, Any] | None = None,
-        *,
-        point_cloud: Any = None,
-        table_z: float | None = None,
-    ) -> RecognizeResponse:
-        """Superquadrics and poses in a point cloud ((N, 3) metres)."""
-        fields = {"point_cloud": point_cloud, "table_z": table_z}
-        return self._op("recognize", request, fields, RecognizeResponse)
-
-    def rollout(
-        self,
-        request: RolloutRequest | Mapping[str, Any] | None = None,
-        *,
-        objects: Objects | None = None,
-        point_cloud: Any = None,
-        pushes: Sequence[Any] | None = None,
-        table_z: float | None = None,
-        repulsion: bool | None = None,
-    ) -> RolloutResponse:
-        """Chained predictions, one step per push."""
-        fields = {"objects": objects, "point_cloud": point_cloud, "pushes": pushes,
-                  "table_z": table_z, "repulsion": repulsion}  # fmt: skip
-        return self._op("rollout", request, fields, RolloutResponse)
 
     def models(self) -> ModelsResponse:
         """The service's models. The Zenoh server declares no models queryable, so this asks

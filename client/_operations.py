@@ -1,0 +1,97 @@
+"""The four operations of the synchronous clients, written once over a transport's ``_op``.
+
+``SqpdClient`` (HTTP) and ``ZenohClient`` inherit them; each supplies ``_op(operation, request,
+fields, response_model)``. Units: metres, radians, quaternions (x, y, z, w), request frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any, TypeVar
+
+from sqpd.client.schema import (
+    Operation,
+    PredictRequest,
+    PredictResponse,
+    RecognizeRequest,
+    RecognizeResponse,
+    RepulseRequest,
+    RepulseResponse,
+    RolloutRequest,
+    RolloutResponse,
+    SceneObject,
+    WireModel,
+)
+
+R = TypeVar("R", bound=WireModel)
+Objects = Sequence[SceneObject | Mapping[str, Any]]
+
+
+class SyncOperations:
+    """predict, repulse, recognize and rollout over ``self._op``."""
+
+    def _op(
+        self, operation: Operation, request: Any, fields: Mapping[str, Any], model: type[R]
+    ) -> R:
+        raise NotImplementedError
+
+    def predict(
+        self,
+        request: PredictRequest | Mapping[str, Any] | None = None,
+        *,
+        objects: Objects | None = None,
+        point_cloud: Any = None,
+        push: Any = None,
+        table_z: float | None = None,
+        repulsion: bool | None = None,
+    ) -> PredictResponse:
+        """Poses after one push (``POST /v1/predict``).
+
+        Args:
+            request: a :class:`PredictRequest` (or its dict); or the keyword fields:
+            objects: the scene's superquadrics and poses (GT path), or
+            point_cloud: (N, 3) float array, metres, request frame (R path);
+            push: a :class:`Push`, its dict, or ``(start, direction)``: start (3,) metres,
+                direction (3,) in the table plane; it travels 0.10 m;
+            table_z: table-top height, metres (the service's default when None);
+            repulsion: repulse the prediction (the service's default, on, when None).
+        """
+        fields = {"objects": objects, "point_cloud": point_cloud, "push": push,
+                  "table_z": table_z, "repulsion": repulsion}  # fmt: skip
+        return self._op("predict", request, fields, PredictResponse)
+
+    def repulse(
+        self,
+        request: RepulseRequest | Mapping[str, Any] | None = None,
+        *,
+        objects: Objects | None = None,
+    ) -> RepulseResponse:
+        """Push penetrating objects apart (``POST /v1/repulse``); poses in metres, (x, y, z, w)."""
+        return self._op("repulse", request, {"objects": objects}, RepulseResponse)
+
+    def recognize(
+        self,
+        request: RecognizeRequest | Mapping[str, Any] | None = None,
+        *,
+        point_cloud: Any = None,
+        table_z: float | None = None,
+    ) -> RecognizeResponse:
+        """Superquadrics and poses in a point cloud ((N, 3) metres) (``POST /v1/recognize``)."""
+        fields = {"point_cloud": point_cloud, "table_z": table_z}
+        return self._op("recognize", request, fields, RecognizeResponse)
+
+    def rollout(
+        self,
+        request: RolloutRequest | Mapping[str, Any] | None = None,
+        *,
+        objects: Objects | None = None,
+        point_cloud: Any = None,
+        pushes: Sequence[Any] | None = None,
+        table_z: float | None = None,
+        repulsion: bool | None = None,
+    ) -> RolloutResponse:
+        """Chained predictions, one step per push (``POST /v1/rollout``); fields as
+        :meth:`predict`, ``pushes`` a list of pushes in order."""
+        fields = {"objects": objects, "point_cloud": point_cloud, "pushes": pushes,
+                  "table_z": table_z, "repulsion": repulsion}  # fmt: skip
+        return self._op("rollout", request, fields, RolloutResponse)
