@@ -1,10 +1,11 @@
 """``sqpd eval``: the thesis's GT-path evaluation (Table 4.1) on our test split.
 
 Rows, each by object count 2, 3, 4 and Total (scenes with one object are left out, as in the
-thesis): the bundled dynamics network without and with repulsion; optionally the imported
-official network without and with repulsion; and, for scale, "no motion" (every object left
-where it was). Metrics: position error (cm, xy), orientation error (degrees, modulo each box's
-symmetry, over boxes) and penetration ratio (%, 2 mm voxels). Writes Markdown and JSON.
+thesis): the bundled dynamics network without and with repulsion, and with MuJoCo
+depenetration instead of repulsion; optionally the imported official network without and with
+repulsion; and, for scale, "no motion" (every object left where it was). Metrics: position
+error (cm, xy), orientation error (degrees, modulo each box's symmetry, over boxes) and
+penetration ratio (%, 2 mm voxels). Writes Markdown and JSON.
 """
 
 from __future__ import annotations
@@ -95,14 +96,30 @@ def _cat(parts: list[SceneBatch]) -> SceneBatch:
     )
 
 
+def mujoco_rows(predicted: SceneBatch, table_z: float) -> SceneBatch:
+    """``predicted`` depenetrated scene by scene in MuJoCo (:mod:`sqpd.models.postprocess`)."""
+    from sqpd.models.postprocess import mujoco_depenetrate
+
+    positions, quaternions = predicted.positions.clone(), predicted.quaternions.clone()
+    for b in range(predicted.num_scenes):
+        result = mujoco_depenetrate(predicted.select(slice(b, b + 1)), table_z=table_z)
+        positions[b], quaternions[b] = result.positions, result.quaternions
+    return predicted.with_poses(positions, quaternions)
+
+
 def evaluate_gt_path(
     data: str | Path,
     dynamics: str | Path,
     repulsion: RepulsionConfig,
     official: str | Path | None = None,
     limit: int | None = None,
+    mujoco: bool = True,
 ) -> dict[str, Any]:
-    """Run the GT-path evaluation; returns the tables (Markdown and JSON) and provenance."""
+    """Run the GT-path evaluation; returns the tables (Markdown and JSON) and provenance.
+
+    ``mujoco`` adds the row of a user's obvious alternative to repulsion: the network's
+    prediction loaded into MuJoCo and stepped until no two objects penetrate deeper than 0.5 mm.
+    """
     test = load_test_scenes(data, limit=limit)
     counts = test.object_counts
     rows: dict[str, dict[str, Tensor]] = {
@@ -117,6 +134,12 @@ def evaluate_gt_path(
         timings[name] = time.perf_counter() - start
         rows[f"{name} w/o repulsion"] = per_scene_metrics(predicted, test.after)
         rows[f"{name} with repulsion"] = per_scene_metrics(repulsed, test.after)
+        if name == "ours" and mujoco:
+            start = time.perf_counter()
+            rows["ours + MuJoCo depenetration"] = per_scene_metrics(
+                mujoco_rows(predicted, TABLE_Z), test.after
+            )
+            timings["mujoco"] = time.perf_counter() - start
     tables = [metrics.aggregate_by_object_count(v, counts) for v in rows.values()]
     methods = list(rows)
     return {

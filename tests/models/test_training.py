@@ -90,7 +90,9 @@ def test_evaluation_writes_the_table_4_1_layout(
     assert "| Total | no motion |" in text
     assert "ours with repulsion" in text
     rows = json.loads((tmp_path / "EVALUATION.json").read_text())["rows"]
-    assert {r["method"] for r in rows} == {"no motion", "ours w/o repulsion", "ours with repulsion"}
+    methods = {r["method"] for r in rows}
+    assert methods == {"no motion", "ours w/o repulsion", "ours with repulsion",
+                       "ours + MuJoCo depenetration"}  # fmt: skip
 
 
 def test_bad_training_settings_fail_clearly(tmp_path: Path) -> None:
