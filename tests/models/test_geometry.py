@@ -65,8 +65,9 @@ def normalized_radius(u: torch.Tensor, a: torch.Tensor, e: torch.Tensor) -> torc
 
 
 @settings(max_examples=200, deadline=None)
-# Lengths below 1 µm are left out: there the 1e-12 m clamp, not the shape, decides.
-@given(sizes, exponents, directions, st.just(0.0) | st.floats(1e-6, 3.0), st.floats(0.1, 10.0))
+# Lengths below 1e-3·max(a) (tens of µm) are left out: there the 1e-12 m clamp on the zero
+# coordinates tilts the ray enough to matter at the 1e-6 tolerance; the centre itself is kept.
+@given(sizes, exponents, directions, st.just(0.0) | st.floats(1e-3, 3.0), st.floats(0.1, 10.0))
 def test_scale_law(
     size: tuple[float, ...],
     exps: tuple[float, ...],
@@ -82,8 +83,8 @@ def test_scale_law(
     a, e = t64(size), t64(exps)
     x = t64(direction) * length * float(a.max())
     scaled = radial_distance(k * x, k * a, e)
-    # Tolerance: coordinates are clamped to 1e-12 m (absolute, so it does not scale with k). Near
-    # the centre that tilts the ray by up to 1e-12 / |x|, a relative error ~1e-8 at |x| = 0.1 µm.
+    # Tolerance: coordinates are clamped to 1e-12 m (absolute, so it does not scale with k); it
+    # tilts the ray by up to 1e-12 / |x|, far below 1e-6 relative at |x| ≥ 10 µm.
     assert float(scaled) == pytest.approx(k * float(radial_distance(x, a, e)), rel=1e-6, abs=1e-9)
     if min(abs(c) for c in direction) > 1e-3:
         scaled = normalized_distance(k * x, k * a, e)
