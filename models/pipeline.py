@@ -143,7 +143,8 @@ class RPipeline:
     Args:
         segmentation: the segmentation network (K object slots).
         recognition: the recognition network.
-        gt: the GT pipeline run on the recognised scene (its behaviour is unchanged).
+        gt: the GT pipeline run on the recognised scene (its behaviour is unchanged); None for
+            recognition only (``predict`` then raises).
         min_points: drop segmented objects with fewer points.
         recognition_points: points per object fed to the recognition network.
         seed: seed of the resampling.
@@ -153,7 +154,7 @@ class RPipeline:
         self,
         segmentation: SegmentationNetwork,
         recognition: RecognitionNetwork,
-        gt: GTPipeline,
+        gt: GTPipeline | None,
         min_points: int = 50,
         recognition_points: int = 512,
         seed: int = 0,
@@ -173,7 +174,13 @@ class RPipeline:
     def recognize(
         self, clouds: Tensor, table_z: Tensor | float, mask: Tensor | None = None
     ) -> SceneBatch:
-        """Recognise the objects of B scene clouds.
+        """Recognise the objects of B scene clouds (see :meth:`recognize_with_counts`)."""
+        return self.recognize_with_counts(clouds, table_z, mask)[0]
+
+    def recognize_with_counts(
+        self, clouds: Tensor, table_z: Tensor | float, mask: Tensor | None = None
+    ) -> tuple[SceneBatch, Tensor]:
+        """Recognise the objects of B scene clouds, and count each object's points.
 
         Args:
             clouds: (B, P, 3) scene points, world frame, metres, table points removed.
@@ -183,8 +190,9 @@ class RPipeline:
         Returns:
             A float64 :class:`SceneBatch` of (B, K) slots (K = the segmentation's slots), the
             recognised objects first in slot order, the rest masked out (padded with a 1 cm
-            sphere-like placeholder at the origin). Objects are upright (yaw only) and rest on
-            the table (see the class docstring).
+            sphere-like placeholder at the origin), and (B, K) long, the points segmented to
+            each kept object (0 for padding). Objects are upright (yaw only) and rest on the
+            table (see the class docstring).
         """
         if clouds.ndim != 3 or clouds.shape[-1] != 3:
             raise ValueError(f"clouds must have shape (B, P, 3), got {tuple(clouds.shape)}")
@@ -205,6 +213,7 @@ class RPipeline:
         generator = torch.Generator().manual_seed(self.seed)
         objects: list[Tensor] = []
         where: list[tuple[int, int]] = []
+        counts = torch.zeros(b, k, dtype=torch.long)
         for scene in range(b):
             slot = 0
             for channel in range(k):
@@ -216,6 +225,7 @@ class RPipeline:
                 take = order[torch.arange(self.recognition_points) % n]
                 objects.append(points[take])
                 where.append((scene, slot))
+                counts[scene, slot] = n
                 slot += 1
         sizes = torch.full((b, k, 3), 0.01, dtype=torch.float64)
         exponents = torch.ones(b, k, 2, dtype=torch.float64)
@@ -240,7 +250,7 @@ class RPipeline:
             positions[rows, cols] = position
             quaternions[rows, cols] = upright
             scene_mask[rows, cols] = True
-        return SceneBatch(sizes, exponents, positions, quaternions, scene_mask)
+        return SceneBatch(sizes, exponents, positions, quaternions, scene_mask), counts
 
     def predict(
         self,
@@ -270,4 +280,6 @@ class RPipeline:
                 f"no object recognised in any scene (each object needs >= {self.min_points} "
                 "segmented points)"
             )
+        if self.gt is None:
+            raise ValueError("this RPipeline was built without a GT pipeline (no dynamics)")
         return self.gt.predict(scene, push_start, push_direction, table_z, use_repulsion)

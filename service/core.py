@@ -286,12 +286,15 @@ class ModelCore:
         """
         from sqpd.service.loading import find_models
 
-        dynamics, config, missing = find_models(models_dir, repulsion or RepulsionConfig())
+        dynamics, recognition, config, missing = find_models(
+            models_dir, repulsion or RepulsionConfig()
+        )
         return cls(
             config,
             measure_voxel_size=measure_voxel_size,
             table_z=table_z,
             dynamics=dynamics,
+            recognition=recognition,
             missing=missing,
         )
 

@@ -8,17 +8,26 @@ official one) and ``repulsion`` (the learned balance β). Without a folder, the 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
+import torch
 from torch import Tensor
 
 from sqpd.client.schema import ModelInfo
-from sqpd.models.checkpoints import load_dynamics, read_sidecar
+from sqpd.models.checkpoints import (
+    load_dynamics,
+    load_recognition,
+    load_segmentation,
+    read_sidecar,
+)
 from sqpd.models.nets.dynamics import DynamicsModel as DynamicsNetworkModel
+from sqpd.models.pipeline import RPipeline
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
 from sqpd.models.train_repulsion import load_repulsion_config
+from sqpd.service.core import RecognizedScene
 
 BUNDLED = Path(__file__).resolve().parent.parent / "models" / "weights"
 
@@ -71,14 +80,81 @@ class CheckpointDynamics:
         self.model.warm_up()
 
 
+def _info(
+    name: str, path: Path, inputs: dict[str, list[int | str]], outputs: dict[str, list[int | str]]
+) -> ModelInfo:
+    sidecar = read_sidecar(path)
+    tensors = sidecar.get("tensors", {})
+    return ModelInfo(
+        name=name,
+        loaded=True,
+        version=str(tensors.get("sha256", ""))[:12] or None,
+        architecture=f"{sidecar['architecture']['class']} ({tensors.get('parameters', '?')} "
+        "parameters)",
+        training_data_hash=(sidecar.get("data") or {}).get("hash"),
+        metrics=_numbers(sidecar.get("metrics") or {}),
+        input_shapes=inputs,
+        output_shapes=outputs,
+    )
+
+
+class CheckpointRecognition:
+    """Segmentation + recognition checkpoints, as the model core's ``RecognitionModel``.
+
+    Clouds of different sizes are padded into one batch with a mask; each cloud's objects are
+    the segments with at least 50 points, recognised and stood upright on the table (see
+    :class:`~sqpd.models.pipeline.RPipeline`).
+    """
+
+    def __init__(self, segmentation: Path, recognition: Path) -> None:
+        self.pipeline = RPipeline(load_segmentation(segmentation), load_recognition(recognition),
+                                  None)  # fmt: skip
+        self.infos = [
+            _info("segmentation", segmentation, {"points": ["B", "P", 3]},
+                  {"probabilities": ["B", "P", "K"]}),
+            _info("recognition", recognition, {"points": ["K", 512, 3]},
+                  {"size": ["K", 3], "exponents": ["K", 2], "position": ["K", 3],
+                   "quaternion": ["K", 4]}),
+        ]  # fmt: skip
+
+    def recognize(self, clouds: Sequence[Tensor], table_z: Tensor) -> list[RecognizedScene]:
+        longest = max(len(c) for c in clouds)
+        batch = torch.zeros(len(clouds), longest, 3)
+        mask = torch.zeros(len(clouds), longest, dtype=torch.bool)
+        for b, cloud in enumerate(clouds):
+            batch[b, : len(cloud)] = cloud
+            mask[b, : len(cloud)] = True
+        scene, counts = self.pipeline.recognize_with_counts(batch, table_z.double(), mask)
+        out = []
+        for b in range(len(clouds)):
+            keep = scene.mask[b]
+            out.append(
+                RecognizedScene(
+                    sizes=scene.sizes[b][keep].float(),
+                    exponents=scene.exponents[b][keep].float(),
+                    positions=scene.positions[b][keep].float(),
+                    quaternions=scene.quaternions[b][keep].float(),
+                    num_points=counts[b][keep],
+                )
+            )
+        return out
+
+    def warm_up(self) -> None:
+        cloud = torch.rand(256, 3) * 0.1
+        self.recognize([cloud], torch.zeros(1))
+
+
 def find_models(
     models_dir: Path | None, repulsion: RepulsionConfig
-) -> tuple[CheckpointDynamics | None, RepulsionConfig, dict[str, str]]:
+) -> tuple[
+    CheckpointDynamics | None, CheckpointRecognition | None, RepulsionConfig, dict[str, str]
+]:
     """Load what ``models_dir`` (or the bundled folder) holds.
 
     Returns:
-        The dynamics model or None, the repulsion settings (β from a ``repulsion`` checkpoint
-        when there is one), and why each absent model is absent.
+        The dynamics model or None, the recognition model (segmentation + recognition) or None,
+        the repulsion settings (β from a ``repulsion`` checkpoint when there is one), and why
+        each absent model is absent.
     """
     folder = models_dir if models_dir is not None else BUNDLED
     if models_dir is not None and not models_dir.is_dir():
@@ -92,7 +168,11 @@ def find_models(
     if (folder / "repulsion.json").exists():
         learned = load_repulsion_config(folder / "repulsion")
         repulsion = replace(repulsion, balance=learned.balance)
-    missing["recognition"] = (
-        "the segmentation and recognition networks are not trained yet (R path unavailable)"
-    )
-    return dynamics, repulsion, missing
+    recognition = None
+    if (folder / "segmentation.json").exists() and (folder / "recognition.json").exists():
+        recognition = CheckpointRecognition(folder / "segmentation", folder / "recognition")
+    else:
+        missing["recognition"] = (
+            f"no segmentation.json and recognition.json in {folder} (R path unavailable)"
+        )
+    return dynamics, recognition, repulsion, missing

@@ -66,7 +66,7 @@ def test_predict_matches_the_pipeline_on_the_same_checkpoint(service: ServicePro
         status_m, answer_m = post(client, f"{service.url}/v1/predict", body, codec.MSGPACK)
     assert status == 200, answer
     assert status_m == 200, answer_m
-    _, repulsion, _ = find_models(None, repulsion_config(Settings().repulsion))
+    _, _, repulsion, _ = find_models(None, repulsion_config(Settings().repulsion))
     pipeline = GTPipeline(load_dynamics(BUNDLED / "dynamics"), repulsion)
     scene = _scene(objects)
     step = pipeline.predict(scene, torch.tensor([PUSH["start"]]), torch.tensor([PUSH["direction"]]),

@@ -1,0 +1,97 @@
+"""The R path through the real service: recognize and predict from a point cloud.
+
+The segmentation and recognition checkpoints here are real files written by the project's
+checkpoint code, but their networks are untrained (small presets, seeded): the test checks the
+plumbing and the contract (shapes, units, bounds, counts), not the recognition's accuracy.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import torch
+
+from sqpd.client import codec
+from sqpd.client.schema import EXPONENT_MAX, EXPONENT_MIN
+from sqpd.models.checkpoints import save_point_network
+from sqpd.models.nets.recognition import RecognitionConfig, RecognitionNetwork
+from sqpd.models.nets.segmentation import SegmentationConfig, SegmentationNetwork
+from sqpd.service.loading import BUNDLED
+from sqpd.service.settings import Settings
+from tests.service.helpers import ServiceProcess, free_port, post
+
+pytestmark = pytest.mark.skipif(
+    not (BUNDLED / "dynamics.json").exists(), reason="no bundled dynamics checkpoint"
+)
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]:
+    folder: Path = tmp_path_factory.mktemp("r-path-models")
+    for name in ("dynamics.json", "dynamics.safetensors"):
+        shutil.copy(BUNDLED / name, folder / name)
+    torch.manual_seed(0)
+    save_point_network(folder / "segmentation", SegmentationNetwork(SegmentationConfig.small()))
+    save_point_network(folder / "recognition", RecognitionNetwork(RecognitionConfig.small()))
+    process = ServiceProcess(
+        Settings(models_dir=folder, port=free_port(), zenoh_enabled=False)
+    ).start()
+    try:
+        yield process.wait()
+    finally:
+        process.stop()
+
+
+def _cloud(seed: int) -> np.ndarray:
+    """Points on the tops and sides of two boxes standing on a table at z = 0 (metres)."""
+    rng = np.random.default_rng(seed)
+    boxes = []
+    for centre in ((0.0, 0.0), (0.12, 0.02)):
+        pts = rng.uniform(-1, 1, size=(600, 3)) * np.array([0.03, 0.03, 0.04])
+        pts[:300, 2] = 0.04  # the top face
+        pts[:, :2] += centre
+        pts[:, 2] += 0.04
+        boxes.append(pts)
+    return np.concatenate(boxes).astype(np.float32)
+
+
+def test_recognize_returns_bounded_upright_objects(service: ServiceProcess) -> None:
+    body = {"point_cloud": {"points": _cloud(1)}, "table_z": 0.0}
+    with httpx.Client(timeout=60) as client:
+        status, answer = post(client, f"{service.url}/v1/recognize", body, codec.MSGPACK)
+        models = client.get(f"{service.url}/v1/models").json()["models"]
+    assert status == 200, answer
+    objects = answer["objects"]
+    assert 1 <= len(objects) <= 4
+    assert sum(o["num_points"] for o in objects) <= 1200
+    for obj in objects:
+        size, exps = obj["shape"]["size"], obj["shape"]["exponents"]
+        assert all(s > 0 for s in size)
+        assert all(EXPONENT_MIN <= e <= EXPONENT_MAX for e in exps)
+        qx, qy, _, _ = obj["pose"]["orientation"]
+        assert abs(qx) < 1e-6
+        assert abs(qy) < 1e-6  # upright: yaw only
+        assert obj["pose"]["position"][2] == pytest.approx(size[2], abs=1e-5)  # on the table
+    loaded = {m["name"]: m["loaded"] for m in models}
+    assert loaded["segmentation"]
+    assert loaded["recognition"]
+
+
+def test_predict_from_a_point_cloud(service: ServiceProcess) -> None:
+    body = {
+        "point_cloud": {"points": _cloud(2)},
+        "push": {"start": [-0.1, 0.0, 0.02], "direction": [1.0, 0.0, 0.0]},
+        "table_z": 0.0,
+    }
+    with httpx.Client(timeout=60) as client:
+        status, answer = post(client, f"{service.url}/v1/predict", body, codec.MSGPACK)
+    assert status == 200, answer
+    assert len(answer["objects"]) >= 1
+    for obj in answer["objects"]:
+        assert obj["pose_predicted"] is not None
+        assert obj["pose_repulsed"] is not None
