@@ -24,7 +24,7 @@ from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 from sqpd.service.app import create_app
 from sqpd.service.core import ModelCore, repulsion_config
-from sqpd.service.engine import CoreFactory, default_core
+from sqpd.service.engine import CoreFactory
 from sqpd.service.settings import Settings
 
 
@@ -84,14 +84,13 @@ class NearestObjectDynamics:
 
 
 def fake_dynamics_core(settings: Settings) -> ModelCore:
-    """The default core plus :class:`NearestObjectDynamics` (recognition still missing)."""
-    core = default_core(settings)
+    """A core with the settings' repulsion, :class:`NearestObjectDynamics` and no recognition."""
     return ModelCore(
         repulsion_config(settings.repulsion),
         measure_voxel_size=settings.repulsion.measure_voxel_size,
         table_z=settings.table_z,
         dynamics=NearestObjectDynamics(),
-        missing={"recognition": core.missing["recognition"]},
+        missing={"recognition": "this test core has no recognition model"},
     )
 
 
