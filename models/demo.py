@@ -24,7 +24,6 @@ from sqpd.models.evaluate import METRIC_VOXEL, per_scene_metrics
 from sqpd.models.penetration import measure_penetration
 from sqpd.models.pipeline import GTPipeline
 from sqpd.models.repulsion import RepulsionConfig, repulse
-from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 from sqpd.models.training import SCENE_FIELDS, scenes_from_arrays
 
@@ -101,7 +100,9 @@ def run_repulsion_demo(scenes: int, objects: int, seed: int, out: str | None) ->
     result = repulse(batch, config)
     elapsed = time.perf_counter() - start
     before = measure_penetration(batch, METRIC_VOXEL)
-    after = measure_penetration(_poses(batch, result.positions, result.quaternions), METRIC_VOXEL)
+    after = measure_penetration(
+        batch.with_poses(result.positions, result.quaternions), METRIC_VOXEL
+    )
     ratio_before = 100 * before.scene_ratio(batch.mask)
     ratio_after = 100 * after.scene_ratio(batch.mask)
     moved = result.displacement[..., :2].norm(dim=-1)
@@ -129,7 +130,3 @@ def run_repulsion_demo(scenes: int, objects: int, seed: int, out: str | None) ->
         ]
         Path(out).write_text(json.dumps(rows, indent=1))
     return 0
-
-
-def _poses(batch: SceneBatch, positions: torch.Tensor, quaternions: torch.Tensor) -> SceneBatch:
-    return batch.with_poses(positions, quaternions)

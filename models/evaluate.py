@@ -83,17 +83,7 @@ def _batched(pipeline: GTPipeline, test: TestScenes, chunk: int = 256) -> tuple[
         predicted.append(step.predicted)
         assert step.repulsed is not None
         repulsed.append(step.repulsed)
-    return _cat(predicted), _cat(repulsed)
-
-
-def _cat(parts: list[SceneBatch]) -> SceneBatch:
-    return SceneBatch(
-        torch.cat([p.sizes for p in parts]),
-        torch.cat([p.exponents for p in parts]),
-        torch.cat([p.positions for p in parts]),
-        torch.cat([p.quaternions for p in parts]),
-        torch.cat([p.mask for p in parts]),
-    )
+    return SceneBatch.cat(predicted), SceneBatch.cat(repulsed)
 
 
 def mujoco_rows(predicted: SceneBatch, table_z: float) -> SceneBatch:

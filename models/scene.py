@@ -92,6 +92,17 @@ class SceneBatch:
             self.mask,
         )
 
+    @staticmethod
+    def cat(parts: list[SceneBatch]) -> SceneBatch:
+        """The scenes of ``parts`` (same slot count N) in one batch, in order."""
+        return SceneBatch(
+            torch.cat([p.sizes for p in parts]),
+            torch.cat([p.exponents for p in parts]),
+            torch.cat([p.positions for p in parts]),
+            torch.cat([p.quaternions for p in parts]),
+            torch.cat([p.mask for p in parts]),
+        )
+
     def with_poses(self, positions: Tensor, quaternions: Tensor) -> SceneBatch:
         """The same objects at other poses (shapes as the attributes)."""
         return SceneBatch(self.sizes, self.exponents, positions, quaternions, self.mask)

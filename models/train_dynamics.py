@@ -35,8 +35,12 @@ from sqpd.models.training import (
     SCENE_FIELDS,
     TrainingState,
     append_curve,
+    check_dataset,
+    check_device,
+    cosine_lr,
     dataset_hash,
     dataset_seed,
+    epoch_range,
     load_split_arrays,
     load_training_state,
     save_training_state,
@@ -90,17 +94,13 @@ class DynamicsTrainConfig:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr}")
-        if self.device not in ("cpu", "cuda"):
-            raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
-        if self.device == "cuda" and not torch.cuda.is_available():
-            raise ValueError("device 'cuda' asked for but torch sees no GPU")
+        check_device(self.device)
         if self.orientation_loss not in ("squared_cosine", "cosine"):
             raise ValueError(
                 f"orientation_loss must be 'squared_cosine' or 'cosine', got "
                 f"{self.orientation_loss!r}"
             )
-        if not (Path(self.data) / "manifest.json").exists():
-            raise ValueError(f"data: no dataset at {self.data} (run `sqpd data generate`)")
+        check_dataset(self.data)
 
 
 @dataclass(frozen=True)
@@ -198,11 +198,8 @@ def train_dynamics(config: DynamicsTrainConfig, command: str | None = None) -> P
         "command": command,
     }
     steps = math.ceil(len(x_all) / config.batch_size)
-    last = config.epochs
-    if config.stop_after is not None:
-        last = min(config.epochs, state.epoch + config.stop_after)
-    for epoch in range(state.epoch, last):
-        lr = config.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * epoch / config.epochs)))
+    for epoch in epoch_range(state.epoch, config.epochs, config.stop_after):
+        lr = cosine_lr(config.lr, epoch, config.epochs)
         for group in optimizer.param_groups:
             group["lr"] = lr
         network.train()

@@ -28,12 +28,14 @@ from tqdm import tqdm
 
 from sqpd.models.checkpoints import save_point_network
 from sqpd.models.nets.recognition import RecognitionConfig, RecognitionNetwork, recognition_loss
-from sqpd.models.train_segmentation import check_common, cosine_lr, epoch_range
 from sqpd.models.training import (
     TrainingState,
     append_curve,
+    check_common,
+    cosine_lr,
     dataset_hash,
     dataset_seed,
+    epoch_range,
     load_split_arrays,
     load_training_state,
     save_training_state,

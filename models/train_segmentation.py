@@ -36,62 +36,16 @@ from sqpd.models.nets.segmentation import (
 from sqpd.models.training import (
     TrainingState,
     append_curve,
+    check_common,
+    cosine_lr,
     dataset_hash,
     dataset_seed,
+    epoch_range,
     load_split_arrays,
     load_training_state,
     save_training_state,
     set_seed,
 )
-
-PRESETS = ("small", "default")
-
-
-def check_common(
-    *,
-    data: str,
-    epochs: int,
-    batch_size: int,
-    lr: float,
-    points: int,
-    preset: str,
-    device: str,
-    stop_after: int | None,
-    max_train: int | None,
-    max_val: int | None,
-) -> None:
-    """Validate the settings shared by the point-network trainers (raises ValueError)."""
-    if epochs < 1:
-        raise ValueError(f"epochs must be >= 1, got {epochs}")
-    if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    if not lr > 0:
-        raise ValueError(f"lr must be positive, got {lr}")
-    if points < 16:
-        raise ValueError(f"points must be >= 16, got {points}")
-    if preset not in PRESETS:
-        raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
-    if device not in ("cpu", "cuda"):
-        raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
-    if device == "cuda" and not torch.cuda.is_available():
-        raise ValueError("device 'cuda' asked for but torch sees no GPU")
-    for name, value in (("stop_after", stop_after), ("max_train", max_train), ("max_val", max_val)):
-        if value is not None and value < 1:
-            raise ValueError(f"{name} must be >= 1 or None, got {value}")
-    if not (Path(data) / "manifest.json").exists():
-        raise ValueError(f"data: no dataset at {data} (run `sqpd data generate`)")
-
-
-def cosine_lr(base: float, epoch: int, epochs: int) -> float:
-    """Learning rate of ``epoch`` (0-based): cosine decay from ``base`` to ``base / 20``."""
-    return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * epoch / epochs)))
-
-
-def epoch_range(epoch: int, epochs: int, stop_after: int | None) -> range:
-    """The epochs (0-based) this invocation runs: from ``epoch`` up to ``epochs`` or
-    ``stop_after`` more."""
-    last = epochs if stop_after is None else min(epochs, epoch + stop_after)
-    return range(epoch, last)
 
 
 @dataclass(frozen=True)

@@ -61,7 +61,6 @@ log = logging.getLogger(__name__)
 
 DTYPE = torch.float32
 _NO_TIMING = Timing(queue=0.0, compute=0.0)
-_FIELDS = ("sizes", "exponents", "positions", "quaternions", "mask")
 
 
 class ModelNotLoaded(RuntimeError):  # noqa: N818 - the name the API documents
@@ -418,7 +417,7 @@ class ModelCore:
         repulsed = batch.select(rows).with_poses(result.positions, result.quaternions)
         moved = (result.displacement != 0).any(-1).any(-1).nonzero().flatten()
         after = repulsed.select(moved)
-        both = SceneBatch(*(torch.cat((getattr(batch, n), getattr(after, n))) for n in _FIELDS))
+        both = SceneBatch.cat([batch, after])
         ratio, depth = self._penetration(both)
         b = batch.num_scenes
         ratio0, depth0 = ratio[:b], depth[:b]
