@@ -8,8 +8,8 @@
   table and step until no two objects penetrate deeper than 0.5 mm.
 * :func:`minimum_separating_translation`, :func:`matching_separation_bound`,
   :func:`fcl_max_penetration`: exact pairwise penetration depths from python-fcl (Box and
-  Cylinder primitives, not voxels), to judge how far each method moves the objects and how much
-  penetration it leaves.
+  Cylinder primitives, not voxels; the fcl helpers live in :mod:`sqpd.models.postprocess`), to
+  judge how far each method moves the objects and how much penetration it leaves.
 
 Every function takes one scene as a :class:`~sqpd.models.scene.SceneBatch` with B = 1 (world
 frame, metres, quaternions x, y, z, w); padded slots (mask False) are ignored. Objects must be
@@ -19,10 +19,8 @@ a = (r, r, h/2)) as built by :mod:`sqpd.models.scene_builder`.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass
 
-import fcl
 import numpy as np
 import torch
 from numpy.typing import NDArray
@@ -35,7 +33,9 @@ from sqpd.models.postprocess import (
     MujocoResult,
     Primitive,
     check_one,
+    fcl_max_penetration,
     mujoco_depenetrate,
+    pair_penetration_depths,
     primitives,
     scene_mjcf,
 )
@@ -44,8 +44,8 @@ from sqpd.models.scene import SceneBatch
 
 F64 = NDArray[np.float64]
 
-__all__ = ["CYLINDER_E2_THRESHOLD", "MujocoResult", "Primitive", "mujoco_depenetrate",
-           "primitives", "scene_mjcf"]  # fmt: skip
+__all__ = ["CYLINDER_E2_THRESHOLD", "MujocoResult", "Primitive", "fcl_max_penetration",
+           "mujoco_depenetrate", "pair_penetration_depths", "primitives", "scene_mjcf"]  # fmt: skip
 
 
 # ---------------------------------------------------------------------------------------------
@@ -171,37 +171,7 @@ def _turn_quaternion(yaw: float, q: Tensor) -> Tensor:
 
 
 # ---------------------------------------------------------------------------------------------
-# Exact penetration (python-fcl)
-
-
-def _fcl_object(p: Primitive) -> fcl.CollisionObject:
-    shape = (
-        fcl.Box(*(2 * p.half))
-        if p.kind == "box"
-        else fcl.Cylinder(float(p.half[0]), float(2 * p.half[2]))
-    )
-    x, y, z, w = p.quaternion
-    return fcl.CollisionObject(shape, fcl.Transform(np.array([w, x, y, z]), p.position))
-
-
-def pair_penetration_depths(scene_one: SceneBatch) -> dict[tuple[int, int], float]:
-    """Exact penetration depth (metres) of every penetrating unordered pair of real objects.
-
-    The depth of a pair is the length of the shortest translation of one object that separates
-    it from the other (fcl's EPA / box–box contact depth on Box and Cylinder primitives).
-    Keys are (i, j), i < j, indices among the real objects in slot order; pairs that do not
-    touch are left out.
-    """
-    objects = [_fcl_object(p) for p in primitives(scene_one)]
-    request = fcl.CollisionRequest(enable_contact=True, num_max_contacts=8)
-    depths = {}
-    for i, j in itertools.combinations(range(len(objects)), 2):
-        result = fcl.CollisionResult()
-        if fcl.collide(objects[i], objects[j], request, result) and result.contacts:
-            depth = max(float(c.penetration_depth) for c in result.contacts)
-            if depth > 0:
-                depths[(i, j)] = depth
-    return depths
+# Separation bounds from exact penetration (python-fcl)
 
 
 def minimum_separating_translation(scene_one: SceneBatch) -> float:
@@ -242,14 +212,6 @@ def matching_separation_bound(scene_one: SceneBatch) -> float:
         return value
 
     return solve((1 << count) - 1)
-
-
-def fcl_max_penetration(scene_one: SceneBatch) -> float:
-    """Deepest exact (Euclidean) pairwise penetration depth in one scene, metres (0 if none).
-
-    Independent of the voxel measure: it checks repulsion results on the true primitives.
-    """
-    return max(pair_penetration_depths(scene_one).values(), default=0.0)
 
 
 def planar_translation(before: Tensor, after: Tensor, mask: Tensor) -> float:

@@ -2,10 +2,11 @@
 
 Rows, each by object count 2, 3, 4 and Total (scenes with one object are left out, as in the
 thesis): the bundled dynamics network without and with repulsion, and with MuJoCo
-depenetration instead of repulsion; optionally the imported official network without and with
-repulsion; and, for scale, "no motion" (every object left where it was). Metrics: position
-error (cm, xy), orientation error (degrees, modulo each box's symmetry, over boxes) and
-penetration ratio (%, 2 mm voxels). Writes Markdown and JSON.
+depenetration or minimum-translation separation (python-fcl) instead of repulsion; optionally
+the imported official network without and with repulsion; and, for scale, "no motion" (every
+object left where it was). Metrics: position error (cm, xy), orientation error (degrees, modulo
+each box's symmetry, over boxes) and penetration ratio (%, 2 mm voxels). Writes Markdown and
+JSON.
 """
 
 from __future__ import annotations
@@ -13,9 +14,11 @@ from __future__ import annotations
 import json
 import platform
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor
@@ -86,15 +89,40 @@ def _batched(pipeline: GTPipeline, test: TestScenes, chunk: int = 256) -> tuple[
     return SceneBatch.cat(predicted), SceneBatch.cat(repulsed)
 
 
+class PoseResult(Protocol):
+    """What a post-processing method returns for one scene of N slots."""
+
+    @property
+    def positions(self) -> Tensor:
+        """(N, 3) positions, metres, world frame."""
+
+    @property
+    def quaternions(self) -> Tensor:
+        """(N, 4) orientations (x, y, z, w), world frame."""
+
+
+def postprocessed(predicted: SceneBatch, method: Callable[[SceneBatch], PoseResult]) -> SceneBatch:
+    """``predicted`` with every scene replaced by ``method``'s poses for it (one scene at a
+    time, as :mod:`sqpd.models.postprocess` works)."""
+    positions, quaternions = predicted.positions.clone(), predicted.quaternions.clone()
+    for b in range(predicted.num_scenes):
+        result = method(predicted.select(slice(b, b + 1)))
+        positions[b], quaternions[b] = result.positions, result.quaternions
+    return predicted.with_poses(positions, quaternions)
+
+
 def mujoco_rows(predicted: SceneBatch, table_z: float) -> SceneBatch:
     """``predicted`` depenetrated scene by scene in MuJoCo (:mod:`sqpd.models.postprocess`)."""
     from sqpd.models.postprocess import mujoco_depenetrate
 
-    positions, quaternions = predicted.positions.clone(), predicted.quaternions.clone()
-    for b in range(predicted.num_scenes):
-        result = mujoco_depenetrate(predicted.select(slice(b, b + 1)), table_z=table_z)
-        positions[b], quaternions[b] = result.positions, result.quaternions
-    return predicted.with_poses(positions, quaternions)
+    return postprocessed(predicted, partial(mujoco_depenetrate, table_z=table_z))
+
+
+def min_translation_rows(predicted: SceneBatch) -> SceneBatch:
+    """``predicted`` separated scene by scene by planar minimum translations (python-fcl)."""
+    from sqpd.models.postprocess import min_translation_separate
+
+    return postprocessed(predicted, min_translation_separate)
 
 
 def evaluate_gt_path(
@@ -104,11 +132,14 @@ def evaluate_gt_path(
     official: str | Path | None = None,
     limit: int | None = None,
     mujoco: bool = True,
+    min_translation: bool = True,
 ) -> dict[str, Any]:
     """Run the GT-path evaluation; returns the tables (Markdown and JSON) and provenance.
 
-    ``mujoco`` adds the row of a user's obvious alternative to repulsion: the network's
-    prediction loaded into MuJoCo and stepped until no two objects penetrate deeper than 0.5 mm.
+    ``mujoco`` and ``min_translation`` add the rows of a user's obvious alternatives to
+    repulsion: the network's prediction loaded into MuJoCo and stepped until no two objects
+    penetrate deeper than 0.5 mm, and the prediction's objects slid apart in the table plane by
+    python-fcl's exact penetration depths until no pair is deeper than 0.5 mm.
     """
     test = load_test_scenes(data, limit=limit)
     counts = test.object_counts
@@ -130,6 +161,12 @@ def evaluate_gt_path(
                 mujoco_rows(predicted, TABLE_Z), test.after
             )
             timings["mujoco"] = time.perf_counter() - start
+        if name == "ours" and min_translation:
+            start = time.perf_counter()
+            rows["ours + minimum-translation separation"] = per_scene_metrics(
+                min_translation_rows(predicted), test.after
+            )
+            timings["min_translation"] = time.perf_counter() - start
     tables = [metrics.aggregate_by_object_count(v, counts) for v in rows.values()]
     methods = list(rows)
     return {

@@ -1,25 +1,34 @@
-"""Post-processing a prediction the way a user might instead of repulsion: physics.
+"""Post-processing a prediction the way a user might instead of repulsion: physics or geometry.
 
-:func:`mujoco_depenetrate` loads the predicted poses into MuJoCo on a table and steps until no
-two objects penetrate deeper than 0.5 mm. ``sqpd eval`` reports it as one more row beside the
-repulsion module, and ``bench/repulsion.py`` times it.
+* :func:`mujoco_depenetrate` loads the predicted poses into MuJoCo on a table and steps until no
+  two objects penetrate deeper than 0.5 mm.
+* :func:`min_translation_separate` slides objects apart in the table plane by python-fcl's exact
+  penetration depths and contact normals until no pair penetrates deeper than 0.5 mm.
+
+``sqpd eval`` reports both as rows beside the repulsion module; ``bench/repulsion.py`` times
+MuJoCo and judges every method with the exact pairwise depths of :func:`pair_penetration_depths`.
 
 Every function takes one scene as a :class:`~sqpd.models.scene.SceneBatch` with B = 1 (world
 frame, metres, quaternions x, y, z, w); padded slots (mask False) are ignored. Objects must be
 upright boxes (e = (0.2, 0.2), a = half extents) or cylinders (e = (0.2, 1.0),
-a = (r, r, h/2)). MuJoCo is imported when first used (the ``sim`` extra).
+a = (r, r, h/2)). MuJoCo is imported when first used (the ``sim`` extra); python-fcl is part of
+the ``models`` extra.
 """
 
 from __future__ import annotations
 
+import itertools
 import time
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
 
+import fcl
 import numpy as np
 import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
+from sqpd.models.poses import yaw_from_quaternion
 from sqpd.models.scene import SceneBatch
 
 F64 = NDArray[np.float64]
@@ -187,3 +196,168 @@ def mujoco_depenetrate(
         positions[k] = torch.as_tensor(qpos[:3], dtype=positions.dtype)
         quaternions[k] = torch.as_tensor(np.roll(qpos[3:7], -1), dtype=positions.dtype)
     return MujocoResult(positions, quaternions, steps, separated, built - start, done - built)
+
+
+# ---------------------------------------------------------------------------------------------
+# Exact penetration (python-fcl)
+
+
+def fcl_object(p: Primitive) -> fcl.CollisionObject:
+    """``p`` as a python-fcl Box or Cylinder at its pose."""
+    shape = (
+        fcl.Box(*(2 * p.half))
+        if p.kind == "box"
+        else fcl.Cylinder(float(p.half[0]), float(2 * p.half[2]))
+    )
+    x, y, z, w = p.quaternion
+    return fcl.CollisionObject(shape, fcl.Transform(np.array([w, x, y, z]), p.position))
+
+
+def pair_contacts(
+    objects: Sequence[fcl.CollisionObject],
+) -> dict[tuple[int, int], tuple[float, F64]]:
+    """The deepest contact of every penetrating unordered pair of fcl objects.
+
+    Returns:
+        ``{(i, j): (depth, normal)}`` for i < j: depth in metres (the length of the shortest
+        translation of one object that separates the pair: fcl's box–box contact depth, or
+        EPA for cylinders), normal (3,) unit, pointing from object i to object j. Pairs that
+        do not touch are left out.
+    """
+    request = fcl.CollisionRequest(enable_contact=True, num_max_contacts=8)
+    contacts = {}
+    for i, j in itertools.combinations(range(len(objects)), 2):
+        result = fcl.CollisionResult()
+        if fcl.collide(objects[i], objects[j], request, result) and result.contacts:
+            deepest = max(result.contacts, key=lambda c: float(c.penetration_depth))
+            depth = float(deepest.penetration_depth)
+            if depth > 0:
+                contacts[(i, j)] = (depth, np.asarray(deepest.normal, dtype=np.float64))
+    return contacts
+
+
+def pair_penetration_depths(scene_one: SceneBatch) -> dict[tuple[int, int], float]:
+    """Exact penetration depth (metres) of every penetrating unordered pair of real objects.
+
+    The depth of a pair is the length of the shortest translation of one object that separates
+    it from the other (see :func:`pair_contacts`), on the true Box and Cylinder primitives.
+    Keys are (i, j), i < j, indices among the real objects in slot order; pairs that do not
+    touch are left out.
+    """
+    objects = [fcl_object(p) for p in primitives(scene_one)]
+    return {pair: depth for pair, (depth, _) in pair_contacts(objects).items()}
+
+
+def fcl_max_penetration(scene_one: SceneBatch) -> float:
+    """Deepest exact (Euclidean) pairwise penetration depth in one scene, metres (0 if none).
+
+    Independent of the voxel measure: it checks post-processed poses on the true primitives.
+    """
+    return max(pair_penetration_depths(scene_one).values(), default=0.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Minimum-translation separation
+
+
+@dataclass(frozen=True)
+class SeparationResult:
+    """What :func:`min_translation_separate` returns; N is the scene's slot count.
+
+    Attributes:
+        positions: (N, 3) final positions, metres, world frame; only x and y change.
+        quaternions: (N, 4) orientations (x, y, z, w), unchanged.
+        iterations: pair resolutions performed.
+        separated: whether no pair's planar penetration depth exceeds the tolerance at the end.
+        max_depth: deepest planar penetration depth left, metres.
+        seconds: wall time, s.
+    """
+
+    positions: Tensor
+    quaternions: Tensor
+    iterations: int
+    separated: bool
+    max_depth: float
+    seconds: float
+
+
+def planar_prisms(scene_one: SceneBatch) -> list[fcl.CollisionObject]:
+    """The real objects as upright fcl prisms: each object's footprint (its yaw only, roll and
+    pitch dropped) extruded about z = 0 to a height of 8× the largest horizontal half extent of
+    the scene, so that a sideways translation always separates a pair more cheaply than a
+    vertical one: their penetration depths and normals are those of the footprints in the
+    table plane."""
+    parts = primitives(scene_one)
+    height = 8.0 * max(float(p.half[:2].max()) for p in parts) if parts else 1.0
+    yaws = yaw_from_quaternion(scene_one.quaternions[0, check_one(scene_one)].detach().double())
+    prisms = []
+    for p, yaw in zip(parts, yaws.tolist(), strict=True):
+        upright = np.array([0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2)])
+        half = np.array([p.half[0], p.half[1], height / 2])
+        position = np.array([p.position[0], p.position[1], 0.0])
+        prisms.append(fcl_object(replace(p, half=half, position=position, quaternion=upright)))
+    return prisms
+
+
+def min_translation_separate(
+    scene_one: SceneBatch, tolerance: float = 0.0005, max_iterations: int = 200
+) -> SeparationResult:
+    """Separate one scene by planar translations only (x, y; yaw, z, roll and pitch unchanged).
+
+    The objects become upright prisms (:func:`planar_prisms`), so that fcl's exact penetration
+    depth and contact normal of a pair are the minimum translation that separates the pair's
+    footprints in the table plane. Each iteration resolves the deepest pair by moving each of
+    its two objects half that depth apart along the normal (projected to the plane and
+    normalised): the least total translation that separates this pair, split evenly, since
+    neither object is privileged. It stops when no pair is deeper than ``tolerance`` or after
+    ``max_iterations`` resolutions (a resolved pair can push an object into a third).
+
+    Args:
+        scene_one: one scene (B = 1).
+        tolerance: allowed planar penetration depth of a pair, metres (0.5 mm, as MuJoCo's).
+        max_iterations: cap on pair resolutions.
+
+    Returns:
+        The final poses (padding unchanged), iterations, whether it separated, the depth left
+        and the wall time.
+    """
+    start = time.perf_counter()
+    slots = check_one(scene_one)
+    prisms = planar_prisms(scene_one)
+    xy = scene_one.positions[0, slots, :2].detach().double().numpy().copy()
+    iterations = 0
+    (i, j), depth, normal = deepest_contact(prisms)
+    while depth > tolerance and iterations < max_iterations:
+        step = 0.5 * depth * planar_direction(normal, xy[j] - xy[i])
+        for k, sign in ((i, -1.0), (j, 1.0)):
+            xy[k] += sign * step
+            prisms[k].setTranslation(np.array([xy[k, 0], xy[k, 1], 0.0]))
+        iterations += 1
+        (i, j), depth, normal = deepest_contact(prisms)
+    positions = scene_one.positions[0].detach().clone()
+    positions[slots, :2] = torch.as_tensor(xy, dtype=positions.dtype)
+    quaternions = scene_one.quaternions[0].detach().clone()
+    seconds = time.perf_counter() - start
+    return SeparationResult(positions, quaternions, iterations, depth <= tolerance, depth, seconds)
+
+
+def deepest_contact(objects: Sequence[fcl.CollisionObject]) -> tuple[tuple[int, int], float, F64]:
+    """The deepest penetrating pair of :func:`pair_contacts`: ((i, j), depth (m), normal (3,)
+    from i to j), or ((0, 0), 0.0, 0) when no pair penetrates."""
+    contacts = pair_contacts(objects)
+    if not contacts:
+        return (0, 0), 0.0, np.zeros(3)
+    pair = max(contacts, key=lambda key: contacts[key][0])
+    return pair, *contacts[pair]
+
+
+def planar_direction(normal: F64, centres: F64) -> F64:
+    """(2,) unit direction in the plane from a contact ``normal`` (3,); the direction of
+    ``centres`` (2,) (from one centre to the other) when the normal is (nearly) vertical, x when
+    the centres coincide too."""
+    for v in (normal[:2], centres):
+        norm = float(np.linalg.norm(v))
+        if norm > 1e-9:
+            result: F64 = v / norm
+            return result
+    return np.array([1.0, 0.0])

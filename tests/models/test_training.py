@@ -92,7 +92,8 @@ def test_evaluation_writes_the_table_4_1_layout(
     rows = json.loads((tmp_path / "EVALUATION.json").read_text())["rows"]
     methods = {r["method"] for r in rows}
     assert methods == {"no motion", "ours w/o repulsion", "ours with repulsion",
-                       "ours + MuJoCo depenetration"}  # fmt: skip
+                       "ours + MuJoCo depenetration",
+                       "ours + minimum-translation separation"}  # fmt: skip
 
 
 def test_bad_training_settings_fail_clearly(tmp_path: Path) -> None:
