@@ -56,13 +56,13 @@ from sqpd.models.nets.recognition import RecognitionNetwork, recognition_loss
 from sqpd.models.nets.segmentation import (
     SegmentationNetwork,
     hungarian_segmentation_loss,
-    match_labels,
 )
 from sqpd.models.pipeline import GTPipeline, RPipeline
 from sqpd.models.poses import quaternion_to_matrix
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
+from sqpd.models.segmenters import SEGMENTERS, make_segmenter, matched_iou
 from sqpd.models.train_dynamics import DynamicsTrainConfig, training_loss
 from sqpd.models.train_recognition import RecognitionTrainConfig
 from sqpd.models.train_segmentation import SegmentationTrainConfig
@@ -81,7 +81,7 @@ TRAIN_POOL = 8
 #: (B, P) long labels, 0 … S−1 for the objects found, −1 for points left out.
 Segmenter = Callable[[Tensor, Tensor], Tensor]
 #: The segmenter the others are compared with: the network's arg-max slot (RPipeline's).
-LEARNED = "learned (arg-max)"
+LEARNED = "learned"
 
 
 @dataclass(frozen=True)
@@ -251,18 +251,13 @@ def load_models(folder: Path | None) -> Models:
     if dynamics is None or recognition is None:
         raise SystemExit(f"models missing: {missing}")
     gt = GTPipeline(dynamics.model, repulsion)
-    seg, rec = recognition.pipeline.segmentation, recognition.pipeline.recognition
+    seg, rec = recognition.segmentation, recognition.pipeline.recognition
     return Models(dynamics.model, seg, rec, repulsion, gt, RPipeline(seg, rec, gt))
 
 
 def segmenters(models: Models) -> dict[str, Segmenter]:
-    """Name → segmenter (see :data:`Segmenter`); add an entry to benchmark another one."""
-
-    def learned(clouds: Tensor, mask: Tensor) -> Tensor:
-        probabilities: Tensor = inference(models.segmentation, clouds, mask)
-        return probabilities.argmax(-1).masked_fill(~mask, -1)
-
-    return {LEARNED: learned}
+    """Name → segmenter, every one of :data:`sqpd.models.segmenters.SEGMENTERS`."""
+    return {name: make_segmenter(name, models.segmentation) for name in SEGMENTERS}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -427,15 +422,6 @@ def latency_row(key: Key, done: dict[Key, tuple[str, Timed]]) -> list[str]:
 # (b) segmenters
 
 
-def matched_iou(labels: Tensor, truth: Tensor, k: int) -> float:
-    """Matched mean IoU (Hungarian) of (1, P) labels (−1 = none) against true (1, P) labels of
-    k objects."""
-    slots = max(int(labels.max()) + 1, k)
-    one_hot = nn.functional.one_hot(labels.clamp_min(0), slots) * (labels >= 0)[..., None]
-    match = match_labels(one_hot.float(), truth, torch.tensor([k]), hard=False)
-    return float(match.mean_iou[0])
-
-
 def segmenter_section(
     models: Models, works: dict[int, Workload], threads: Sequence[int], sizes: Sizes
 ) -> str:
@@ -453,7 +439,7 @@ def segmenter_section(
             timed = time_calls(calls, sizes.repeats)
             baseline = timed.p50 if name == LEARNED else baseline
             iou = [
-                matched_iou(out, truth, k)
+                float(matched_iou(out, truth, torch.tensor([k]))[0])
                 for out, (_, truth, k) in zip(timed.results, pool, strict=True)
             ]
             rows.append([name, str(t), f"(1, {sizes.points}, 3)", ms(timed.p50), ms(timed.p90),

@@ -280,6 +280,20 @@ TableZ = Annotated[
     ),
 ]
 
+#: Segmenters of the R path (the names of :mod:`sqpd.models.segmenters`).
+SEGMENTERS = ("euclidean", "learned", "refined")
+SegmenterName = Literal["euclidean", "learned", "refined"]
+Segmentation = Annotated[
+    SegmenterName | None,
+    Field(
+        default=None,
+        description="R path only: how the point cloud is split into objects. 'euclidean': "
+        "clustering of the cloud's radius graph; 'learned': the segmentation network's "
+        "arg-max; 'refined': the clusters, split by the network where objects touch. Null: "
+        "the service's default (setting SQPD_SEGMENTER). Ignored for objects.",
+    ),
+]
+
 
 class _SceneInput(WireModel):
     """Either ``objects`` (GT path) or ``point_cloud`` (R path), exactly one."""
@@ -292,6 +306,7 @@ class _SceneInput(WireModel):
         default=None, description="the scene as a point cloud (the R path)"
     )
     table_z: TableZ
+    segmentation: Segmentation
 
     @field_validator("objects")
     @classmethod
@@ -342,6 +357,7 @@ class RecognizeRequest(WireModel):
 
     point_cloud: PointCloud
     table_z: TableZ
+    segmentation: Segmentation
 
 
 class RolloutRequest(_SceneInput):
@@ -452,6 +468,12 @@ class PredictResponse(WireModel):
 
     objects: list[PredictedObject]
     repulsion: RepulsionInfo | None = Field(default=None, description="null when repulsion was off")
+    overlapping_before: bool = Field(
+        default=False,
+        description="the objects already penetrate each other deeper than the repulsion "
+        "tolerance before the push; on the R path a sign that segmentation or recognition "
+        "failed (true objects on a table never do)",
+    )
     models: ModelVersions
     timing_ms: Timing
     batch_size: BatchSize = 1
@@ -488,6 +510,11 @@ class RolloutResponse(WireModel):
     """Answer of ``/v1/rollout``: one step per push, in order."""
 
     steps: list[RolloutStep]
+    overlapping_before: bool = Field(
+        default=False,
+        description="the objects before the first push already penetrate each other deeper "
+        "than the repulsion tolerance (see PredictResponse)",
+    )
     models: ModelVersions
     timing_ms: Timing
     batch_size: BatchSize = 1

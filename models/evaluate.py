@@ -184,18 +184,13 @@ def evaluate_gt_path(
 
 
 def write_report(result: dict[str, Any], out_markdown: Path, command: str) -> None:
-    """Write the Markdown report and a JSON file beside it."""
-    lines = [
-        "# Evaluation of the bundled models",
-        "",
-        f"Produced by `{command}` on {time.strftime('%Y-%m-%d')} ({result['machine']}).",
+    """Write (or replace) the GT-path section of the report (:mod:`sqpd.models.report`)."""
+    from sqpd.models.report import section, write_sections
+
+    notes = (
         f"Test split: {result['scenes']} clean pushes with 2–4 objects, data hash "
-        f"`{result['data_hash'][:16]}`. Repulsion: `{result['repulsion']}`.",
-        "",
-        "## GT path (Table 4.1 layout)",
-        "",
-        result["markdown"],
-    ]
-    out_markdown.parent.mkdir(parents=True, exist_ok=True)
-    out_markdown.write_text("\n".join(lines))
-    out_markdown.with_suffix(".json").write_text(json.dumps(result["json"], indent=1))
+        f"`{result['data_hash'][:16]}`. Repulsion: `{result['repulsion']}`."
+    )
+    write_sections(
+        out_markdown, [section("gt", command, result["markdown"], result["json"], notes)]
+    )

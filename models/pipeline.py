@@ -23,6 +23,7 @@ from sqpd.models.penetration import PenetrationReport, measure_penetration
 from sqpd.models.poses import yaw_from_quaternion
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.scene import SceneBatch
+from sqpd.models.segmenters import LearnedSegmenter, Segmenter, renumber
 
 
 @dataclass(frozen=True)
@@ -129,19 +130,32 @@ class GTPipeline:
         return steps
 
 
+def overlapping_before(scene: SceneBatch, repulsion: RepulsionConfig | None = None) -> Tensor:
+    """(B,) bool: objects of the scene already penetrate each other deeper than repulsion's
+    tolerance (5 mm by default), measured on its voxels.
+
+    True objects resting on a table never do, so on recognised objects before a push this
+    flags a segmentation or recognition failure (the thesis's §4.5.2 symptom).
+    """
+    config = repulsion or RepulsionConfig()
+    report = measure_penetration(scene, config.voxel_size, config.distance)
+    return report.scene_max_depth() > config.tolerance
+
+
 class RPipeline:
     """Scene clouds → recognised superquadrics → (via :class:`GTPipeline`) predicted poses.
 
-    ``recognize`` segments each cloud (arg-max object slot per point), keeps the slots with at
-    least ``min_points`` points, resamples each kept object's points to ``recognition_points``
-    (a generator seeded with ``seed`` on every call, so the answer is reproducible) and
-    recognises one superquadric per object. The objects are then stood upright on the table,
-    as the GT path assumes: only the **yaw** of the recognised quaternion is kept (roll and
-    pitch are dropped, sizes are not permuted between axes) and the centre's height is set to
+    ``recognize`` segments each cloud (a :mod:`~sqpd.models.segmenters` segmenter; a bare
+    segmentation network means its arg-max labels), keeps the segments with at least
+    ``min_points`` points, resamples each kept object's points to ``recognition_points`` (a
+    generator seeded with ``seed`` on every call, so the answer is reproducible) and recognises
+    one superquadric per object. The objects are then stood upright on the table, as the GT
+    path assumes: only the **yaw** of the recognised quaternion is kept (roll and pitch are
+    dropped, sizes are not permuted between axes) and the centre's height is set to
     ``z = table_z + a3`` (the object rests on the table); x and y are the recognised ones.
 
     Args:
-        segmentation: the segmentation network (K object slots).
+        segmentation: the segmenter, or a segmentation network (arg-max).
         recognition: the recognition network.
         gt: the GT pipeline run on the recognised scene (its behaviour is unchanged); None for
             recognition only (``predict`` then raises).
@@ -152,7 +166,7 @@ class RPipeline:
 
     def __init__(
         self,
-        segmentation: SegmentationNetwork,
+        segmentation: SegmentationNetwork | Segmenter,
         recognition: RecognitionNetwork,
         gt: GTPipeline | None,
         min_points: int = 50,
@@ -161,15 +175,14 @@ class RPipeline:
     ) -> None:
         if min_points < 1 or recognition_points < 1:
             raise ValueError("min_points and recognition_points must be >= 1")
-        self.segmentation = segmentation.eval()
+        if isinstance(segmentation, SegmentationNetwork):
+            segmentation = LearnedSegmenter(segmentation)
+        self.segmenter: Segmenter = segmentation
         self.recognition = recognition.eval()
         self.gt = gt
         self.min_points = min_points
         self.recognition_points = recognition_points
         self.seed = seed
-
-    def _device(self, network: torch.nn.Module) -> torch.device:
-        return next(network.parameters()).device
 
     def recognize(
         self, clouds: Tensor, table_z: Tensor | float, mask: Tensor | None = None
@@ -178,7 +191,11 @@ class RPipeline:
         return self.recognize_with_counts(clouds, table_z, mask)[0]
 
     def recognize_with_counts(
-        self, clouds: Tensor, table_z: Tensor | float, mask: Tensor | None = None
+        self,
+        clouds: Tensor,
+        table_z: Tensor | float,
+        mask: Tensor | None = None,
+        segmenter: Segmenter | None = None,
     ) -> tuple[SceneBatch, Tensor]:
         """Recognise the objects of B scene clouds, and count each object's points.
 
@@ -186,13 +203,14 @@ class RPipeline:
             clouds: (B, P, 3) scene points, world frame, metres, table points removed.
             table_z: (B,) or one table-top height, metres.
             mask: optional (B, P) bool, True for real points (padding is ignored).
+            segmenter: this call's segmenter instead of the pipeline's.
 
         Returns:
-            A float64 :class:`SceneBatch` of (B, K) slots (K = the segmentation's slots), the
-            recognised objects first in slot order, the rest masked out (padded with a 1 cm
-            sphere-like placeholder at the origin), and (B, K) long, the points segmented to
-            each kept object (0 for padding). Objects are upright (yaw only) and rest on the
-            table (see the class docstring).
+            A float64 :class:`SceneBatch` of (B, S) slots (S = the most objects kept in one
+            scene, at least 1), the recognised objects first, by decreasing point count, the
+            rest masked out (padded with a 1 cm sphere-like placeholder at the origin), and
+            (B, S) long, the points segmented to each kept object (0 for padding). Objects are
+            upright (yaw only) and rest on the table (see the class docstring).
         """
         if clouds.ndim != 3 or clouds.shape[-1] != 3:
             raise ValueError(f"clouds must have shape (B, P, 3), got {tuple(clouds.shape)}")
@@ -202,31 +220,24 @@ class RPipeline:
         elif mask.shape != (b, p) or mask.dtype != torch.bool:
             raise ValueError(f"mask must be a bool tensor of shape ({b}, {p})")
         table = torch.as_tensor(table_z, dtype=torch.float64).cpu().reshape(-1).expand(b)
-        seg_device = self._device(self.segmentation)
-        with torch.no_grad():
-            probabilities = self.segmentation(
-                clouds.to(seg_device, torch.float32), mask.to(seg_device)
-            )
-        labels = probabilities.argmax(-1).cpu().masked_fill(~mask.cpu(), -1)
-        k = probabilities.shape[-1]
+        labels = (segmenter or self.segmenter)(clouds, mask).cpu()
+        labels = renumber(labels, self.min_points)
+        labels = labels.masked_fill(~mask.cpu(), -1)
+        k = max(1, int(labels.max()) + 1)
         cpu_clouds = clouds.detach().to("cpu", torch.float32)
         generator = torch.Generator().manual_seed(self.seed)
         objects: list[Tensor] = []
         where: list[tuple[int, int]] = []
         counts = torch.zeros(b, k, dtype=torch.long)
         for scene in range(b):
-            slot = 0
-            for channel in range(k):
-                points = cpu_clouds[scene][labels[scene] == channel]
-                if len(points) < self.min_points:
-                    continue
+            for slot in range(int(labels[scene].max()) + 1):
+                points = cpu_clouds[scene][labels[scene] == slot]
                 n = len(points)
                 order = torch.randperm(n, generator=generator)
                 take = order[torch.arange(self.recognition_points) % n]
                 objects.append(points[take])
                 where.append((scene, slot))
                 counts[scene, slot] = n
-                slot += 1
         sizes = torch.full((b, k, 3), 0.01, dtype=torch.float64)
         exponents = torch.ones(b, k, 2, dtype=torch.float64)
         positions = torch.zeros(b, k, 3, dtype=torch.float64)
@@ -234,7 +245,7 @@ class RPipeline:
         quaternions[..., 3] = 1.0
         scene_mask = torch.zeros(b, k, dtype=torch.bool)
         if objects:
-            rec_device = self._device(self.recognition)
+            rec_device = next(self.recognition.parameters()).device
             with torch.no_grad():
                 out = self.recognition(torch.stack(objects).to(rec_device))
             rows = torch.tensor([w[0] for w in where])

@@ -9,9 +9,18 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sqpd import __version__
 from sqpd.client.sim.cli import add_data_commands
+
+if TYPE_CHECKING:
+    from sqpd.models.repulsion import RepulsionConfig
+
+#: The models bundled with the package (as :data:`sqpd.service.loading.BUNDLED`, without
+#: importing torch to build the parser).
+BUNDLED_MODELS = Path(__file__).resolve().parent.parent / "models" / "weights"
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -21,25 +30,75 @@ def _run_demo(args: argparse.Namespace) -> int:
         from sqpd.models.demo import run_repulsion_demo
 
         return run_repulsion_demo(
-            scenes=args.scenes, objects=args.objects, seed=args.seed, out=args.out
+            scenes=args.scenes, objects=args.objects, seed=args.seed, out=args.json
         )
-    from sqpd.models.demo import run_gt_demo
+    from pathlib import Path
 
-    return run_gt_demo(scenes=args.scenes, seed=args.seed, models=args.models, out=args.out)
+    from sqpd.client.http import SqpdError
+    from sqpd.service.demo import DemoOptions, run_gt_demo
+    from sqpd.service.demo_rerun import MissingExtraError
+    from sqpd.service.inprocess import ServiceStartError
+
+    options = DemoOptions(
+        scenes=args.scenes, seed=args.seed,
+        models=Path(args.models) if args.models is not None else None,
+        out_dir=Path(args.out), json_path=Path(args.json) if args.json is not None else None,
+        rerun_path=Path(args.rerun) if args.rerun is not None else None,
+        url=args.url, token=args.token, zenoh_connect=tuple(args.zenoh_connect or ()),
+        zenoh_mode=args.zenoh_mode, zenoh_prefix=args.zenoh_prefix,
+    )  # fmt: skip
+    try:
+        return run_gt_demo(options)
+    except SqpdError as exc:
+        service = args.url or ", ".join(args.zenoh_connect or ()) or "the in-process service"
+        print(f"sqpd demo: error from {service}: {exc}", file=sys.stderr)
+    except (MissingExtraError, ServiceStartError) as exc:
+        print(f"sqpd demo: error: {exc}", file=sys.stderr)
+    return 2
 
 
 def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     demo = sub.add_parser(
         "demo",
-        help="predict live MuJoCo pushes with the bundled models, with and without repulsion",
+        help="predict live MuJoCo pushes through the service (in-process on the bundled models, "
+        "or --url / --zenoh-connect), with and without repulsion; a table and a PNG per scene",
+        description="Simulate pushes in MuJoCo, predict them through the service (GT path), "
+        "print position error, orientation error and penetration ratio without and with "
+        "repulsion against the simulated truth, and write one PNG per scene (four views from "
+        "above: before, predicted without repulsion, predicted with repulsion, truth).",
     )
-    demo.add_argument("--scenes", type=int, default=24, help="number of scenes")
-    demo.add_argument("--seed", type=int, default=0)
-    demo.add_argument("--models", default=None, help="models folder (default: bundled)")
-    demo.add_argument("--out", default=None, help="optional JSON file for the results")
+    demo.add_argument("--scenes", type=int, default=24, help="number of scenes (default 24)")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the simulated scenes")
+    demo.add_argument(
+        "--models", default=None, metavar="DIR",
+        help="models folder of the in-process service (default: the bundled models)",
+    )  # fmt: skip
+    demo.add_argument(
+        "--out", default=".", metavar="DIR",
+        help="folder for the PNGs sqpd_demo_scene_NNN.png (default: the current folder)",
+    )  # fmt: skip
+    demo.add_argument("--json", default=None, metavar="FILE", help="also write the table as JSON")
+    demo.add_argument(
+        "--rerun", default=None, metavar="FILE.rrd",
+        help="also write clouds, shapes and poses for the rerun viewer (extra 'viz')",
+    )  # fmt: skip
+    where = demo.add_mutually_exclusive_group()
+    where.add_argument(
+        "--url", default=None, help="a running service over HTTP (no in-process service)"
+    )
+    where.add_argument(
+        "--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+        help="a running service over Zenoh, e.g. tcp/127.0.0.1:7447; repeatable",
+    )  # fmt: skip
+    demo.add_argument("--token", default=None, help="bearer token for --url")
+    demo.add_argument(
+        "--zenoh-mode", choices=("peer", "client"), default="peer",
+        help="peer: connect to the service's listener (default); client: to a router",
+    )  # fmt: skip
+    demo.add_argument("--zenoh-prefix", default="sqpd/v1", help="the service's Zenoh key prefix")
     demo.add_argument(
         "--repulsion-only", action="store_true",
-        help="repulse random penetrating scenes instead (no network, no simulator)",
+        help="repulse random penetrating scenes instead (no network, no simulator, no service)",
     )  # fmt: skip
     demo.add_argument("--objects", type=int, default=4, help="objects per scene (repulsion-only)")
     demo.set_defaults(handler=_run_demo)
@@ -248,34 +307,105 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 
 def _run_eval(args: argparse.Namespace) -> int:
     import shlex
-    from pathlib import Path
 
-    from sqpd.models.evaluate import evaluate_gt_path, write_report
+    from sqpd.models.evaluate import write_report
     from sqpd.models.repulsion import RepulsionConfig
     from sqpd.models.train_repulsion import load_repulsion_config
 
+    sections = [s.strip() for s in args.sections.split(",") if s.strip()]
+    unknown = sorted(set(sections) - {"gt", "r", "steps"})
+    if unknown or not sections:
+        raise ValueError(f"--sections: unknown {unknown}; choose from gt, r, steps")
     if args.threads is not None:
         import torch
 
         torch.set_num_threads(args.threads)
-    repulsion = (
-        load_repulsion_config(args.repulsion) if args.repulsion is not None else RepulsionConfig()
+    models = Path(args.models)
+    dynamics = args.dynamics or str(models / "dynamics")
+    repulsion_path = args.repulsion or (
+        str(models / "repulsion") if (models / "repulsion.json").exists() else None
     )
-    result = evaluate_gt_path(args.data, args.dynamics, repulsion, args.official, args.limit)
-    write_report(result, Path(args.out), shlex.join(["sqpd", *args.argv]))
-    print(result["markdown"])
-    print(f"wrote {args.out}")
+    repulsion = load_repulsion_config(repulsion_path) if repulsion_path else RepulsionConfig()
+    command = shlex.join(["sqpd", *args.argv])
+    out = Path(args.out)
+    if "gt" in sections:
+        from sqpd.models.evaluate import evaluate_gt_path
+
+        result = evaluate_gt_path(args.data, dynamics, repulsion, args.official, args.limit)
+        write_report(result, out, command)
+        print(result["markdown"])
+    if "r" in sections or "steps" in sections:
+        _run_eval_r_and_steps(args, sections, models, dynamics, repulsion, command, out)
+    print(f"wrote {out}")
     return 0
 
 
+def _run_eval_r_and_steps(
+    args: argparse.Namespace,
+    sections: list[str],
+    models: Path,
+    dynamics: str,
+    repulsion: RepulsionConfig,
+    command: str,
+    out: Path,
+) -> None:
+    from sqpd.models.checkpoints import load_dynamics, load_recognition, load_segmentation
+    from sqpd.models.pipeline import GTPipeline, RPipeline
+    from sqpd.models.report import section, write_sections
+    from sqpd.models.segmenters import make_segmenter
+
+    gt = GTPipeline(load_dynamics(dynamics), repulsion)
+    segmentation_path = args.segmentation or str(models / "segmentation")
+    recognition = load_recognition(args.recognition or str(models / "recognition"))
+    segmentation = load_segmentation(segmentation_path)
+    segmenters = tuple(s.strip() for s in args.segmenters.split(",") if s.strip())
+    if "r" in sections:
+        from sqpd.models.evaluate_rpath import evaluate_r_path
+
+        r = evaluate_r_path(args.data, gt, segmentation, recognition, segmenters, args.r_limit)
+        notes = (
+            f"Test split: {r['scenes']} clean pushes with 2–4 objects, segmented from the "
+            "camera cloud before the push. Seconds per segmenter (segmentation, recognition, "
+            f"prediction, metrics): {', '.join(f'{k} {v:.0f}' for k, v in r['seconds'].items())}."
+        )
+        write_sections(out, [section("r_path", command, r["markdown"], r["json"], notes)])
+        print(r["markdown"])
+    if "steps" in sections:
+        from sqpd.models.multistep import evaluate_multistep
+
+        r_path = RPipeline(make_segmenter(args.default_segmenter, segmentation), recognition, gt)
+        m = evaluate_multistep(args.data, gt, args.steps, r_path, args.limit)
+        notes = (
+            f"{m['sequences']} sequences of {args.steps} clean pushes (objects: "
+            f"{m['object_counts']}); each cell is without / with repulsion, the prediction fed "
+            f"back each step. R path: segmenter `{args.default_segmenter}`, objects recognised "
+            "once from the first cloud; flow error from the scene before push 1 to the truth "
+            "after push k."
+        )
+        write_sections(out, [section("multistep", command, m["markdown"], m["json"], notes)])
+        print(m["markdown"])
+
+
 def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    ev = sub.add_parser("eval", help="evaluate the models on the test split (Table 4.1 layout)")
+    ev = sub.add_parser("eval", help="evaluate the models on the test split (thesis tables)")
     ev.add_argument("--data", default="data/push", help="dataset folder")
-    ev.add_argument("--dynamics", required=True, help="dynamics checkpoint (NAME, no suffix)")
+    ev.add_argument("--models", default=str(BUNDLED_MODELS), help="models folder")
+    ev.add_argument("--dynamics", default=None, help="dynamics checkpoint (default: in --models)")
     ev.add_argument("--repulsion", default=None, help="repulsion checkpoint with the learned beta")
+    ev.add_argument("--segmentation", default=None, help="segmentation checkpoint")
+    ev.add_argument("--recognition", default=None, help="recognition checkpoint")
     ev.add_argument("--official", default=None, help="imported official dynamics checkpoint")
+    ev.add_argument("--sections", default="gt,r,steps", help="comma list of gt, r (R path), steps")
+    ev.add_argument(
+        "--segmenters", default="ground-truth,learned,refined,euclidean",
+        help="segmenters of the R-path section",
+    )  # fmt: skip
+    ev.add_argument("--default-segmenter", default="euclidean", help="segmenter of the R path "
+                    "in the multi-step section")  # fmt: skip
+    ev.add_argument("--steps", type=int, default=5, help="pushes per sequence (multi-step)")
     ev.add_argument("--out", default="models/EVALUATION.md", help="Markdown report (+ .json)")
-    ev.add_argument("--limit", type=int, default=None, help="evaluate at most this many scenes")
+    ev.add_argument("--limit", type=int, default=None, help="at most this many scenes / sequences")
+    ev.add_argument("--r-limit", type=int, default=None, help="at most this many R-path scenes")
     ev.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     ev.set_defaults(handler=_run_eval)
 

@@ -54,6 +54,7 @@ from sqpd.client.schema import (
     Timing,
 )
 from sqpd.models.penetration import measure_penetration
+from sqpd.models.pipeline import overlapping_before
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.scene import SceneBatch
 
@@ -137,12 +138,15 @@ class RecognitionModel(Protocol):
 
     infos: list[ModelInfo]
 
-    def recognize(self, clouds: Sequence[Tensor], table_z: Tensor) -> list[RecognizedScene]:
+    def recognize(
+        self, clouds: Sequence[Tensor], table_z: Tensor, segmenter: str
+    ) -> list[RecognizedScene]:
         """Objects in each cloud.
 
         Args:
             clouds: B clouds, each (P_b, 3) float32 metres in the request frame.
             table_z: (B,) table-top height, metres.
+            segmenter: one of ``sqpd.client.schema.SEGMENTERS``.
 
         Returns:
             One :class:`RecognizedScene` per cloud, at most ``MAX_OBJECTS`` objects each.
@@ -236,6 +240,17 @@ def _poses(positions: Tensor, quaternions: Tensor, counts: Sequence[int]) -> lis
     return [[_pose(p[s][i], ql[s][i]) for i in range(c)] for s, c in enumerate(counts)]
 
 
+@dataclass(frozen=True)
+class _StepResult:
+    """One batched step: per scene the answer objects, the repulsion info, the objects at their
+    final poses (the input of a next rollout step) and whether they overlapped before."""
+
+    answers: list[list[PredictedObject]]
+    infos: list[RepulsionInfo | None]
+    finals: list[list[SceneObject]]
+    overlapping: list[bool]
+
+
 class ModelCore:
     """The loaded models and the batched operations.
 
@@ -248,6 +263,7 @@ class ModelCore:
             ModelNotLoaded).
         missing: why each absent model is absent (model name → reason), for errors and
             ``/v1/models``.
+        segmenter: the R path's segmenter for requests that name none.
     """
 
     def __init__(
@@ -259,8 +275,10 @@ class ModelCore:
         dynamics: DynamicsModel | None = None,
         recognition: RecognitionModel | None = None,
         missing: dict[str, str] | None = None,
+        segmenter: str = "euclidean",
     ) -> None:
         self.repulsion_config = repulsion or RepulsionConfig()
+        self.segmenter = segmenter
         self.measure_voxel_size = measure_voxel_size
         self.table_z = table_z
         self.dynamics = dynamics
@@ -276,12 +294,13 @@ class ModelCore:
         *,
         measure_voxel_size: float = 0.005,
         table_z: float = 0.0,
+        segmenter: str = "euclidean",
     ) -> ModelCore:
         """The core with whatever models ``models_dir`` (or the bundled folder) provides.
 
         A ``dynamics`` checkpoint enables predict and rollout (GT path); a ``repulsion``
-        checkpoint supplies the learned β. The R path needs segmentation and recognition
-        checkpoints, which are not part of the project yet.
+        checkpoint supplies the learned β; ``segmentation`` and ``recognition`` checkpoints
+        enable recognize and the R path.
         """
         from sqpd.service.loading import find_models
 
@@ -295,6 +314,7 @@ class ModelCore:
             dynamics=dynamics,
             recognition=recognition,
             missing=missing,
+            segmenter=segmenter,
         )
 
     # --------------------------------------------------------------------------- info
@@ -465,21 +485,36 @@ class ModelCore:
     # ------------------------------------------------------------- predict, recognize
 
     def _recognize_scenes(
-        self, operation: str, clouds: Sequence[np.ndarray[Any, Any]], table_z: Sequence[float]
+        self,
+        operation: str,
+        clouds: Sequence[np.ndarray[Any, Any]],
+        table_z: Sequence[float],
+        segmenters: Sequence[str | None],
     ) -> list[RecognizedScene]:
+        """Recognise each cloud, one model call per segmenter asked for (None: the default)."""
         model = self._need_recognition(operation)
-        tensors = [torch.as_tensor(np.array(c, dtype=np.float32)) for c in clouds]
-        with torch.no_grad():
-            scenes = model.recognize(tensors, torch.tensor(table_z, dtype=DTYPE))
-        if len(scenes) != len(clouds):
-            raise RuntimeError(f"recognition returned {len(scenes)} scenes for {len(clouds)}")
-        return scenes
+        names = [self.segmenter if s is None else s for s in segmenters]
+        scenes: list[RecognizedScene | None] = [None] * len(clouds)
+        for name in dict.fromkeys(names):
+            index = [i for i, n in enumerate(names) if n == name]
+            tensors = [torch.as_tensor(np.array(clouds[i], dtype=np.float32)) for i in index]
+            table = torch.tensor([table_z[i] for i in index], dtype=DTYPE)
+            with torch.no_grad():
+                found = model.recognize(tensors, table, name)
+            if len(found) != len(index):
+                raise RuntimeError(f"recognition returned {len(found)} scenes for {len(index)}")
+            for i, scene in zip(index, found, strict=True):
+                scenes[i] = scene
+        return [s for s in scenes if s is not None]
 
     def recognize(self, requests: Sequence[RecognizeRequest]) -> list[RecognizeResponse]:
         """Objects found in each request's point cloud (one recognition call)."""
         table = [self.table_z if r.table_z is None else r.table_z for r in requests]
         scenes = self._recognize_scenes(
-            "recognize", [r.point_cloud.points for r in requests], table
+            "recognize",
+            [r.point_cloud.points for r in requests],
+            table,
+            [r.segmentation for r in requests],
         )
         versions = self.versions
         return [
@@ -510,6 +545,7 @@ class ModelCore:
                     operation,
                     [requests[i].point_cloud.points for i in cloud_index],  # type: ignore[union-attr]
                     [self._table(requests[i]) for i in cloud_index],
+                    [requests[i].segmentation for i in cloud_index],
                 )
                 for i, scene in zip(cloud_index, scenes, strict=True):
                     out[i] = _scene_objects(scene)
@@ -528,15 +564,12 @@ class ModelCore:
         table_z: Sequence[float],
         repulsion: Sequence[bool],
         operation: str,
-    ) -> tuple[list[list[PredictedObject]], list[RepulsionInfo | None], list[list[SceneObject]]]:
-        """One push for each scene: dynamics → repulsion (where asked) → penetration.
-
-        Returns the answer objects, the repulsion info and the objects at their final poses
-        (the input of a next rollout step).
-        """
+    ) -> _StepResult:
+        """One push for each scene: dynamics → repulsion (where asked) → penetration."""
         dynamics = self._need_dynamics(operation)
         packed = _pack(scenes)
         batch = packed.batch
+        overlapping: list[bool] = overlapping_before(batch, self.repulsion_config).tolist()
         start = torch.tensor([p.start for p in pushes], dtype=DTYPE)
         direction = torch.tensor([p.direction for p in pushes], dtype=DTYPE)
         with torch.no_grad():
@@ -592,7 +625,7 @@ class ModelCore:
                 )
             answers.append(row)
             finals.append(final)
-        return answers, infos, finals
+        return _StepResult(answers, infos, finals, overlapping)
 
     def predict(self, requests: Sequence[PredictRequest]) -> list[PredictResponse | BaseException]:
         """One push per request: (recognition →) dynamics → repulsion, batched."""
@@ -602,7 +635,7 @@ class ModelCore:
         out: list[Any] = [o if isinstance(o, BaseException) else _PENDING for o in initial]
         if ok:
             scenes = [initial[i] for i in ok]
-            answers, infos, _ = self._step(
+            step = self._step(
                 scenes,  # type: ignore[arg-type]
                 [requests[i].push for i in ok],
                 [self._table(requests[i]) for i in ok],
@@ -612,7 +645,11 @@ class ModelCore:
             versions = self.versions
             for k, i in enumerate(ok):
                 out[i] = PredictResponse(
-                    objects=answers[k], repulsion=infos[k], models=versions, timing_ms=_NO_TIMING
+                    objects=step.answers[k],
+                    repulsion=step.infos[k],
+                    overlapping_before=step.overlapping[k],
+                    models=versions,
+                    timing_ms=_NO_TIMING,
                 )
         return out
 
@@ -625,9 +662,10 @@ class ModelCore:
         current: dict[int, list[SceneObject]] = {i: initial[i] for i in ok}  # type: ignore[misc]
         steps: dict[int, list[RolloutStep]] = {i: [] for i in ok}
         longest = max((len(requests[i].pushes) for i in ok), default=0)
+        overlapping: dict[int, bool] = {}
         for k in range(longest):
             active = [i for i in ok if len(requests[i].pushes) > k]
-            answers, infos, finals = self._step(
+            step = self._step(
                 [current[i] for i in active],
                 [requests[i].pushes[k] for i in active],
                 [self._table(requests[i]) for i in active],
@@ -636,12 +674,20 @@ class ModelCore:
             )
             for j, i in enumerate(active):
                 steps[i].append(
-                    RolloutStep(push=requests[i].pushes[k], objects=answers[j], repulsion=infos[j])
+                    RolloutStep(
+                        push=requests[i].pushes[k], objects=step.answers[j], repulsion=step.infos[j]
+                    )
                 )
-                current[i] = finals[j]
+                current[i] = step.finals[j]
+                overlapping.setdefault(i, step.overlapping[j])
         versions = self.versions
         for i in ok:
-            out[i] = RolloutResponse(steps=steps[i], models=versions, timing_ms=_NO_TIMING)
+            out[i] = RolloutResponse(
+                steps=steps[i],
+                overlapping_before=overlapping[i],
+                models=versions,
+                timing_ms=_NO_TIMING,
+            )
         result: list[RolloutResponse | BaseException] = out
         return result
 

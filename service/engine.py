@@ -158,6 +158,7 @@ def default_core(settings: Settings) -> ModelCore:
         repulsion_config(settings.repulsion),
         measure_voxel_size=settings.repulsion.measure_voxel_size,
         table_z=settings.table_z,
+        segmenter=settings.segmenter,
     )
 
 

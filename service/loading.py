@@ -26,6 +26,7 @@ from sqpd.models.nets.dynamics import DynamicsModel as DynamicsNetworkModel
 from sqpd.models.pipeline import RPipeline
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
+from sqpd.models.segmenters import SEGMENTERS, make_segmenter
 from sqpd.models.train_repulsion import load_repulsion_config
 from sqpd.service.core import RecognizedScene
 
@@ -107,8 +108,9 @@ class CheckpointRecognition:
     """
 
     def __init__(self, segmentation: Path, recognition: Path) -> None:
-        self.pipeline = RPipeline(load_segmentation(segmentation), load_recognition(recognition),
-                                  None)  # fmt: skip
+        self.segmentation = load_segmentation(segmentation)
+        self.pipeline = RPipeline(self.segmentation, load_recognition(recognition), None)
+        self.segmenters = {name: make_segmenter(name, self.segmentation) for name in SEGMENTERS}
         self.infos = [
             _info("segmentation", segmentation, {"points": ["B", "P", 3]},
                   {"probabilities": ["B", "P", "K"]}),
@@ -117,14 +119,20 @@ class CheckpointRecognition:
                    "quaternion": ["K", 4]}),
         ]  # fmt: skip
 
-    def recognize(self, clouds: Sequence[Tensor], table_z: Tensor) -> list[RecognizedScene]:
+    def recognize(
+        self, clouds: Sequence[Tensor], table_z: Tensor, segmenter: str = "euclidean"
+    ) -> list[RecognizedScene]:
+        if segmenter not in self.segmenters:
+            raise ValueError(f"segmenter must be one of {sorted(self.segmenters)}")
         longest = max(len(c) for c in clouds)
         batch = torch.zeros(len(clouds), longest, 3)
         mask = torch.zeros(len(clouds), longest, dtype=torch.bool)
         for b, cloud in enumerate(clouds):
             batch[b, : len(cloud)] = cloud
             mask[b, : len(cloud)] = True
-        scene, counts = self.pipeline.recognize_with_counts(batch, table_z.double(), mask)
+        scene, counts = self.pipeline.recognize_with_counts(
+            batch, table_z.double(), mask, self.segmenters[segmenter]
+        )
         out = []
         for b in range(len(clouds)):
             keep = scene.mask[b]
@@ -141,7 +149,7 @@ class CheckpointRecognition:
 
     def warm_up(self) -> None:
         cloud = torch.rand(256, 3) * 0.1
-        self.recognize([cloud], torch.zeros(1))
+        self.recognize([cloud], torch.zeros(1), "refined")  # runs the network and the graph
 
 
 def find_models(

@@ -18,7 +18,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from sqpd.client.schema import MAX_OBJECTS, MAX_POINTS, MAX_PUSHES
+from sqpd.client.schema import MAX_OBJECTS, MAX_POINTS, MAX_PUSHES, SegmenterName
 
 
 class RepulsionSettings(BaseModel):
@@ -88,6 +88,11 @@ class Settings(BaseSettings):
         default=0.0, allow_inf_nan=False, description="table-top height when a request omits it, m"
     )
     repulsion: RepulsionSettings = Field(default_factory=lambda: RepulsionSettings())
+    segmenter: SegmenterName = Field(
+        default="euclidean",
+        description="R-path segmenter for requests that name none (models/EVALUATION.md "
+        "compares them)",
+    )
 
     # Zenoh
     zenoh_enabled: bool = Field(default=True, description="serve the Zenoh queryables and stream")

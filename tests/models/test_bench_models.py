@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from bench.models import LEARNED, OBJECT_COUNTS, PATH_ROWS, SEGMENTATION_ROW, main
+from bench.models import OBJECT_COUNTS, PATH_ROWS, SEGMENTATION_ROW, main
+from sqpd.models.segmenters import SEGMENTERS
 
 
 def table_rows(output: str, title: str) -> list[list[str]]:
@@ -32,7 +33,7 @@ def test_quickest_run_prints_every_row(tmp_path: Path, capsys: pytest.CaptureFix
     assert all(row[6] == "1.00" for row in latency if row[0].startswith("GT path"))
 
     segmenters = table_rows(output, "(b)")
-    assert [row[0] for row in segmenters] == [LEARNED]
+    assert [row[0] for row in segmenters] == list(SEGMENTERS)
     assert 0.0 <= float(segmenters[0][6]) <= 1.0
 
     training = table_rows(output, "(c)")

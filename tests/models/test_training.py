@@ -89,7 +89,8 @@ def test_evaluation_writes_the_table_4_1_layout(
     text = (tmp_path / "EVALUATION.md").read_text()
     assert "| Total | no motion |" in text
     assert "ours with repulsion" in text
-    rows = json.loads((tmp_path / "EVALUATION.json").read_text())["rows"]
+    stored = json.loads((tmp_path / "EVALUATION.json").read_text())
+    rows = stored["sections"]["gt"]["json"]["rows"]
     methods = {r["method"] for r in rows}
     assert methods == {"no motion", "ours w/o repulsion", "ours with repulsion",
                        "ours + MuJoCo depenetration",

@@ -123,7 +123,8 @@ def test_rpipeline_recognises_upright_objects_and_predicts(data: Path) -> None:
     clouds = arrays["cloud_before"][:3, ::4]  # (3, 512, 3)
     scene = pipeline.recognize(clouds, TABLE_Z)
     assert scene.num_scenes == 3
-    assert scene.max_objects == 4
+    assert 1 <= scene.max_objects <= 4  # slots = the most objects kept in one scene
+    assert int(scene.mask.sum(1).max()) == scene.max_objects
     assert bool(scene.mask.any(dim=1).all())
     real = scene.mask
     assert torch.allclose(scene.positions[..., 2][real], TABLE_Z + scene.sizes[..., 2][real])

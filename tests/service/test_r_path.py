@@ -95,3 +95,44 @@ def test_predict_from_a_point_cloud(service: ServiceProcess) -> None:
     for obj in answer["objects"]:
         assert obj["pose_predicted"] is not None
         assert obj["pose_repulsed"] is not None
+    assert isinstance(answer["overlapping_before"], bool)
+
+
+def test_segmentation_is_selectable_per_request(service: ServiceProcess) -> None:
+    cloud = _cloud(3)  # two boxes 12 cm apart: clustering finds both, whatever the network says
+    with httpx.Client(timeout=60) as client:
+        counts = {}
+        for name in ("euclidean", "learned", "refined"):
+            body = {"point_cloud": {"points": cloud}, "table_z": 0.0, "segmentation": name}
+            status, answer = post(client, f"{service.url}/v1/recognize", body, codec.MSGPACK)
+            assert status == 200, answer
+            counts[name] = sorted(o["num_points"] for o in answer["objects"])
+        status, error = post(
+            client,
+            f"{service.url}/v1/recognize",
+            {"point_cloud": {"points": cloud}, "segmentation": "kmeans"},
+            codec.JSON,
+        )
+    assert len(counts["euclidean"]) == 2  # a few isolated inner points may be left out
+    assert min(counts["euclidean"]) >= 550
+    assert 1 <= len(counts["learned"]) <= 4
+    assert status == 422
+    assert error["error"]["details"][0]["field"] == "segmentation"
+
+
+def test_predict_flags_objects_that_overlap_before_the_push(service: ServiceProcess) -> None:
+    def box(x: float) -> dict[str, object]:
+        return {
+            "shape": {"size": [0.03, 0.03, 0.03], "exponents": [0.2, 0.2]},
+            "pose": {"position": [x, 0.0, 0.03], "orientation": [0.0, 0.0, 0.0, 1.0]},
+        }
+
+    push = {"start": [-0.1, 0.0, 0.02], "direction": [1.0, 0.0, 0.0]}
+    flags = []
+    with httpx.Client(timeout=60) as client:
+        for second in (0.1, 0.045):  # 4 cm apart; 1.5 cm into each other
+            body = {"objects": [box(0.0), box(second)], "push": push, "table_z": 0.0}
+            status, answer = post(client, f"{service.url}/v1/predict", body, codec.JSON)
+            assert status == 200, answer
+            flags.append(answer["overlapping_before"])
+    assert flags == [False, True]

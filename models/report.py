@@ -1,0 +1,79 @@
+"""``models/EVALUATION.md`` and its JSON twin, assembled from sections.
+
+Each ``sqpd eval`` run replaces the sections it computed (GT path, R path, multi-step) and keeps
+the others from the JSON file beside the Markdown, so the slow sections can be rerun on their
+own. Every section records the command, date and machine that produced it.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+#: Section key → heading, in report order.
+SECTIONS = {
+    "gt": "GT path (Table 4.1 layout)",
+    "r_path": "R path by segmenter (Tables 4.2 and 4.3 layout)",
+    "multistep": "Multi-step prediction (thesis §5.2.2)",
+}
+
+
+def machine() -> str:
+    return f"{platform.platform()}, torch {torch.__version__}, {torch.get_num_threads()} threads"
+
+
+def section(
+    key: str, command: str, markdown: str, data: dict[str, Any], notes: str = ""
+) -> dict[str, Any]:
+    """One report section: its table (Markdown and JSON), provenance and a note above it."""
+    if key not in SECTIONS:
+        raise ValueError(f"section must be one of {sorted(SECTIONS)}, got {key!r}")
+    return {
+        "key": key,
+        "command": command,
+        "date": time.strftime("%Y-%m-%d"),
+        "machine": machine(),
+        "notes": notes,
+        "markdown": markdown,
+        "json": data,
+    }
+
+
+def read_sections(out_markdown: Path) -> dict[str, dict[str, Any]]:
+    """The sections stored beside ``out_markdown`` (none if absent or in the old layout)."""
+    path = out_markdown.with_suffix(".json")
+    if not path.exists():
+        return {}
+    stored = json.loads(path.read_text())
+    sections: dict[str, dict[str, Any]] = stored.get("sections", {})
+    return sections
+
+
+def write_sections(out_markdown: Path, new: list[dict[str, Any]]) -> None:
+    """Merge ``new`` sections into the stored ones and write the Markdown and JSON."""
+    sections = read_sections(out_markdown) | {s["key"]: s for s in new}
+    lines = ["# Evaluation of the bundled models", ""]
+    lines += [
+        "Each section names the command that produced it; `sqpd eval --sections KEY` reruns one.",
+        "",
+    ]
+    for key, title in SECTIONS.items():
+        if key not in sections:
+            continue
+        s = sections[key]
+        lines += [
+            f"## {title}",
+            "",
+            f"Produced by `{s['command']}` on {s['date']} ({s['machine']}).",
+        ]
+        if s["notes"]:
+            lines += ["", s["notes"]]
+        lines += ["", s["markdown"], ""]
+    out_markdown.parent.mkdir(parents=True, exist_ok=True)
+    out_markdown.write_text("\n".join(lines))
+    out_markdown.with_suffix(".json").write_text(json.dumps({"sections": sections}, indent=1))

@@ -1,0 +1,290 @@
+"""``sqpd demo``: live MuJoCo pushes predicted through the service, with and without repulsion.
+
+The demo simulates fresh single pushes with the MuJoCo simulator (2–4 objects of the test
+split's "unknown" sizes), asks the service's ``predict`` for each (GT path: the true objects
+before the push are given; one answer holds the poses without and with repulsion), and compares
+both against the simulated truth. It prints the Table 4.1 layout (position error in cm, box
+orientation error in degrees, penetration ratio in percent), writes one PNG per scene
+(:mod:`sqpd.service.demo_figures`) and, when asked, the table as JSON and a rerun recording
+(:mod:`sqpd.service.demo_rerun`).
+
+The service is, by default, started in this process on the bundled models or ``models``
+(:class:`~sqpd.service.inprocess.InProcessService`) and asked over HTTP; ``url`` names a running
+service (HTTP), ``zenoh_connect`` the Zenoh endpoints of one (its peer listener, or a router in
+client mode). World frame = robot base frame; metres, radians, quaternions (x, y, z, w).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal, TypeAlias
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from sqpd.client.http import SqpdClient, SqpdError
+from sqpd.client.schema import PredictResponse
+from sqpd.client.sim.dataset_format import TABLE_Z
+from sqpd.client.sim.episode import SceneConfig, simulate_scene
+from sqpd.models import metrics
+from sqpd.models.evaluate import METRIC_VOXEL, per_scene_metrics
+from sqpd.models.scene import SceneBatch
+from sqpd.service.demo_scene import DemoScene, Poses, scene_from_record
+
+if TYPE_CHECKING:
+    from sqpd.client.zenoh_client import ZenohClient
+
+#: A client of the service: HTTP or Zenoh (both have ``predict`` and ``models``).
+ServiceClient: TypeAlias = "SqpdClient | ZenohClient"
+#: Split code of the demo's scene seeds (apart from the dataset's train/val/test codes).
+DEMO_SPLIT = 9
+#: The table's rows: (label, stage of :class:`DemoScene`).
+ROWS = (("no motion", "before"), ("w/o repulsion", "predicted"), ("with repulsion", "repulsed"))
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    """What ``sqpd demo`` is told (see ``sqpd demo --help``).
+
+    Attributes:
+        scenes: how many pushes to simulate and predict.
+        seed: seed of the simulated scenes.
+        models: models folder of the in-process service (None: the bundled models).
+        out_dir: folder for the PNGs (created when missing).
+        json_path: where to write the table as JSON (None: nowhere).
+        rerun_path: where to write a rerun recording (None: nowhere; needs the extra ``viz``).
+        url: a running service's base URL (HTTP); no in-process service then.
+        token: bearer token for ``url``.
+        zenoh_connect: Zenoh endpoints of a running service; no in-process service then.
+        zenoh_mode: ``"peer"`` (the service's listener) or ``"client"`` (a router).
+        zenoh_prefix: the service's key prefix.
+        concurrency: requests in flight at once.
+    """
+
+    scenes: int = 24
+    seed: int = 0
+    models: Path | None = None
+    out_dir: Path = Path()
+    json_path: Path | None = None
+    rerun_path: Path | None = None
+    url: str | None = None
+    token: str | None = None
+    zenoh_connect: tuple[str, ...] = ()
+    zenoh_mode: Literal["peer", "client"] = "peer"
+    zenoh_prefix: str = "sqpd/v1"
+    concurrency: int = 8
+
+    def check(self) -> None:
+        """Raise ValueError (FileNotFoundError for a models folder) on contradictory options."""
+        if self.scenes < 1:
+            raise ValueError(f"--scenes must be >= 1, got {self.scenes}")
+        if self.concurrency < 1:
+            raise ValueError(f"concurrency must be >= 1, got {self.concurrency}")
+        if self.url is not None and self.zenoh_connect:
+            raise ValueError("give --url or --zenoh-connect, not both")
+        remote = self.url is not None or bool(self.zenoh_connect)
+        if remote and self.models is not None:
+            raise ValueError("--models applies to the in-process service only (no --url/--zenoh)")
+        if self.models is not None and not (self.models / "dynamics.json").exists():
+            raise FileNotFoundError(f"no dynamics checkpoint (dynamics.json) in {self.models}")
+        if self.out_dir.suffix == ".json":
+            raise ValueError(f"--out is the PNG folder; write the table with --json {self.out_dir}")
+
+
+def simulate_scenes(count: int, seed: int) -> list[DemoScene]:
+    """``count`` clean single pushes of 2, 3, 4, 2, ... objects ("unknown" sizes); pushes whose
+    outcome is not OK (an object tipped, fell, left the workspace) are skipped."""
+    scenes: list[DemoScene] = []
+    index = 0
+    while len(scenes) < count:
+        config = SceneConfig(n_objects=2 + index % 3, size_set="unknown")
+        record = simulate_scene(config, seed, DEMO_SPLIT, index)[0]
+        index += 1
+        if int(record["status"]) == 0:
+            scenes.append(scene_from_record(record, len(scenes)))
+    return scenes
+
+
+@contextmanager
+def open_service(options: DemoOptions) -> Iterator[tuple[ServiceClient, str]]:
+    """A client of the service the options name, and where the service is, in words."""
+    with ExitStack() as stack:
+        if options.zenoh_connect:
+            from sqpd.client.zenoh_client import ZenohClient
+
+            zenoh = ZenohClient(options.zenoh_connect, mode=options.zenoh_mode,
+                                prefix=options.zenoh_prefix)  # fmt: skip
+            stack.enter_context(zenoh)
+            endpoints = ", ".join(options.zenoh_connect)
+            yield zenoh, f"Zenoh {options.zenoh_mode} {endpoints} ({options.zenoh_prefix})"
+            return
+        url, token, where = options.url, options.token, "running service"
+        if url is None:
+            from sqpd.service.inprocess import InProcessService
+            from sqpd.service.settings import Settings
+
+            settings = Settings(models_dir=options.models, zenoh_enabled=False)
+            folder = options.models if options.models is not None else "the bundled models"
+            print(f"starting the service in this process on {folder} ...", flush=True)
+            service = stack.enter_context(InProcessService(settings))
+            url, where = service.url, "in-process service"
+            secret = settings.auth_token
+            token = secret.get_secret_value() if secret is not None else None
+        http = stack.enter_context(SqpdClient(url, token=token))
+        yield http, f"{where} {url}"
+
+
+def predict_scenes(
+    client: ServiceClient, scenes: Sequence[DemoScene], concurrency: int
+) -> list[PredictResponse]:
+    """One ``predict`` request per scene (GT path, repulsion on), up to ``concurrency`` at once;
+    answers in the order of ``scenes``."""
+
+    def ask(scene: DemoScene) -> PredictResponse:
+        push = (scene.push_start.tolist(), scene.push_direction.tolist())
+        return client.predict(
+            objects=scene.wire_objects(), push=push, table_z=TABLE_Z, repulsion=True
+        )
+
+    with ThreadPoolExecutor(max_workers=min(concurrency, len(scenes))) as pool:
+        return list(pool.map(ask, scenes))
+
+
+def scene_batch(scenes: Sequence[DemoScene], stage: str) -> SceneBatch:
+    """The scenes at one stage (``before``, ``predicted``, ``repulsed``, ``truth``) as a float64
+    :class:`SceneBatch`, padded like the dataset (1 cm boxes at the origin, masked out)."""
+    slots = max(s.num_objects for s in scenes)
+    b = len(scenes)
+    sizes = np.full((b, slots, 3), 0.01)
+    exponents = np.full((b, slots, 2), 0.2)
+    positions = np.zeros((b, slots, 3))
+    quaternions = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (b, slots, 1))
+    mask = np.zeros((b, slots), dtype=bool)
+    for k, scene in enumerate(scenes):
+        poses: Poses | None = getattr(scene, stage)
+        if poses is None:
+            raise ValueError(f"scene {scene.index} has no {stage} poses")
+        n = scene.num_objects
+        sizes[k, :n], exponents[k, :n] = scene.sizes, scene.exponents
+        positions[k, :n], quaternions[k, :n] = poses.positions, poses.quaternions
+        mask[k, :n] = True
+    return SceneBatch(
+        torch.from_numpy(sizes), torch.from_numpy(exponents), torch.from_numpy(positions),
+        torch.from_numpy(quaternions), torch.from_numpy(mask),
+    )  # fmt: skip
+
+
+def _note(values: dict[str, Tensor], k: int) -> str:
+    yaw = float(values["orientation_error"][k])
+    yaw_text = "–" if math.isnan(yaw) else f"{yaw:.1f}°"
+    return (
+        f"pos. {float(values['position_error'][k]):.2f} cm, box yaw {yaw_text}, "
+        f"pen. {float(values['penetration_ratio'][k]):.2f} %"
+    )
+
+
+def _figure_notes(rows: dict[str, dict[str, Tensor]], k: int, scene: DemoScene) -> list[str]:
+    moved = np.linalg.norm(scene.truth.positions[:, :2] - scene.before.positions[:, :2], axis=1)
+    return [
+        f"pen. {float(rows['no motion']['penetration_ratio'][k]):.2f} %",
+        _note(rows["w/o repulsion"], k),
+        _note(rows["with repulsion"], k),
+        f"MuJoCo; largest move {100 * float(moved.max()):.1f} cm",
+    ]
+
+
+def _versions(responses: Sequence[PredictResponse]) -> str:
+    return ", ".join(f"{name} {version}" for name, version in sorted(responses[0].models.items()))
+
+
+def repulsion_balance(client: ServiceClient) -> str:
+    """The service's repulsion balance β as text (``GET /v1/models``); empty when the client
+    cannot ask (a Zenoh client has no HTTP URL)."""
+    try:
+        infos = client.models().models
+    except SqpdError:
+        return ""
+    for info in infos:
+        if info.name == "repulsion" and "balance" in info.metrics:
+            return f", beta {info.metrics['balance']:.3g}"
+    return ""
+
+
+def run_gt_demo(options: DemoOptions) -> int:
+    """Simulate, predict through the service, print the table, write the PNGs (and JSON, rrd).
+
+    Returns:
+        0 (errors raise: ValueError/FileNotFoundError for options, ``SqpdError`` for refused
+        requests, ``MissingExtraError`` without rerun-sdk, ``ServiceStartError``).
+    """
+    options.check()
+    if options.rerun_path is not None:
+        from sqpd.service.demo_rerun import require_rerun
+
+        require_rerun()
+    print(f"simulating {options.scenes} pushes in MuJoCo (seed {options.seed}) ...", flush=True)
+    start = time.perf_counter()
+    scenes = simulate_scenes(options.scenes, options.seed)
+    simulated = time.perf_counter() - start
+    with open_service(options) as (client, where):
+        print(f"predicting them through the {where} ...", flush=True)
+        start = time.perf_counter()
+        responses = predict_scenes(client, scenes, options.concurrency)
+        predicted_in = time.perf_counter() - start
+        balance = repulsion_balance(client)
+    scenes = [s.with_prediction(r) for s, r in zip(scenes, responses, strict=True)]
+    truth = scene_batch(scenes, "truth")
+    rows = {label: per_scene_metrics(scene_batch(scenes, stage), truth) for label, stage in ROWS}
+    counts = truth.mask.sum(-1)
+    tables = [metrics.aggregate_by_object_count(v, counts) for v in rows.values()]
+    print(metrics.to_markdown(tables, list(rows)))
+    compute = float(np.median([r.timing_ms.compute for r in responses]))
+    per_scene_ms = 1e3 * predicted_in / len(scenes)
+    print(f"service: {where}; models: {_versions(responses)}{balance}")
+    print(
+        f"timing: simulation {simulated:.1f} s; predict + repulsion {per_scene_ms:.0f} ms/scene "
+        f"wall ({len(scenes)} requests, up to {options.concurrency} at once; median model call "
+        f"{compute:.0f} ms); penetration ratio on {1e3 * METRIC_VOXEL:.0f} mm voxels"
+    )
+    start = time.perf_counter()
+    written = write_figures(scenes, rows, options.out_dir)
+    print(
+        f"wrote {len(written)} PNGs ({written[0].name} ...) to {options.out_dir.resolve()} "
+        f"in {time.perf_counter() - start:.1f} s"
+    )
+    if options.json_path is not None:
+        options.json_path.write_text(metrics.to_json(tables, list(rows)))
+        print(f"wrote {options.json_path}")
+    if options.rerun_path is not None:
+        from sqpd.service.demo_rerun import write_recording
+
+        write_recording(options.rerun_path, scenes)
+        print(f"wrote {options.rerun_path} (open it with: rerun {options.rerun_path})")
+    return 0
+
+
+def figure_path(out_dir: Path, index: int) -> Path:
+    """The PNG of scene ``index``: ``OUT_DIR/sqpd_demo_scene_<index:03d>.png``."""
+    return out_dir / f"sqpd_demo_scene_{index:03d}.png"
+
+
+def write_figures(
+    scenes: Sequence[DemoScene], rows: dict[str, dict[str, Tensor]], out_dir: Path
+) -> list[Path]:
+    """One four-panel PNG per predicted scene in ``out_dir``; the paths, in scene order."""
+    from sqpd.service.demo_figures import render_scene
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths: list[Path] = []
+    for k, scene in enumerate(scenes):
+        path = figure_path(out_dir, scene.index)
+        render_scene(scene, path, _figure_notes(rows, k, scene))
+        paths.append(path)
+    return paths
