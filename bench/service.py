@@ -9,7 +9,16 @@ uvicorn + Zenoh in a spawned process, peer mode on loopback, 1 torch thread) twi
 - ``/v1/predict`` GT path (objects + push, repulsion on, as the API defaults): with the bundled
   dynamics model when ``models/weights/dynamics.json`` exists, else with the test double
   ``tests.service.helpers:fake_dynamics_core`` (labelled as such: network time excluded);
-- R path (point cloud): not measured, no recognition model exists yet.
+- ``/v1/predict`` R path (point cloud + push, repulsion on), with the bundled segmentation and
+  recognition networks (``models/weights/segmentation.json``, ``recognition.json``): 2048-point
+  clouds of 4 objects, the camera clouds ``cloud_before`` of the first clean 4-object records of
+  the ``data/push`` test split (read only; ``--data``) with their pushes, else synthetic clouds
+  on the visible surfaces (top and sides) of 4 boxes; once per segmentation value
+  (``euclidean``, the service default, ``learned``, ``refined``), in the batching-on service
+  only (``max_delay_ms=2``; the service's default 0 also batches the requests already waiting,
+  and 2 ms is under 1 % of an R-path call) and at 1 and 8 concurrent clients. Its cells last
+  longer (``--r-seconds``: 3 s with ``--quick``, 10 s otherwise) and warm up with 1 request per
+  thread, as one R-path call takes hundreds of milliseconds on these cores.
 
 Prints Markdown tables (p50/p99 latency in ms, answers/s, mean batch size from the answers,
 errors, other load) and the targets with measured / target. Latency is client-side wall time
@@ -31,7 +40,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,9 +48,13 @@ if __package__ in (None, ""):  # run as a script: make ``bench`` and ``tests`` i
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import httpx
+import numpy as np
 import torch
+from numpy.typing import NDArray
 
 from sqpd.client import codec
+from sqpd.client.sim.dataset_format import MANIFEST, TABLE_Z
+from sqpd.models.training import load_split_arrays
 from sqpd.service.loading import BUNDLED
 from sqpd.service.settings import Settings
 from tests.service.helpers import ServiceProcess, free_port, scene_objects, zenoh_session
@@ -52,8 +65,17 @@ DELAYS_MS = (0.0, 2.0)
 TARGET_HTTP_P50_MS = 5.0
 TARGET_ZENOH_P50_MS = 3.0
 TARGET_GT_THROUGHPUT = 500.0
+TARGET_R_P50_MS = 150.0
 SCENES = 16  # distinct request bodies per operation, cycled
 PUSH = {"start": [-0.25, 0.0, 0.02], "direction": [1.0, 0.0, 0.0]}
+#: R path: segmentation values in order (the first is the service default), client counts,
+#: the batcher delay of the pass that runs it (batching on), points and objects per cloud.
+R_SEGMENTATIONS = ("euclidean", "learned", "refined")
+R_CONCURRENCY = (1, 8)
+R_DELAY_MS = 2.0
+R_POINTS = 2048
+R_OBJECTS = 4
+DATA = Path(__file__).resolve().parent.parent / "data" / "push"
 
 
 # ------------------------------------------------------------------------------ CPU load
@@ -114,6 +136,8 @@ class Cell:
     errors: int
     seconds: float
     other_load: float
+    segmentation: str | None = None  # R path only
+    objects: list[int] = field(default_factory=list)  # objects per answer
 
     @property
     def p50(self) -> float:
@@ -140,7 +164,78 @@ def bodies(operation: str) -> list[dict[str, Any]]:
     ]
 
 
-Call = Callable[[int], tuple[bool, int]]
+def box_surface_cloud(rng: np.random.Generator, points: int, boxes: int) -> NDArray[np.float32]:
+    """(points, 3) float32: points uniform on the top and the four sides of ``boxes`` upright
+    boxes (half-lengths 2–4.5 cm, heights 4–12 cm, random yaw) standing apart on a 2 × 2 grid
+    (15 cm spacing, jittered ±1 cm: at least 2 mm apart) on the table at ``TABLE_Z``; metres,
+    shuffled."""
+    share = [len(range(i, points, boxes)) for i in range(boxes)]
+    parts = []
+    for i in range(boxes):
+        a = rng.uniform((0.02, 0.02, 0.02), (0.045, 0.045, 0.06))
+        local = rng.uniform(-1.0, 1.0, size=(share[i], 3)) * a
+        # faces: +z (top), ±x, ±y, chosen in proportion to their areas
+        areas = np.array([a[0] * a[1], a[1] * a[2], a[1] * a[2], a[0] * a[2], a[0] * a[2]])
+        face = rng.choice(5, size=share[i], p=areas / areas.sum())
+        local[face == 0, 2] = a[2]
+        local[face == 1, 0] = a[0]
+        local[face == 2, 0] = -a[0]
+        local[face == 3, 1] = a[1]
+        local[face == 4, 1] = -a[1]
+        yaw = rng.uniform(0.0, np.pi)
+        c, s = np.cos(yaw), np.sin(yaw)
+        rotated = local @ np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]).T
+        centre = np.array([0.40 + 0.15 * (i % 2), -0.075 + 0.15 * (i // 2 % 2), 0.0])
+        centre[:2] += rng.uniform(-0.01, 0.01, size=2)
+        centre[2] = TABLE_Z + a[2]
+        parts.append(rotated + centre)
+    cloud = np.concatenate(parts)[rng.permutation(points)]
+    return cloud.astype(np.float32)
+
+
+def r_scenes(data: Path, count: int) -> tuple[list[dict[str, Any]], str]:
+    """``count`` R-path scenes (``point_cloud``, ``table_z``, ``push``) and where they come
+    from: the first clean test records of ``data`` with :data:`R_OBJECTS` objects (camera clouds
+    of :data:`R_POINTS` points), else synthetic box clouds (:func:`box_surface_cloud`)."""
+    if (data / MANIFEST).exists() and (data / "test").is_dir():
+        fields = ("cloud_before", "push_start", "push_direction")
+        arrays = load_split_arrays(data, "test", fields)
+        rows = torch.nonzero(arrays["n_objects"] == R_OBJECTS).flatten()[:count]
+        if len(rows) > 0 and arrays["cloud_before"].shape[1] == R_POINTS:
+            scenes = [
+                {
+                    "point_cloud": {"points": arrays["cloud_before"][r].float().numpy()},
+                    "table_z": TABLE_Z,
+                    "push": {
+                        "start": arrays["push_start"][r].tolist(),
+                        "direction": arrays["push_direction"][r].tolist(),
+                    },
+                }
+                for r in rows.tolist()
+            ]
+            return scenes, (
+                f"{data} test split (read only): camera clouds `cloud_before` of the first "
+                f"{len(scenes)} clean records with {R_OBJECTS} objects, their pushes"
+            )
+    rng = np.random.default_rng(4000)
+    scenes = []
+    for _ in range(count):
+        cloud = box_surface_cloud(rng, R_POINTS, R_OBJECTS)
+        start = [float(cloud[:, 0].mean()) - 0.15, float(cloud[:, 1].mean()), TABLE_Z + 0.02]
+        scenes.append(
+            {
+                "point_cloud": {"points": cloud},
+                "table_z": TABLE_Z,
+                "push": {"start": start, "direction": [1.0, 0.0, 0.0]},
+            }
+        )
+    return scenes, (
+        f"synthetic (no dataset at {data}): {count} clouds on the tops and sides of "
+        f"{R_OBJECTS} boxes (seed 4000), pushes +x from 15 cm before the cloud's centre"
+    )
+
+
+Call = Callable[[int], tuple[bool, int, int]]
 
 
 def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Call]:
@@ -148,7 +243,7 @@ def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Cal
     local = threading.local()
 
     def make() -> Call:
-        def call(i: int) -> tuple[bool, int]:
+        def call(i: int) -> tuple[bool, int, int]:
             client = getattr(local, "client", None)
             if client is None:
                 client = httpx.Client(timeout=60.0)
@@ -159,9 +254,9 @@ def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Cal
                 headers={"content-type": media, "accept": media},
             )
             if r.status_code != 200:
-                return False, 0
+                return False, 0, 0
             answer = codec.decode(r.content, r.headers.get("content-type", media))
-            return True, int(answer.get("batch_size") or 1)
+            return True, int(answer.get("batch_size") or 1), len(answer.get("objects") or [])
 
         return call
 
@@ -170,12 +265,12 @@ def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Cal
 
 def zenoh_caller(session: Any, key: str, payloads: list[bytes]) -> Callable[[], Call]:
     def make() -> Call:
-        def call(i: int) -> tuple[bool, int]:
+        def call(i: int) -> tuple[bool, int, int]:
             replies = list(session.get(key, payload=payloads[i % len(payloads)], timeout=60.0))
             if len(replies) != 1 or replies[0].ok is None:
-                return False, 0
+                return False, 0, 0
             answer = codec.decode(replies[0].ok.payload.to_bytes())
-            return True, int(answer.get("batch_size") or 1)
+            return True, int(answer.get("batch_size") or 1), len(answer.get("objects") or [])
 
         return call
 
@@ -183,12 +278,14 @@ def zenoh_caller(session: Any, key: str, payloads: list[bytes]) -> Callable[[], 
 
 
 def run_cell(
-    make: Callable[[], Call], concurrency: int, seconds: float
-) -> tuple[list[float], list[int], int, float]:
+    make: Callable[[], Call], concurrency: int, seconds: float, warm: int = 2
+) -> tuple[list[float], list[int], list[int], int, float]:
     """Closed loop: ``concurrency`` threads send back-to-back for ``seconds`` (after a warm-up of
-    a few requests per thread). Returns latencies (ms), batch sizes, errors, wall seconds."""
+    ``warm`` requests per thread). Returns latencies (ms), batch sizes, objects per answer,
+    errors, wall seconds."""
     latencies: list[float] = []
     batches: list[int] = []
+    objects: list[int] = []
     errors = 0
     lock = threading.Lock()
     stop_at = 0.0
@@ -202,27 +299,53 @@ def run_cell(
         while time.perf_counter() < stop_at:
             i = next(counter)
             t = time.perf_counter()
-            ok, batch = call(i)
+            ok, batch, found = call(i)
             ms = 1e3 * (time.perf_counter() - t)
             with lock:
                 if ok:
                     latencies.append(ms)
                     batches.append(batch)
+                    objects.append(found)
                 else:
                     errors += 1
 
     with ThreadPoolExecutor(concurrency) as pool:
-        # Warm-up: every thread makes its client and sends 2 requests, not timed.
+        # Warm-up: every thread makes its client and sends ``warm`` requests, not timed.
         stop_at = 0.0
-        list(pool.map(worker, [2] * concurrency))
+        list(pool.map(worker, [warm] * concurrency))
         start = time.perf_counter()
         stop_at = start + seconds
         list(pool.map(worker, [0] * concurrency))
         wall = time.perf_counter() - start
-    return latencies, batches, errors, wall
+    return latencies, batches, objects, errors, wall
+
+
+@dataclass
+class Plan:
+    """The cells of one operation: request bodies, passes (max_delay_ms), client counts."""
+
+    operation: str  # the Cell's operation: "repulse", "predict" (GT), "predict-r"
+    endpoint: str  # /v1/<endpoint>, sqpd/v1/<endpoint>
+    label: str
+    segmentation: str | None
+    bodies: list[dict[str, Any]]
+    delays_ms: tuple[float, ...]
+    concurrency: tuple[int, ...]
+    seconds: float
+    warm: int
 
 
 # ------------------------------------------------------------------------------ printing
+
+
+def r_objects(cells: list[Cell]) -> str:
+    """'euclidean 3.6, learned 3.1, …': mean objects per R-path answer, per segmentation."""
+    parts = []
+    for name in R_SEGMENTATIONS:
+        found = [n for c in cells if c.segmentation == name for n in c.objects]
+        if found:
+            parts.append(f"{name} {statistics.fmean(found):.2f}")
+    return ", ".join(parts)
 
 
 def fmt(x: float, digits: int = 2) -> str:
@@ -247,7 +370,7 @@ def table(cells: list[Cell]) -> str:
     return "\n".join(lines)
 
 
-def targets(cells: list[Cell], gt_label: str) -> str:
+def targets(cells: list[Cell], gt_label: str, r_missing: str | None = None) -> str:
     def pick(transport: str | None, concurrency: int) -> list[Cell]:
         return [
             c
@@ -285,10 +408,24 @@ def targets(cells: list[Cell], gt_label: str) -> str:
             f"scenes/s | {best.throughput / TARGET_GT_THROUGHPUT:.2f}× "
             f"| {'yes' if best.throughput >= TARGET_GT_THROUGHPUT else 'no'} |"
         )
-    rows.append(
-        "| R path p50 (2048 points, 4 objects) | not available: no recognition model yet "
-        "| ≤ 150 ms | - | no |"
-    )
+    r_target = f"R path ({R_POINTS} points, {R_OBJECTS} objects) p50"
+    r_cells = [c for c in cells if c.operation == "predict-r" and c.concurrency == 1]
+    if not r_cells:
+        rows.append(
+            f"| {r_target} | not measured: {r_missing or 'no R-path cells'} "
+            f"| ≤ {TARGET_R_P50_MS:g} ms | - | no |"
+        )
+    for segmentation in R_SEGMENTATIONS:
+        found = [c for c in r_cells if c.segmentation == segmentation and c.latencies_ms]
+        if not found:
+            continue
+        best = min(found, key=lambda c: c.p50)
+        met = "yes" if best.p50 <= TARGET_R_P50_MS else "no"
+        rows.append(
+            f"| {r_target}, segmentation {segmentation}, concurrency 1 | {fmt(best.p50)} ms "
+            f"({best.transport}, max_delay_ms {best.delay_ms:g}) | ≤ {TARGET_R_P50_MS:g} ms "
+            f"| {best.p50 / TARGET_R_P50_MS:.2f}× | {met} |"
+        )
     return "\n".join(rows)
 
 
@@ -299,11 +436,24 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="short cells (under a minute)")
     parser.add_argument("--seconds", type=float, default=None, help="seconds per cell")
+    parser.add_argument(
+        "--r-seconds", type=float, default=None, help="seconds per R-path cell (10; --quick: 3)"
+    )
+    parser.add_argument(
+        "--data", type=Path, default=DATA, help="dataset for the R-path clouds (read only)"
+    )
     args = parser.parse_args(argv)
     seconds = args.seconds if args.seconds is not None else (0.3 if args.quick else 2.0)
+    r_seconds = args.r_seconds if args.r_seconds is not None else (3.0 if args.quick else 10.0)
     torch.set_num_threads(1)
 
     has_model = (BUNDLED / "dynamics.json").exists()
+    has_recognition = all((BUNDLED / f"{n}.json").exists() for n in ("segmentation", "recognition"))
+    r_missing = None
+    if not has_model:
+        r_missing = f"no bundled dynamics model ({BUNDLED / 'dynamics.json'})"
+    elif not has_recognition:
+        r_missing = f"no segmentation.json and recognition.json in {BUNDLED}"
     factory = None if has_model else "tests.service.helpers:fake_dynamics_core"
     gt_label = "predict (GT)" if has_model else "predict (GT, test double)"
     began = time.perf_counter()
@@ -316,7 +466,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"- command: `python bench/service.py{' --quick' if args.quick else ''}` "
-        f"({seconds:g} s per cell, closed loop, after a warm-up of 2 requests per thread)"
+        f"({seconds:g} s per cell, R path {r_seconds:g} s per cell; closed loop, after a "
+        "warm-up of 2 requests per thread, R path 1)"
     )
     print(
         "- service: uvicorn + Zenoh (peer, loopback) in a spawned process, torch_threads 1, "
@@ -329,16 +480,36 @@ def main(argv: list[str] | None = None) -> int:
             "- predict: **test double** `tests.service.helpers:fake_dynamics_core` (no "
             f"{BUNDLED / 'dynamics.json'} yet): the network's time is not included"
         )
-    print("- R path: not measured, no recognition model exists yet\n")
+    plans = [
+        Plan("repulse", "repulse", "repulse", None, bodies("repulse"), DELAYS_MS, CONCURRENCY,
+             seconds, 2),
+        Plan("predict", "predict", gt_label, None, bodies("predict"), DELAYS_MS, CONCURRENCY,
+             seconds, 2),
+    ]  # fmt: skip
+    if r_missing is None:
+        scenes, source = r_scenes(args.data, SCENES)
+        print(
+            f"- R path: `/v1/predict` with `point_cloud` ({R_POINTS} points, {R_OBJECTS} "
+            f"objects) and repulsion, bundled segmentation + recognition networks, "
+            f"`segmentation` {', '.join(R_SEGMENTATIONS)} (default {R_SEGMENTATIONS[0]}); "
+            f"max_delay_ms {R_DELAY_MS:g}; clouds: {source}\n"
+        )
+        for name in R_SEGMENTATIONS:
+            plans.append(
+                Plan("predict-r", "predict", f"predict (R, {name})", name,
+                     [{**scene, "segmentation": name} for scene in scenes], (R_DELAY_MS,),
+                     R_CONCURRENCY, r_seconds, 1)
+            )  # fmt: skip
+    else:
+        print(f"- R path: not measured, {r_missing}\n")
 
-    operations = [("repulse", "repulse"), ("predict", gt_label)]
-    encoded = {
-        op: {
-            media: [codec.encode(b, media) for b in bodies(op)]
+    encoded = [
+        {
+            media: [codec.encode(b, media) for b in plan.bodies]
             for media in (codec.JSON, codec.MSGPACK)
         }
-        for op, _ in operations
-    }
+        for plan in plans
+    ]
     cells: list[Cell] = []
     for delay in DELAYS_MS:
         zenoh_endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -355,23 +526,30 @@ def main(argv: list[str] | None = None) -> int:
             time.sleep(0.5)  # let the Zenoh peers finish declaring
             pid = service.process.pid
             meter = LoadMeter([os.getpid(), *([pid] if pid is not None else [])])
-            for op, label in operations:
+            for plan, payloads in zip(plans, encoded, strict=True):
+                if delay not in plan.delays_ms:
+                    continue
                 for transport in TRANSPORTS:
+                    path = plan.endpoint
                     if transport == "zenoh":
-                        make = zenoh_caller(session, f"sqpd/v1/{op}", encoded[op][codec.MSGPACK])
+                        make = zenoh_caller(session, f"sqpd/v1/{path}", payloads[codec.MSGPACK])
                     else:
                         media = codec.JSON if transport == "http-json" else codec.MSGPACK
-                        make = http_caller(f"{service.url}/v1/{op}", encoded[op][media], media)
-                    for concurrency in CONCURRENCY:
+                        make = http_caller(f"{service.url}/v1/{path}", payloads[media], media)
+                    for concurrency in plan.concurrency:
                         meter.start()
-                        lat, batches, errors, wall = run_cell(make, concurrency, seconds)
+                        lat, batches, found, errors, wall = run_cell(
+                            make, concurrency, plan.seconds, plan.warm
+                        )
                         load = meter.stop()
-                        cell = Cell(op, label, transport, concurrency, delay, lat, batches,
-                                    errors, wall, load)  # fmt: skip
+                        cell = Cell(plan.operation, plan.label, transport, concurrency, delay,
+                                    lat, batches, errors, wall, load, plan.segmentation,
+                                    found)  # fmt: skip
                         cells.append(cell)
                         print(
-                            f"<!-- {label} {transport} c={concurrency} delay={delay:g}: "
-                            f"p50 {fmt(cell.p50)} ms, {cell.throughput:.0f}/s -->",
+                            f"<!-- {plan.label} {transport} c={concurrency} delay={delay:g}: "
+                            f"p50 {fmt(cell.p50)} ms, {cell.throughput:.0f}/s, "
+                            f"{errors} errors -->",
                             flush=True,
                         )
         finally:
@@ -386,8 +564,14 @@ def main(argv: list[str] | None = None) -> int:
         "Throughput at concurrency 64 includes the cost of 64 client threads on the same "
         "2 cores."
     )
+    recognised = r_objects(cells)
+    if recognised:
+        print(
+            f"\nR path, objects per answer (mean over the answers of its cells; the clouds hold "
+            f"{R_OBJECTS}): {recognised}."
+        )
     print("\n## Targets\n")
-    print(targets(cells, gt_label))
+    print(targets(cells, gt_label, r_missing))
     finished = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     print(f"\n(finished {finished}, {time.perf_counter() - began:.0f} s)")
     return 0

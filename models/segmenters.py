@@ -199,6 +199,9 @@ class _GraphSegmenter:
         min_points: smaller pieces merge into a neighbour, or are dropped.
         major_fraction: within one connected cluster, a learned label splits off its own
             object only with at least this share of the cluster's points (and ``min_points``).
+            0.3 measured best of 0.1 / 0.2 / 0.3 on 150 validation clouds; the interim
+            network's labels split single objects too often for any of them to beat
+            :class:`EuclideanSegmenter` on our data (``models/EVALUATION.md``).
     """
 
     name = "graph"
@@ -207,7 +210,7 @@ class _GraphSegmenter:
         self,
         radius_factor: float = 2.0,
         min_points: int = 50,
-        major_fraction: float = 0.2,
+        major_fraction: float = 0.3,
     ) -> None:
         if radius_factor <= 0 or min_points < 1 or not 0 < major_fraction <= 1:
             raise ValueError("min_points must be >= 1, radius_factor > 0, major_fraction in (0, 1]")
