@@ -23,7 +23,7 @@ from sqpd.models.penetration import PenetrationReport, measure_penetration
 from sqpd.models.poses import yaw_from_quaternion
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.scene import SceneBatch
-from sqpd.models.segmenters import LearnedSegmenter, Segmenter, renumber
+from sqpd.models.segmenters import LearnedSegmenter, Segmenter, SubsampledSegmenter, renumber
 
 
 @dataclass(frozen=True)
@@ -162,6 +162,9 @@ class RPipeline:
         min_points: drop segmented objects with fewer points.
         recognition_points: points per object fed to the recognition network.
         seed: seed of the resampling.
+        segmentation_points: clouds with more points are segmented on a seeded subsample of
+            this many, every point then taking its nearest subsampled point's label (the
+            networks were trained on 2048 points and their neighbour search is quadratic).
     """
 
     def __init__(
@@ -172,9 +175,11 @@ class RPipeline:
         min_points: int = 50,
         recognition_points: int = 512,
         seed: int = 0,
+        segmentation_points: int = 2048,
     ) -> None:
-        if min_points < 1 or recognition_points < 1:
-            raise ValueError("min_points and recognition_points must be >= 1")
+        if min_points < 1 or recognition_points < 1 or segmentation_points < 1:
+            raise ValueError("min_points, recognition_points and segmentation_points must be >= 1")
+        self.segmentation_points = segmentation_points
         if isinstance(segmentation, SegmentationNetwork):
             segmentation = LearnedSegmenter(segmentation)
         self.segmenter: Segmenter = segmentation
@@ -220,7 +225,8 @@ class RPipeline:
         elif mask.shape != (b, p) or mask.dtype != torch.bool:
             raise ValueError(f"mask must be a bool tensor of shape ({b}, {p})")
         table = torch.as_tensor(table_z, dtype=torch.float64).cpu().reshape(-1).expand(b)
-        labels = (segmenter or self.segmenter)(clouds, mask).cpu()
+        chosen = SubsampledSegmenter(segmenter or self.segmenter, self.segmentation_points)
+        labels = chosen(clouds, mask).cpu()
         labels = renumber(labels, self.min_points)
         labels = labels.masked_fill(~mask.cpu(), -1)
         k = max(1, int(labels.max()) + 1)

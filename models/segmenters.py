@@ -27,6 +27,7 @@ import torch
 from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 from sqpd.models.nets.segmentation import SegmentationNetwork, match_labels
@@ -111,17 +112,19 @@ SPACING_NEIGHBOUR = 4
 def neighbour_graph(
     points: NDArray[np.float32], radius_factor: float
 ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-    """Edges (i, j), i ≠ j, between all points closer than ``radius_factor`` × the cloud's
-    spacing (the median distance of a point to its :data:`SPACING_NEIGHBOUR`-th nearest
-    neighbour). A radius graph rather than a k-nearest one: duplicated or clumped points would
-    fill a point's k nearest with its own clump. (P, 3) → two (E,) index arrays."""
-    p = torch.from_numpy(points)
-    distance = torch.cdist(p, p)
-    distance.fill_diagonal_(float("inf"))
+    """Edges (i, j), both directions, between all points closer than ``radius_factor`` × the
+    cloud's spacing (the median distance of a point to its :data:`SPACING_NEIGHBOUR`-th
+    nearest neighbour). A radius graph rather than a k-nearest one: duplicated or clumped
+    points would fill a point's k nearest with its own clump. A k-d tree keeps it
+    O(P log P) in time and memory, so clouds of 200 000 points are fine. (P, 3) → two (E,)."""
+    tree = cKDTree(points)
     nth = min(SPACING_NEIGHBOUR, len(points) - 1)
-    spacing = float(distance.kthvalue(nth, dim=1).values.median())
-    rows, cols = torch.nonzero(distance <= radius_factor * spacing, as_tuple=True)
-    return rows.numpy(), cols.numpy()
+    distances, _ = tree.query(points, k=nth + 1)  # the first is the point itself
+    spacing = float(np.median(distances[:, nth]))
+    pairs = tree.query_pairs(radius_factor * spacing, output_type="ndarray").astype(np.int64)
+    rows = np.concatenate([pairs[:, 0], pairs[:, 1]])
+    cols = np.concatenate([pairs[:, 1], pairs[:, 0]])
+    return rows, cols
 
 
 def _components(n: int, rows: NDArray[np.int64], cols: NDArray[np.int64]) -> NDArray[np.int32]:
@@ -311,3 +314,49 @@ def matched_iou(labels: Tensor, truth: Tensor, counts: Tensor) -> Tensor:
 def segment_counts(labels: Tensor) -> Tensor:
     """(B, P) labels (−1 = none) → (B,) long number of distinct segments per scene."""
     return torch.tensor([len(torch.unique(row[row >= 0])) for row in labels], dtype=torch.long)
+
+
+class SubsampledSegmenter:
+    """Segment a seeded random subsample of at most ``points`` points of each cloud, then give
+    every point the label of its nearest subsampled point.
+
+    The networks were trained on 2048-point clouds and their k-nearest-neighbour search is
+    quadratic in the points, so a 200 000-point camera cloud must not reach them whole.
+
+    Args:
+        segmenter: the segmenter to run on the subsample.
+        points: subsample size (clouds with fewer real points are segmented whole).
+        seed: seed of the subsample (fixed: the same cloud gets the same labels).
+    """
+
+    def __init__(self, segmenter: Segmenter, points: int = 2048, seed: int = 0) -> None:
+        if points < 1:
+            raise ValueError(f"points must be >= 1, got {points}")
+        self.segmenter, self.points, self.seed = segmenter, points, seed
+        self.name = segmenter.name
+
+    def __call__(self, clouds: Tensor, mask: Tensor) -> Tensor:
+        _check(clouds, mask)
+        counts = mask.sum(1)
+        if counts.numel() == 0 or int(counts.max()) <= self.points:
+            return self.segmenter(clouds, mask)
+        generator = torch.Generator().manual_seed(self.seed)
+        b = clouds.shape[0]
+        picks = torch.zeros(b, self.points, dtype=torch.long)
+        small = torch.zeros(b, self.points, dtype=torch.bool)
+        for i in range(b):
+            real = torch.nonzero(mask[i].cpu()).squeeze(1)
+            take = real[torch.randperm(len(real), generator=generator)[: self.points]]
+            picks[i, : len(take)], small[i, : len(take)] = take, True
+        sub = torch.gather(clouds.cpu(), 1, picks[..., None].expand(-1, -1, 3))
+        sub_labels = self.segmenter(sub, small)
+        out = torch.full(mask.shape, -1, dtype=torch.long)
+        for i in range(b):
+            real = torch.nonzero(mask[i].cpu()).squeeze(1)
+            have = small[i]
+            if not bool(have.any()):
+                continue
+            tree = cKDTree(sub[i][have].numpy())
+            nearest = tree.query(clouds[i].cpu()[real].numpy(), k=1)[1]
+            out[i, real] = sub_labels[i][have][torch.from_numpy(np.asarray(nearest))]
+        return renumber(out)

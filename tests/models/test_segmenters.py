@@ -12,6 +12,7 @@ from sqpd.models.segmenters import (
     EuclideanSegmenter,
     LabelSegmenter,
     RefinedSegmenter,
+    SubsampledSegmenter,
     make_segmenter,
     matched_iou,
     renumber,
@@ -123,3 +124,18 @@ def test_overlap_check_flags_interpenetrating_objects_only() -> None:
     into = _boxes([(0.0, 0.0), (0.045, 0.0)])  # 15 mm into each other
     flags = overlapping_before(SceneBatch.cat([apart, into]))
     assert flags.tolist() == [False, True]
+
+
+def test_large_clouds_are_segmented_on_a_subsample_and_every_point_labelled() -> None:
+    scene = _boxes([(0.0, 0.0), (0.07, 0.0)])
+    cloud, truth = _cloud(scene, spacing=0.001)  # ~40 000 points, far above 2048
+    assert cloud.shape[1] > 20000
+    whole = SubsampledSegmenter(EuclideanSegmenter(), points=cloud.shape[1])
+    sub = SubsampledSegmenter(EuclideanSegmenter(), points=2048, seed=1)
+    labels = sub(cloud, _all(cloud))
+    assert float((labels >= 0).float().mean()) > 0.99  # stray subsample fragments: left out
+    assert float(matched_iou(labels, truth, torch.tensor([2]))[0]) > 0.98
+    small, small_truth = _cloud(scene)
+    direct = EuclideanSegmenter()(small, _all(small))
+    assert torch.equal(whole(small, _all(small)), direct)
+    assert float(matched_iou(direct, small_truth, torch.tensor([2]))[0]) > 0.99

@@ -136,3 +136,21 @@ def test_predict_flags_objects_that_overlap_before_the_push(service: ServiceProc
             assert status == 200, answer
             flags.append(answer["overlapping_before"])
     assert flags == [False, True]
+
+
+def test_a_cloud_at_the_point_cap_is_answered(service: ServiceProcess) -> None:
+    rng = np.random.default_rng(4)
+    inside = rng.uniform(-0.03, 0.03, (198_800, 3)) + np.array([0.0, 0.0, 0.04])
+    cloud = np.concatenate([_cloud(5), inside])  # 200 000 points, the cap
+    body = {"point_cloud": {"points": cloud.astype(np.float32)}, "table_z": 0.0}
+    with httpx.Client(timeout=120) as client:
+        for name in ("euclidean", "learned"):
+            status, answer = post(
+                client,
+                f"{service.url}/v1/recognize",
+                body | {"segmentation": name},
+                codec.MSGPACK,
+            )
+            assert status == 200, answer
+            assert 1 <= len(answer["objects"]) <= 16
+            assert sum(o["num_points"] for o in answer["objects"]) <= len(cloud)
