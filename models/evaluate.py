@@ -75,8 +75,10 @@ def per_scene_metrics(predicted: SceneBatch, truth: SceneBatch) -> dict[str, Ten
     }
 
 
-def _batched(pipeline: GTPipeline, test: TestScenes, chunk: int = 256) -> tuple[SceneBatch, ...]:
-    """Predicted and repulsed scenes for the whole split, in chunks."""
+def predict_split(
+    pipeline: GTPipeline, test: TestScenes, chunk: int = 256
+) -> tuple[SceneBatch, SceneBatch]:
+    """The predicted and the repulsed scenes (B scenes each) of the whole split, in chunks."""
     predicted, repulsed = [], []
     for k in range(0, test.before.num_scenes, chunk):
         part = slice(k, k + chunk)
@@ -151,7 +153,7 @@ def evaluate_gt_path(
     for name, path in models.items():
         pipeline = GTPipeline(load_dynamics(path), repulsion)
         start = time.perf_counter()
-        predicted, repulsed = _batched(pipeline, test)
+        predicted, repulsed = predict_split(pipeline, test)
         timings[name] = time.perf_counter() - start
         rows[f"{name} w/o repulsion"] = per_scene_metrics(predicted, test.after)
         rows[f"{name} with repulsion"] = per_scene_metrics(repulsed, test.after)

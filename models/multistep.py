@@ -14,7 +14,6 @@ between recognised and true objects.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -160,9 +159,24 @@ def evaluate_multistep(
         name: [{key: _mean(v) for key, v in row.items()} for row in rows]
         for name, rows in results.items()
     }
+    # Where repulsion has something to do: sequences whose prediction without repulsion
+    # penetrates (ratio > 1 %) at some step.
+    penetrating = (
+        torch.stack([row["penetration_ratio"] for row in results["GT w/o repulsion"]]).amax(0) > 1.0
+    )
+    last = {
+        label: float(results[f"GT {label}"][-1]["position_error"][penetrating].mean())
+        for label in ("w/o repulsion", "with repulsion")
+    }
+    subset = (
+        f"Sequences whose prediction without repulsion penetrates (> 1 %) at some step: "
+        f"{int(penetrating.sum())} of {len(penetrating)}; GT position error after step "
+        f"{steps} there: {last['w/o repulsion']:.3f} cm without, {last['with repulsion']:.3f} "
+        "cm with repulsion."
+    )
     return {
-        "markdown": multistep_markdown(table, steps),
-        "json": table,
+        "markdown": multistep_markdown(table, steps) + "\n\n" + subset,
+        "json": table | {"penetrating_subset": {"sequences": int(penetrating.sum()), **last}},
         "sequences": int(seq.before.num_scenes),
         "object_counts": {str(n): int((seq.object_counts == n).sum()) for n in (2, 3, 4)},
     }
@@ -191,12 +205,3 @@ def multistep_markdown(table: dict[str, list[dict[str, float]]], steps: int) -> 
             cells.append(f"{without:.3f} / {with_:.3f}")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def relative_change(
-    table: dict[str, list[dict[str, float]]], path: str, key: str
-) -> Sequence[float]:
-    """(with − without) / without per step, for ``path`` "GT" or "R" and metric ``key``."""
-    without = table[f"{path} w/o repulsion"]
-    with_ = table[f"{path} with repulsion"]
-    return [(w[key] - o[key]) / o[key] for o, w in zip(without, with_, strict=True)]

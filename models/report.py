@@ -1,8 +1,9 @@
 """``models/EVALUATION.md`` and its JSON twin, assembled from sections.
 
-Each ``sqpd eval`` run replaces the sections it computed (GT path, R path, multi-step) and keeps
-the others from the JSON file beside the Markdown, so the slow sections can be rerun on their
-own. Every section records the command, date and machine that produced it.
+Each ``sqpd eval`` run replaces the sections it computed (GT path, R path, multi-step, figures)
+and keeps the others from the JSON file beside the Markdown, so the slow sections can be rerun
+on their own. Every section records the command, date and machine that produced it; the
+figures section holds image links (relative to the Markdown file) and captions.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ SECTIONS = {
     "gt": "GT path (Table 4.1 layout)",
     "r_path": "R path by segmenter (Tables 4.2 and 4.3 layout)",
     "multistep": "Multi-step prediction (thesis §5.2.2)",
+    "figures": "Figures (Figures 4.6 and 4.7 layout)",
 }
 
 

@@ -23,6 +23,8 @@ if TYPE_CHECKING:
 BUNDLED_MODELS = Path(__file__).resolve().parent.parent / "models" / "weights"
 
 Handler = Callable[[argparse.Namespace], int]
+#: The sections of ``sqpd eval``, in the order they run.
+EVAL_SECTIONS = ("gt", "r", "steps", "figures")
 
 
 def _run_demo(args: argparse.Namespace) -> int:
@@ -313,9 +315,9 @@ def _run_eval(args: argparse.Namespace) -> int:
     from sqpd.models.train_repulsion import load_repulsion_config
 
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
-    unknown = sorted(set(sections) - {"gt", "r", "steps"})
+    unknown = sorted(set(sections) - set(EVAL_SECTIONS))
     if unknown or not sections:
-        raise ValueError(f"--sections: unknown {unknown}; choose from gt, r, steps")
+        raise ValueError(f"--sections: unknown {unknown}; choose from {', '.join(EVAL_SECTIONS)}")
     if args.threads is not None:
         import torch
 
@@ -334,13 +336,13 @@ def _run_eval(args: argparse.Namespace) -> int:
         result = evaluate_gt_path(args.data, dynamics, repulsion, args.official, args.limit)
         write_report(result, out, command)
         print(result["markdown"])
-    if "r" in sections or "steps" in sections:
-        _run_eval_r_and_steps(args, sections, models, dynamics, repulsion, command, out)
+    if {"r", "steps", "figures"} & set(sections):
+        _run_eval_models(args, sections, models, dynamics, repulsion, command, out)
     print(f"wrote {out}")
     return 0
 
 
-def _run_eval_r_and_steps(
+def _run_eval_models(
     args: argparse.Namespace,
     sections: list[str],
     models: Path,
@@ -384,6 +386,23 @@ def _run_eval_r_and_steps(
         )
         write_sections(out, [section("multistep", command, m["markdown"], m["json"], notes)])
         print(m["markdown"])
+    if "figures" in sections:
+        from sqpd.models.figures import figure_4_6, figure_4_7, figures_section
+
+        default = out.parent / "evaluation_figures"
+        folder = Path(args.figures) if args.figures is not None else default
+        rendered = [
+            figure_4_6(args.data, gt, folder, limit=args.limit),
+            figure_4_7(args.data, gt, segmentation, recognition, folder, limit=args.r_limit),
+        ]
+        markdown, data = figures_section(rendered, out)
+        notes = (
+            "Figure 4.6 chooses among the GT section's test scenes (`--limit`), Figure 4.7 "
+            "among the R-path section's (`--r-limit`)."
+        )
+        write_sections(out, [section("figures", command, markdown, data, notes)])
+        for figure in rendered:
+            print(f"wrote {figure.path}")
 
 
 def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -395,7 +414,15 @@ def _add_eval(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ev.add_argument("--segmentation", default=None, help="segmentation checkpoint")
     ev.add_argument("--recognition", default=None, help="recognition checkpoint")
     ev.add_argument("--official", default=None, help="imported official dynamics checkpoint")
-    ev.add_argument("--sections", default="gt,r,steps", help="comma list of gt, r (R path), steps")
+    ev.add_argument(
+        "--sections", default=",".join(EVAL_SECTIONS),
+        help="comma list of gt, r (R path), steps (multi-step), figures (Figures 4.6 and 4.7)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--figures", default=None, metavar="DIR",
+        help="folder of figure_4_6.png and figure_4_7.png (default: evaluation_figures/ "
+        "beside --out)",
+    )  # fmt: skip
     ev.add_argument(
         "--segmenters", default="ground-truth,learned,refined,euclidean",
         help="segmenters of the R-path section",

@@ -18,9 +18,10 @@ from matplotlib import image
 
 from sqpd.models import metrics
 from sqpd.models.evaluate import per_scene_metrics
+from sqpd.models.figures import superquadric_outline
 from sqpd.service.cli import main
 from sqpd.service.demo import figure_path, scene_batch, simulate_scenes
-from sqpd.service.demo_figures import DPI, FIGURE_INCHES, superquadric_outline
+from sqpd.service.demo_figures import DPI, FIGURE_INCHES
 from sqpd.service.demo_rerun import superquadric_mesh
 from tests.service.conftest import Services
 from tests.service.helpers import NearestObjectDynamics, metric
