@@ -20,6 +20,7 @@ from sqpd.client.schema import (
     RolloutRequest,
     RolloutResponse,
     SceneObject,
+    SegmenterName,
     WireModel,
 )
 
@@ -44,6 +45,7 @@ class SyncOperations:
         push: Any = None,
         table_z: float | None = None,
         repulsion: bool | None = None,
+        segmentation: SegmenterName | None = None,
     ) -> PredictResponse:
         """Poses after one push (``POST /v1/predict``).
 
@@ -55,9 +57,12 @@ class SyncOperations:
                 direction (3,) in the table plane; it travels 0.10 m;
             table_z: table-top height, metres (the service's default when None);
             repulsion: repulse the prediction (the service's default, on, when None).
+            segmentation: R path: "euclidean", "learned" or "refined" (the service's
+                default when None).
         """
         fields = {"objects": objects, "point_cloud": point_cloud, "push": push,
-                  "table_z": table_z, "repulsion": repulsion}  # fmt: skip
+                  "table_z": table_z, "repulsion": repulsion,
+                  "segmentation": segmentation}  # fmt: skip
         return self._op("predict", request, fields, PredictResponse)
 
     def repulse(
@@ -75,9 +80,10 @@ class SyncOperations:
         *,
         point_cloud: Any = None,
         table_z: float | None = None,
+        segmentation: SegmenterName | None = None,
     ) -> RecognizeResponse:
         """Superquadrics and poses in a point cloud ((N, 3) metres) (``POST /v1/recognize``)."""
-        fields = {"point_cloud": point_cloud, "table_z": table_z}
+        fields = {"point_cloud": point_cloud, "table_z": table_z, "segmentation": segmentation}
         return self._op("recognize", request, fields, RecognizeResponse)
 
     def rollout(
@@ -89,9 +95,11 @@ class SyncOperations:
         pushes: Sequence[Any] | None = None,
         table_z: float | None = None,
         repulsion: bool | None = None,
+        segmentation: SegmenterName | None = None,
     ) -> RolloutResponse:
         """Chained predictions, one step per push (``POST /v1/rollout``); fields as
         :meth:`predict`, ``pushes`` a list of pushes in order."""
         fields = {"objects": objects, "point_cloud": point_cloud, "pushes": pushes,
-                  "table_z": table_z, "repulsion": repulsion}  # fmt: skip
+                  "table_z": table_z, "repulsion": repulsion,
+                  "segmentation": segmentation}  # fmt: skip
         return self._op("rollout", request, fields, RolloutResponse)

@@ -45,6 +45,7 @@ from sqpd.client.schema import (
     RepulseResponse,
     RolloutRequest,
     RolloutResponse,
+    SegmenterName,
     WireModel,
 )
 
@@ -273,10 +274,12 @@ class AsyncSqpdClient(_Base):
         push: Any = None,
         table_z: float | None = None,
         repulsion: bool | None = None,
+        segmentation: SegmenterName | None = None,
     ) -> PredictResponse:
         """See :meth:`SqpdClient.predict`."""
         fields = {"objects": objects, "point_cloud": point_cloud, "push": push,
-                  "table_z": table_z, "repulsion": repulsion}  # fmt: skip
+                  "table_z": table_z, "repulsion": repulsion,
+                  "segmentation": segmentation}  # fmt: skip
         return await self._op("predict", request, fields, PredictResponse)
 
     async def repulse(
@@ -294,9 +297,10 @@ class AsyncSqpdClient(_Base):
         *,
         point_cloud: Any = None,
         table_z: float | None = None,
+        segmentation: SegmenterName | None = None,
     ) -> RecognizeResponse:
         """See :meth:`SqpdClient.recognize`."""
-        fields = {"point_cloud": point_cloud, "table_z": table_z}
+        fields = {"point_cloud": point_cloud, "table_z": table_z, "segmentation": segmentation}
         return await self._op("recognize", request, fields, RecognizeResponse)
 
     async def rollout(
@@ -308,10 +312,12 @@ class AsyncSqpdClient(_Base):
         pushes: Sequence[Any] | None = None,
         table_z: float | None = None,
         repulsion: bool | None = None,
+        segmentation: SegmenterName | None = None,
     ) -> RolloutResponse:
         """See :meth:`SqpdClient.rollout`."""
         fields = {"objects": objects, "point_cloud": point_cloud, "pushes": pushes,
-                  "table_z": table_z, "repulsion": repulsion}  # fmt: skip
+                  "table_z": table_z, "repulsion": repulsion,
+                  "segmentation": segmentation}  # fmt: skip
         return await self._op("rollout", request, fields, RolloutResponse)
 
     async def models(self) -> ModelsResponse:

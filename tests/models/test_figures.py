@@ -88,7 +88,10 @@ def section(report: Path) -> dict[str, Any]:
 def test_eval_writes_both_figures_beside_the_report(report: Path, data: Path) -> None:
     folder = report.parent / "evaluation_figures"
     entries = section(report)["json"]["figures"]
-    assert [e["path"] for e in entries] == ["evaluation_figures/figure_4_6.png", "evaluation_figures/figure_4_7.png"]
+    assert [e["path"] for e in entries] == [
+        "evaluation_figures/figure_4_6.png",
+        "evaluation_figures/figure_4_7.png",
+    ]
     counts = load_test_scenes(data).object_counts
     rows_4_6 = len(set(counts.tolist()) & {2, 3, 4})
     check_png(folder / "figure_4_6.png", expected_pixels(rows_4_6, len(FIGURE_4_6_TITLES)))

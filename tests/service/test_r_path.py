@@ -154,3 +154,21 @@ def test_a_cloud_at_the_point_cap_is_answered(service: ServiceProcess) -> None:
             assert status == 200, answer
             assert 1 <= len(answer["objects"]) <= 16
             assert sum(o["num_points"] for o in answer["objects"]) <= len(cloud)
+
+
+def test_the_client_passes_the_segmentation(service: ServiceProcess) -> None:
+    from sqpd.client.http import SqpdClient, SqpdError
+
+    with SqpdClient(service.url, timeout=60) as client:
+        answer = client.recognize(point_cloud=_cloud(3), table_z=0.0, segmentation="euclidean")
+        assert len(answer.objects) == 2
+        predicted = client.predict(
+            point_cloud=_cloud(3), push=([-0.1, 0.0, 0.02], [1.0, 0.0, 0.0]), table_z=0.0,
+            segmentation="euclidean",
+        )  # fmt: skip
+        assert len(predicted.objects) == 2
+        assert predicted.overlapping_before is False
+        with pytest.raises(SqpdError) as refused:
+            client.recognize(point_cloud=_cloud(3), segmentation="kmeans")  # type: ignore[arg-type]
+    assert "segmentation" in str(refused.value)  # checked before sending, naming the field
+    assert refused.value.status is None
