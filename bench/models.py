@@ -252,7 +252,8 @@ def load_models(folder: Path | None) -> Models:
         raise SystemExit(f"models missing: {missing}")
     gt = GTPipeline(dynamics.model, repulsion)
     seg, rec = recognition.segmentation, recognition.pipeline.recognition
-    return Models(dynamics.model, seg, rec, repulsion, gt, RPipeline(seg, rec, gt))
+    r_path = RPipeline(make_segmenter(DEFAULT_SEGMENTER, seg), rec, gt)
+    return Models(dynamics.model, seg, rec, repulsion, gt, r_path)
 
 
 def segmenters(models: Models) -> dict[str, Segmenter]:
@@ -331,7 +332,9 @@ def dynamics(models: Models, work: Workload, r: int) -> Any:
 #: Row order of table (a); the segmentation network's row has no object count.
 SEGMENTATION_ROW = "segmentation net"
 GT_ROW = "GT path (+ repulsion, 2 measures)"
-R_ROW = "R path"
+#: The R path's segmenter (the service's default, ``Settings.segmenter``).
+DEFAULT_SEGMENTER = "euclidean"
+R_ROW = f"R path ({DEFAULT_SEGMENTER} segmenter)"
 PATH_ROWS = ("recognition net", "dynamics model (encode + net)", GT_ROW, R_ROW)
 
 
@@ -636,7 +639,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         f"\n{sizes.scenes} scenes per row (per object count; the segmentation network's row "
         f"takes them in turn from 1–4 objects), each timed {sizes.repeats}× after one warm-up "
         "call (median kept); p50/p90 over scenes. 'p50 / GT path p50': against the GT path of "
-        "the same object count and threads, run in the same process. R path = segmentation + "
+        "the same object count and threads, run in the same process. R path = segmentation (the "
+        "default euclidean segmenter; table (b) has the others' cost) + "
         "recognition of each segment with ≥ 50 points + the GT path on the recognised objects; "
         "a scene where nothing is recognised is refused after recognition (still timed). "
         "'other load': average CPU use of other processes while the row ran, in cores."
