@@ -492,13 +492,18 @@ def main(argv: list[str] | None = None) -> int:
             f"- R path: `/v1/predict` with `point_cloud` ({R_POINTS} points, {R_OBJECTS} "
             f"objects) and repulsion, bundled segmentation + recognition networks, "
             f"`segmentation` {', '.join(R_SEGMENTATIONS)} (default {R_SEGMENTATIONS[0]}); "
-            f"max_delay_ms {R_DELAY_MS:g}; clouds: {source}\n"
+            f"{R_SEGMENTATIONS[0]}: max_delay_ms {', '.join(f'{d:g}' for d in DELAYS_MS)} at "
+            f"{', '.join(map(str, CONCURRENCY))} clients, the others max_delay_ms "
+            f"{R_DELAY_MS:g} at {', '.join(map(str, R_CONCURRENCY))}; clouds: {source}\n"
         )
         for name in R_SEGMENTATIONS:
+            # The default segmenter gets the GT path's full grid; the others a shorter one.
+            default = name == R_SEGMENTATIONS[0]
             plans.append(
                 Plan("predict-r", "predict", f"predict (R, {name})", name,
-                     [{**scene, "segmentation": name} for scene in scenes], (R_DELAY_MS,),
-                     R_CONCURRENCY, r_seconds, 1)
+                     [{**scene, "segmentation": name} for scene in scenes],
+                     DELAYS_MS if default else (R_DELAY_MS,),
+                     CONCURRENCY if default else R_CONCURRENCY, r_seconds, 1)
             )  # fmt: skip
     else:
         print(f"- R path: not measured, {r_missing}\n")
