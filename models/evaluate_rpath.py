@@ -14,6 +14,7 @@ All by object count 2 / 3 / 4 / Total, as in the thesis.
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,24 +92,14 @@ def load_cloud_scenes(
     )
 
 
-class _Cached:
-    """A segmenter that returns labels computed once (the learned arg-max is shared by the
-    "learned" and "refined" rows, so the network runs once per cloud)."""
-
-    def __init__(self, name: str, labels: Tensor) -> None:
-        self.name, self.labels = name, labels
-
-    def __call__(self, clouds: Tensor, mask: Tensor) -> Tensor:
-        return self.labels
-
-
 def _scene_rows(
     scenes: CloudScenes, segmenter: Segmenter, recognition: RecognitionNetwork, gt: GTPipeline
 ) -> dict[str, dict[str, Tensor]]:
     """Per-scene values of one segmenter on a chunk: {"w/o": {...}, "with": {...}}."""
     mask = torch.ones(scenes.clouds.shape[:2], dtype=torch.bool)
     labels = segmenter(scenes.clouds, mask)
-    r_path = RPipeline(_Cached(segmenter.name, labels), recognition, gt)
+    # The labels are reused (the network runs once per cloud, not again inside the pipeline).
+    r_path = RPipeline(LabelSegmenter(labels, segmenter.name), recognition, gt)
     recognised = r_path.recognize(scenes.clouds, TABLE_Z)
     counts = scenes.before.mask.sum(-1)
     common = {
@@ -160,7 +151,7 @@ def evaluate_r_path(
             elif name in ("learned", "refined") and segmentation is not None:
                 if learned_labels is None:
                     learned_labels = LearnedSegmenter(segmentation)(part.clouds, mask)
-                cached = _Cached("learned", learned_labels)
+                cached = LabelSegmenter(learned_labels, "learned")
                 segmenter = cached if name == "learned" else RefinedSegmenter(cached)
             else:
                 segmenter = make_segmenter(name, segmentation)
@@ -184,7 +175,5 @@ def evaluate_r_path(
 
 
 def _json_rows(tables: list[metrics.MetricTable], methods: list[str]) -> list[dict[str, Any]]:
-    import json
-
     rows: list[dict[str, Any]] = json.loads(metrics.to_json(tables, methods))["rows"]
     return rows

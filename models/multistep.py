@@ -28,7 +28,7 @@ from sqpd.models import metrics
 from sqpd.models.evaluate import METRIC_VOXEL, per_scene_metrics
 from sqpd.models.pipeline import GTPipeline, GTPrediction, RPipeline
 from sqpd.models.scene import SceneBatch
-from sqpd.models.training import SCENE_FIELDS, scenes_from_arrays
+from sqpd.models.training import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
 
 SEQUENCE_FIELDS = (*SCENE_FIELDS, "cloud_before", "scene_index", "step", "status", "n_objects")
 
@@ -71,12 +71,10 @@ def load_sequences(data: str | Path, steps: int, limit: int | None = None) -> Pu
     length = int(manifest["splits"]["sequences"]["pushes_per_scene"])
     if not 1 <= steps <= length:
         raise ValueError(f"steps must lie in 1..{length} (the stored sequence length), got {steps}")
-    parts: dict[str, list[np.ndarray[Any, Any]]] = {f: [] for f in SEQUENCE_FIELDS}
-    for shard in manifest["splits"]["sequences"]["shards"]:
-        arrays = fmt.read_shard(Path(data) / shard["file"])
-        for name in SEQUENCE_FIELDS:
-            parts[name].append(np.asarray(arrays[name]))
-    flat = {k: np.concatenate(v) for k, v in parts.items()}
+    flat = {
+        k: v.numpy()
+        for k, v in load_split_arrays(data, "sequences", SEQUENCE_FIELDS, clean_only=False).items()
+    }
     order = np.lexsort((flat["step"], flat["scene_index"]))
     grouped = {k: v[order].reshape(-1, length, *v.shape[1:]) for k, v in flat.items()}
     clean = (grouped["status"][:, :steps] == 0).all(1) & (grouped["n_objects"][:, 0] >= 2)

@@ -84,16 +84,17 @@ class LearnedSegmenter:
 
 
 class LabelSegmenter:
-    """Fixed labels (e.g. the dataset's ground truth), for the GT-segmentation rows.
+    """Fixed labels: the dataset's ground truth (the GT-segmentation rows), or labels another
+    segmenter already computed for these clouds.
 
     Args:
         labels: (B, P) int labels of the clouds that will be passed, −1 = none.
+        name: what the labels are.
     """
 
-    name = "ground-truth"
-
-    def __init__(self, labels: Tensor) -> None:
+    def __init__(self, labels: Tensor, name: str = "ground-truth") -> None:
         self.labels = labels.long().cpu()
+        self.name = name
 
     def __call__(self, clouds: Tensor, mask: Tensor) -> Tensor:
         _check(clouds, mask)

@@ -124,8 +124,10 @@ def append_curve(folder: Path, row: Mapping[str, Any]) -> None:
         f.write(json.dumps(dict(row)) + "\n")
 
 
-def load_split_arrays(root: str | Path, split: str, fields: tuple[str, ...]) -> dict[str, Tensor]:
-    """All clean (status ok) records of a split, stacked per field, as tensors.
+def load_split_arrays(
+    root: str | Path, split: str, fields: tuple[str, ...], clean_only: bool = True
+) -> dict[str, Tensor]:
+    """All clean (status ok) records of a split, or all of them, stacked per field, as tensors.
 
     Reads the shards directly (they are memory-mapped), which is much faster than going item by
     item through :class:`~sqpd.models.data.PushDataset` when every record is needed.
@@ -136,7 +138,7 @@ def load_split_arrays(root: str | Path, split: str, fields: tuple[str, ...]) -> 
     chunks: dict[str, list[np.ndarray[Any, Any]]] = {f: [] for f in (*fields, "n_objects")}
     for shard in manifest["splits"][split]["shards"]:
         arrays = fmt.read_shard(Path(root) / shard["file"])
-        ok = np.asarray(arrays["status"]) == 0
+        ok = np.asarray(arrays["status"]) == 0 if clean_only else slice(None)
         for name in chunks:
             chunks[name].append(np.asarray(arrays[name])[ok])
     return {name: torch.from_numpy(np.concatenate(parts)) for name, parts in chunks.items()}
