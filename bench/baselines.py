@@ -8,8 +8,8 @@
   table and step until no two objects penetrate deeper than 0.5 mm.
 * :func:`minimum_separating_translation`, :func:`matching_separation_bound`,
   :func:`fcl_max_penetration`: exact pairwise penetration depths from python-fcl (Box and
-  Cylinder primitives, not voxels; the fcl helpers live in :mod:`sqpd.models.postprocess`), to
-  judge how far each method moves the objects and how much penetration it leaves.
+  Cylinder primitives, not voxels; the fcl helpers live in
+  :mod:`sqpd.models.evaluation.baselines`), to judge how far each method moves the objects and how much penetration it leaves.
 
 Every function takes one scene as a :class:`~sqpd.models.scene.SceneBatch` with B = 1 (world
 frame, metres, quaternions x, y, z, w); padded slots (mask False) are ignored. Objects must be
@@ -26,9 +26,7 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
-from sqpd.models.geometry import normalized_distance, radial_distance, voxelize
-from sqpd.models.poses import quaternion_to_matrix, yaw_matrix
-from sqpd.models.postprocess import (
+from sqpd.models.evaluation.baselines import (
     CYLINDER_E2_THRESHOLD,
     MujocoResult,
     Primitive,
@@ -39,6 +37,8 @@ from sqpd.models.postprocess import (
     primitives,
     scene_mjcf,
 )
+from sqpd.models.geometry import normalized_distance, radial_distance, voxelize
+from sqpd.models.poses import quaternion_to_matrix, yaw_matrix
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
 

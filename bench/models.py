@@ -49,9 +49,10 @@ if __package__ in (None, ""):  # run as a script: make ``bench`` importable
 
 from bench.repulsion import OtherLoad, machine, ms, quantile, table
 from sqpd.client.sim.dataset_format import MANIFEST, TABLE_Z
-from sqpd.models.dynamics_encoding import encode_push, motion_targets
+from sqpd.models.data import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
 from sqpd.models.geometry import sample_surface
 from sqpd.models.nets.dynamics import DynamicsModel, DynamicsNetwork
+from sqpd.models.nets.dynamics_encoding import encode_push, motion_targets
 from sqpd.models.nets.recognition import RecognitionNetwork, recognition_loss
 from sqpd.models.nets.segmentation import (
     SegmentationNetwork,
@@ -63,10 +64,9 @@ from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 from sqpd.models.segmenters import SEGMENTERS, make_segmenter, matched_iou
-from sqpd.models.train_dynamics import DynamicsTrainConfig, training_loss
-from sqpd.models.train_recognition import RecognitionTrainConfig
-from sqpd.models.train_segmentation import SegmentationTrainConfig
-from sqpd.models.training import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
+from sqpd.models.training.dynamics import DynamicsTrainConfig, training_loss
+from sqpd.models.training.recognition import RecognitionTrainConfig
+from sqpd.models.training.segmentation import SegmentationTrainConfig
 from sqpd.service.loading import find_models
 
 OBJECT_COUNTS = (1, 2, 3, 4)

@@ -54,7 +54,7 @@ from numpy.typing import NDArray
 
 from sqpd.client import codec
 from sqpd.client.sim.dataset_format import MANIFEST, TABLE_Z
-from sqpd.models.training import load_split_arrays
+from sqpd.models.data import load_split_arrays
 from sqpd.service.loading import BUNDLED
 from sqpd.service.settings import Settings
 from tests.service.helpers import ServiceProcess, free_port, scene_objects, zenoh_session

@@ -34,8 +34,8 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
-from sqpd.models.dynamics_encoding import FrameAdapter
 from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
+from sqpd.models.nets.dynamics_encoding import FrameAdapter
 from sqpd.models.nets.recognition import RecognitionConfig, RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationConfig, SegmentationNetwork
 
@@ -89,7 +89,7 @@ def save_checkpoint(
         state_dict: the tensors (copied to contiguous CPU tensors, dtypes kept).
         kind: which network (e.g. ``"dynamics"``).
         architecture: ``{"class": ..., "config": {...}}`` to rebuild the network.
-        frame_adapter: see :class:`~sqpd.models.dynamics_encoding.FrameAdapter`.
+        frame_adapter: see :class:`~sqpd.models.nets.dynamics_encoding.FrameAdapter`.
         data_seed, data_hash: the training data's seed and content hash.
         command: the command line that produced the checkpoint.
         metrics: validation metrics (JSON-serialisable).

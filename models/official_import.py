@@ -20,8 +20,8 @@ import torch
 from torch import Tensor
 
 from sqpd.models.checkpoints import check_state_dict, save_dynamics
-from sqpd.models.dynamics_encoding import FrameAdapter
 from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
+from sqpd.models.nets.dynamics_encoding import FrameAdapter
 
 OFFICIAL_PREFIX = "motion_module."
 #: Table top of the official simulator, metres (spec §4.1); the official network's height frame.

@@ -3,16 +3,44 @@
 Frames and units: poses are in the world (robot base) frame, positions in metres, orientations
 as quaternions scalar-last (x, y, z, w). ``mask`` marks the real objects of each scene; padded
 entries may hold anything finite and are ignored.
+
+A batch has two forms, as pytorch3d's ``Pointclouds`` has: a list of per-scene objects
+(:class:`SceneObjects`, K_b objects each) and the padded tensors of :class:`SceneBatch` (N slots,
+the real objects first). :meth:`SceneBatch.from_list` and :meth:`SceneBatch.to_list` convert
+between them; every packer of the project goes through these two.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from sqpd.models.geometry import EXPONENT_MAX, EXPONENT_MIN
+
+
+#: What a padded slot holds: a 1 cm cube-like superquadric at the origin, unrotated. Any valid
+#: shape would do; one placeholder everywhere keeps padded batches comparable.
+PAD_SIZE = 0.01
+PAD_EXPONENT = 1.0
+
+
+class SceneObjects(NamedTuple):
+    """The K objects of one scene, unpadded (the list form of a :class:`SceneBatch`).
+
+    Attributes:
+        sizes: (K, 3) half-lengths, metres. exponents: (K, 2) e1, e2.
+        positions: (K, 3) centres, metres, world frame.
+        quaternions: (K, 4) orientations (x, y, z, w), world frame.
+    """
+
+    sizes: Tensor
+    exponents: Tensor
+    positions: Tensor
+    quaternions: Tensor
 
 
 def _finite(name: str, value: Tensor) -> None:
@@ -70,6 +98,88 @@ class SceneBatch:
         if bool((self.quaternions[m].norm(dim=-1) < 1e-6).any()):
             raise ValueError("quaternions must be non-zero (x, y, z, w)")
 
+    @staticmethod
+    def from_padded(
+        sizes: Tensor, exponents: Tensor, positions: Tensor, quaternions: Tensor, mask: Tensor
+    ) -> SceneBatch:
+        """A batch from padded tensors whose padded slots may hold anything (even NaN); those
+        slots get the placeholder (:data:`PAD_SIZE`, :data:`PAD_EXPONENT`, origin, identity)."""
+        m = mask[..., None]
+        identity = quaternions.new_tensor([0.0, 0.0, 0.0, 1.0])
+        return SceneBatch(
+            torch.where(m, sizes, sizes.new_tensor(PAD_SIZE)),
+            torch.where(m, exponents, exponents.new_tensor(PAD_EXPONENT)),
+            torch.where(m, positions, positions.new_zeros(())),
+            torch.where(m, quaternions, identity),
+            mask,
+        )
+
+    @staticmethod
+    def from_list(
+        scenes: Sequence[SceneObjects],
+        max_objects: int | None = None,
+        dtype: torch.dtype | None = None,
+    ) -> SceneBatch:
+        """Pad per-scene objects into one batch: scene b's K_b objects fill slots 0..K_b−1.
+
+        Args:
+            scenes: B scenes (a scene may have no objects).
+            max_objects: slot count N (default: the largest K_b, at least 1).
+            dtype: float dtype of the batch (default: that of the first scene's sizes, or
+                float32 when there is none).
+        """
+        counts = [int(s.sizes.shape[0]) for s in scenes]
+        n = max([1, *counts]) if max_objects is None else max_objects
+        if counts and max(counts) > n:
+            raise ValueError(f"a scene has {max(counts)} objects, more than max_objects={n}")
+        if dtype is None:
+            dtype = scenes[0].sizes.dtype if scenes else torch.float32
+        b = len(scenes)
+        sizes = torch.full((b, n, 3), PAD_SIZE, dtype=dtype)
+        exponents = torch.full((b, n, 2), PAD_EXPONENT, dtype=dtype)
+        positions = torch.zeros((b, n, 3), dtype=dtype)
+        quaternions = torch.zeros((b, n, 4), dtype=dtype)
+        quaternions[..., 3] = 1.0
+        mask = torch.zeros((b, n), dtype=torch.bool)
+        for s, (objects, k) in enumerate(zip(scenes, counts, strict=True)):
+            sizes[s, :k] = objects.sizes
+            exponents[s, :k] = objects.exponents
+            positions[s, :k] = objects.positions
+            quaternions[s, :k] = objects.quaternions
+            mask[s, :k] = True
+        return SceneBatch(sizes, exponents, positions, quaternions, mask)
+
+    def to_list(self) -> list[SceneObjects]:
+        """The real objects of each scene (B entries of K_b objects), in slot order."""
+        return [
+            SceneObjects(
+                self.sizes[s][m], self.exponents[s][m], self.positions[s][m], self.quaternions[s][m]
+            )
+            for s, m in enumerate(self.mask)
+        ]
+
+    @property
+    def counts(self) -> Tensor:
+        """(B,) long: the number of real objects in each scene."""
+        return self.mask.sum(-1)
+
+    def pad_to(self, max_objects: int) -> SceneBatch:
+        """The same scenes with ``max_objects`` ≥ N slots (the new slots are placeholders)."""
+        extra = max_objects - self.max_objects
+        if extra < 0:
+            raise ValueError(f"cannot pad {self.max_objects} slots down to {max_objects}")
+        if extra == 0:
+            return self
+        none = SceneObjects(*(self.sizes.new_zeros((0, k)) for k in (3, 2, 3, 4)))
+        blank = SceneBatch.from_list([none] * self.num_scenes, extra, self.dtype)
+        return SceneBatch(
+            torch.cat((self.sizes, blank.sizes), dim=1),
+            torch.cat((self.exponents, blank.exponents), dim=1),
+            torch.cat((self.positions, blank.positions), dim=1),
+            torch.cat((self.quaternions, blank.quaternions), dim=1),
+            torch.cat((self.mask, blank.mask), dim=1),
+        )
+
     @property
     def num_scenes(self) -> int:
         return int(self.sizes.shape[0])
@@ -93,8 +203,10 @@ class SceneBatch:
         )
 
     @staticmethod
-    def cat(parts: list[SceneBatch]) -> SceneBatch:
-        """The scenes of ``parts`` (same slot count N) in one batch, in order."""
+    def cat(parts: Sequence[SceneBatch]) -> SceneBatch:
+        """The scenes of ``parts`` in one batch, in order, padded to the largest slot count."""
+        n = max(p.max_objects for p in parts)
+        parts = [p.pad_to(n) for p in parts]
         return SceneBatch(
             torch.cat([p.sizes for p in parts]),
             torch.cat([p.exponents for p in parts]),

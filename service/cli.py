@@ -29,7 +29,7 @@ EVAL_SECTIONS = ("gt", "r", "steps", "figures")
 
 def _run_demo(args: argparse.Namespace) -> int:
     if args.repulsion_only:
-        from sqpd.models.demo import run_repulsion_demo
+        from sqpd.service.demo.repulsion_only import run_repulsion_demo
 
         return run_repulsion_demo(
             scenes=args.scenes, objects=args.objects, seed=args.seed, out=args.json
@@ -37,8 +37,8 @@ def _run_demo(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from sqpd.client.http import SqpdError
-    from sqpd.service.demo import DemoOptions, run_gt_demo
-    from sqpd.service.demo_rerun import MissingExtraError
+    from sqpd.service.demo.rerun import MissingExtraError
+    from sqpd.service.demo.run import DemoOptions, run_gt_demo
     from sqpd.service.inprocess import ServiceStartError
 
     options = DemoOptions(
@@ -215,7 +215,7 @@ def _run_train(args: argparse.Namespace) -> int:
         return _run_train_point_network(args, command)
     epochs = 60 if args.epochs is None else args.epochs
     if args.network == "dynamics":
-        from sqpd.models.train_dynamics import DynamicsTrainConfig, train_dynamics
+        from sqpd.models.training.dynamics import DynamicsTrainConfig, train_dynamics
 
         config = DynamicsTrainConfig(
             data=args.data, out=args.out, epochs=epochs,
@@ -229,7 +229,7 @@ def _run_train(args: argparse.Namespace) -> int:
         print(f"best checkpoint: {best}")
         return 0
     if args.network == "repulsion":
-        from sqpd.models.train_repulsion import RepulsionTrainConfig, train_repulsion
+        from sqpd.models.training.repulsion import RepulsionTrainConfig, train_repulsion
 
         if args.dynamics is None:
             raise ValueError("--dynamics CHECKPOINT is required to train the repulsion's beta")
@@ -256,11 +256,11 @@ def _run_train_point_network(args: argparse.Namespace, command: str) -> int:
         "device": args.device, **overrides,
     }  # fmt: skip
     if args.network == "segmentation":
-        from sqpd.models.train_segmentation import SegmentationTrainConfig, train_segmentation
+        from sqpd.models.training.segmentation import SegmentationTrainConfig, train_segmentation
 
         best = train_segmentation(SegmentationTrainConfig(**common), command=command)
     else:
-        from sqpd.models.train_recognition import RecognitionTrainConfig, train_recognition
+        from sqpd.models.training.recognition import RecognitionTrainConfig, train_recognition
 
         best = train_recognition(RecognitionTrainConfig(**common), command=command)
     print(f"best checkpoint: {best}")
@@ -310,9 +310,9 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 def _run_eval(args: argparse.Namespace) -> int:
     import shlex
 
-    from sqpd.models.evaluate import write_report
+    from sqpd.models.evaluation.gt_path import write_report
     from sqpd.models.repulsion import RepulsionConfig
-    from sqpd.models.train_repulsion import load_repulsion_config
+    from sqpd.models.training.repulsion import load_repulsion_config
 
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
     unknown = sorted(set(sections) - set(EVAL_SECTIONS))
@@ -331,7 +331,7 @@ def _run_eval(args: argparse.Namespace) -> int:
     command = shlex.join(["sqpd", *args.argv])
     out = Path(args.out)
     if "gt" in sections:
-        from sqpd.models.evaluate import evaluate_gt_path
+        from sqpd.models.evaluation.gt_path import evaluate_gt_path
 
         result = evaluate_gt_path(args.data, dynamics, repulsion, args.official, args.limit)
         write_report(result, out, command)
@@ -352,8 +352,8 @@ def _run_eval_models(
     out: Path,
 ) -> None:
     from sqpd.models.checkpoints import load_dynamics, load_recognition, load_segmentation
+    from sqpd.models.evaluation.report import section, write_sections
     from sqpd.models.pipeline import GTPipeline, RPipeline
-    from sqpd.models.report import section, write_sections
     from sqpd.models.segmenters import make_segmenter
 
     gt = GTPipeline(load_dynamics(dynamics), repulsion)
@@ -362,7 +362,7 @@ def _run_eval_models(
     segmentation = load_segmentation(segmentation_path)
     segmenters = tuple(s.strip() for s in args.segmenters.split(",") if s.strip())
     if "r" in sections:
-        from sqpd.models.evaluate_rpath import evaluate_r_path
+        from sqpd.models.evaluation.r_path import evaluate_r_path
 
         r = evaluate_r_path(args.data, gt, segmentation, recognition, segmenters, args.r_limit)
         notes = (
@@ -373,7 +373,7 @@ def _run_eval_models(
         write_sections(out, [section("r_path", command, r["markdown"], r["json"], notes)])
         print(r["markdown"])
     if "steps" in sections:
-        from sqpd.models.multistep import evaluate_multistep
+        from sqpd.models.evaluation.multistep import evaluate_multistep
 
         r_path = RPipeline(make_segmenter(args.default_segmenter, segmentation), recognition, gt)
         m = evaluate_multistep(args.data, gt, args.steps, r_path, args.limit)
@@ -387,7 +387,7 @@ def _run_eval_models(
         write_sections(out, [section("multistep", command, m["markdown"], m["json"], notes)])
         print(m["markdown"])
     if "figures" in sections:
-        from sqpd.models.figures import figure_4_6, figure_4_7, figures_section
+        from sqpd.models.evaluation.figures import figure_4_6, figure_4_7, figures_section
 
         default = out.parent / "evaluation_figures"
         folder = Path(args.figures) if args.figures is not None else default

@@ -27,7 +27,7 @@ from sqpd.models.pipeline import RPipeline
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
 from sqpd.models.segmenters import SEGMENTERS, make_segmenter
-from sqpd.models.train_repulsion import load_repulsion_config
+from sqpd.models.training.repulsion import load_repulsion_config
 from sqpd.service.core import RecognizedScene
 
 BUNDLED = Path(__file__).resolve().parent.parent / "models" / "weights"

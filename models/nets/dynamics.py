@@ -1,8 +1,8 @@
 """The SE(2)-equivariant dynamics (motion) network of SQPD-Net (thesis §2.5.1), 2D variant.
 
 For each ego object the network reads the scene as seen from the ego's planar frame C (spec
-§1.3–1.5, built by :mod:`sqpd.models.dynamics_encoding`) and predicts the ego's planar motion in
-its own processed body frame: (Δx, Δy) in metres and Δθ in radians. Because every input is
+§1.3–1.5, built by :mod:`sqpd.models.nets.dynamics_encoding`) and predicts the ego's planar
+motion in its own processed body frame: (Δx, Δy) in metres and Δθ in radians. Because every input is
 expressed relative to the ego's SE(2) frame, the prediction is SE(2)-equivariant by construction.
 
 Architecture (the official dimensions, spec §1.6), with ``E`` egos and ``M`` object columns:
@@ -46,7 +46,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from sqpd.models.dynamics_encoding import (
+from sqpd.models.nets.dynamics_encoding import (
     ACTION_DIM,
     FEATURE_DIM,
     DynamicsInputs,

@@ -20,14 +20,14 @@ from sqpd.models.checkpoints import (
     save_checkpoint,
     save_dynamics,
 )
-from sqpd.models.dynamics_encoding import (
+from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
+from sqpd.models.nets.dynamics_encoding import (
     FrameAdapter,
     apply_prediction,
     encode_push,
     motion_loss,
     motion_targets,
 )
-from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
 from sqpd.models.poses import matrix_to_quaternion, quaternion_to_matrix, yaw_matrix
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes

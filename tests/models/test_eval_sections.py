@@ -12,9 +12,9 @@ import torch
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.client.sim.generate import GenerateConfig, generate
 from sqpd.models.checkpoints import load_dynamics, load_recognition, load_segmentation
-from sqpd.models.evaluate import per_scene_metrics
-from sqpd.models.evaluate_rpath import evaluate_r_path
-from sqpd.models.multistep import evaluate_multistep, load_sequences
+from sqpd.models.evaluation.gt_path import per_scene_metrics
+from sqpd.models.evaluation.multistep import evaluate_multistep, load_sequences
+from sqpd.models.evaluation.r_path import evaluate_r_path
 from sqpd.models.pipeline import GTPipeline
 from sqpd.service.cli import main
 

@@ -17,8 +17,7 @@ from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.client.sim.generate import GenerateConfig, generate
 from sqpd.models import metrics
 from sqpd.models.checkpoints import load_dynamics
-from sqpd.models.evaluate import METRIC_VOXEL, load_test_scenes
-from sqpd.models.figures import (
+from sqpd.models.evaluation.figures import (
     DPI,
     FIGURE_4_6_TITLES,
     FIGURE_4_7_TITLES,
@@ -28,8 +27,9 @@ from sqpd.models.figures import (
     figure_inches,
     max_penetration_scenes,
 )
+from sqpd.models.evaluation.gt_path import METRIC_VOXEL, load_test_scenes
 from sqpd.models.pipeline import GTPipeline
-from sqpd.models.train_repulsion import load_repulsion_config
+from sqpd.models.training.repulsion import load_repulsion_config
 from sqpd.service.cli import main
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "weights"

@@ -1,4 +1,4 @@
-"""Minimum-translation separation (sqpd.models.postprocess.min_translation_separate); < 1 s."""
+"""Minimum-translation separation (evaluation.baselines.min_translation_separate); < 1 s."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from bench.baselines import matching_separation_bound, planar_translation
-from sqpd.models.postprocess import fcl_max_penetration, min_translation_separate
+from sqpd.models.evaluation.baselines import fcl_max_penetration, min_translation_separate
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 from tests.models.test_bench_baselines import boxes

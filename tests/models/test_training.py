@@ -12,11 +12,11 @@ from safetensors.torch import load_file
 
 from sqpd.client.sim.generate import GenerateConfig, generate
 from sqpd.models.checkpoints import read_sidecar
-from sqpd.models.evaluate import evaluate_gt_path, write_report
+from sqpd.models.evaluation.gt_path import evaluate_gt_path, write_report
 from sqpd.models.repulsion import RepulsionConfig, repulse
 from sqpd.models.scene_builder import SceneSpec, random_scenes
-from sqpd.models.train_dynamics import DynamicsTrainConfig, train_dynamics
-from sqpd.models.train_repulsion import RepulsionTrainConfig, fit_balance
+from sqpd.models.training.dynamics import DynamicsTrainConfig, train_dynamics
+from sqpd.models.training.repulsion import RepulsionTrainConfig, fit_balance
 
 
 @pytest.fixture(scope="module")

@@ -13,17 +13,17 @@ import torch
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.client.sim.generate import GenerateConfig, generate
 from sqpd.models.checkpoints import load_dynamics, load_recognition, load_segmentation, read_sidecar
+from sqpd.models.data import load_split_arrays
 from sqpd.models.nets.recognition import RecognitionConfig, RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationConfig, SegmentationNetwork
 from sqpd.models.pipeline import GTPipeline, GTPrediction, RPipeline
-from sqpd.models.train_recognition import (
+from sqpd.models.training.recognition import (
     RecognitionTrainConfig,
     load_object_samples,
     resample,
     train_recognition,
 )
-from sqpd.models.train_segmentation import SegmentationTrainConfig, train_segmentation
-from sqpd.models.training import load_split_arrays
+from sqpd.models.training.segmentation import SegmentationTrainConfig, train_segmentation
 from sqpd.service.cli import main
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "weights"

@@ -17,12 +17,12 @@ import torch
 from matplotlib import image
 
 from sqpd.models import metrics
-from sqpd.models.evaluate import per_scene_metrics
-from sqpd.models.figures import superquadric_outline
+from sqpd.models.evaluation.figures import superquadric_outline
+from sqpd.models.evaluation.gt_path import per_scene_metrics
 from sqpd.service.cli import main
-from sqpd.service.demo import figure_path, scene_batch, simulate_scenes
-from sqpd.service.demo_figures import DPI, FIGURE_INCHES
-from sqpd.service.demo_rerun import superquadric_mesh
+from sqpd.service.demo.figures import DPI, FIGURE_INCHES
+from sqpd.service.demo.rerun import superquadric_mesh
+from sqpd.service.demo.run import figure_path, scene_batch, simulate_scenes
 from tests.service.conftest import Services
 from tests.service.helpers import NearestObjectDynamics, metric
 

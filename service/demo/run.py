@@ -5,8 +5,8 @@ split's "unknown" sizes), asks the service's ``predict`` for each (GT path: the 
 before the push are given; one answer holds the poses without and with repulsion), and compares
 both against the simulated truth. It prints the Table 4.1 layout (position error in cm, box
 orientation error in degrees, penetration ratio in percent), writes one PNG per scene
-(:mod:`sqpd.service.demo_figures`) and, when asked, the table as JSON and a rerun recording
-(:mod:`sqpd.service.demo_rerun`).
+(:mod:`sqpd.service.demo.figures`) and, when asked, the table as JSON and a rerun recording
+(:mod:`sqpd.service.demo.rerun`).
 
 The service is, by default, started in this process on the bundled models or ``models``
 (:class:`~sqpd.service.inprocess.InProcessService`) and asked over HTTP; ``url`` names a running
@@ -34,9 +34,9 @@ from sqpd.client.schema import PredictResponse
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.client.sim.episode import SceneConfig, simulate_scene
 from sqpd.models import metrics
-from sqpd.models.evaluate import METRIC_VOXEL, per_scene_metrics
+from sqpd.models.evaluation.gt_path import METRIC_VOXEL, per_scene_metrics
 from sqpd.models.scene import SceneBatch
-from sqpd.service.demo_scene import DemoScene, Poses, scene_from_record
+from sqpd.service.demo.scene import DemoScene, Poses, scene_from_record
 
 if TYPE_CHECKING:
     from sqpd.client.zenoh_client import ZenohClient
@@ -226,7 +226,7 @@ def run_gt_demo(options: DemoOptions) -> int:
     """
     options.check()
     if options.rerun_path is not None:
-        from sqpd.service.demo_rerun import require_rerun
+        from sqpd.service.demo.rerun import require_rerun
 
         require_rerun()
     print(f"simulating {options.scenes} pushes in MuJoCo (seed {options.seed}) ...", flush=True)
@@ -263,7 +263,7 @@ def run_gt_demo(options: DemoOptions) -> int:
         options.json_path.write_text(metrics.to_json(tables, list(rows)))
         print(f"wrote {options.json_path}")
     if options.rerun_path is not None:
-        from sqpd.service.demo_rerun import write_recording
+        from sqpd.service.demo.rerun import write_recording
 
         write_recording(options.rerun_path, scenes)
         print(f"wrote {options.rerun_path} (open it with: rerun {options.rerun_path})")
@@ -279,7 +279,7 @@ def write_figures(
     scenes: Sequence[DemoScene], rows: dict[str, dict[str, Tensor]], out_dir: Path
 ) -> list[Path]:
     """One four-panel PNG per predicted scene in ``out_dir``; the paths, in scene order."""
-    from sqpd.service.demo_figures import render_scene
+    from sqpd.service.demo.figures import render_scene
 
     out_dir.mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []

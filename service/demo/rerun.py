@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from sqpd.client.schema import PUSH_DISTANCE
-from sqpd.service.demo_scene import DemoScene, Poses
+from sqpd.service.demo.scene import DemoScene, Poses
 
 #: What to install for ``--rerun``.
 VIZ_HINT = "pip install 'sqpd[viz]'"

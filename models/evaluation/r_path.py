@@ -25,7 +25,8 @@ from torch import Tensor
 
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
-from sqpd.models.evaluate import METRIC_VOXEL
+from sqpd.models.data import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
+from sqpd.models.evaluation.gt_path import METRIC_VOXEL
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
 from sqpd.models.pipeline import GTPipeline, RPipeline, overlapping_before
@@ -39,7 +40,6 @@ from sqpd.models.segmenters import (
     matched_iou,
     segment_counts,
 )
-from sqpd.models.training import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
 
 GROUND_TRUTH = "ground-truth"
 

@@ -25,10 +25,10 @@ from torch import Tensor
 from sqpd.client.sim import dataset_format as fmt
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
-from sqpd.models.evaluate import METRIC_VOXEL, per_scene_metrics
+from sqpd.models.data import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
+from sqpd.models.evaluation.gt_path import METRIC_VOXEL, per_scene_metrics
 from sqpd.models.pipeline import GTPipeline, GTPrediction, RPipeline
 from sqpd.models.scene import SceneBatch
-from sqpd.models.training import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
 
 SEQUENCE_FIELDS = (*SCENE_FIELDS, "cloud_before", "scene_index", "step", "status", "n_objects")
 

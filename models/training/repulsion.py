@@ -20,19 +20,18 @@ from tqdm import tqdm
 
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models.checkpoints import load_dynamics, save_checkpoint
-from sqpd.models.penetration import measure_penetration
-from sqpd.models.poses import yaw_from_quaternion
-from sqpd.models.repulsion import Repulsion, RepulsionConfig, repulse
-from sqpd.models.scene import SceneBatch
-from sqpd.models.training import (
+from sqpd.models.data import (
     SCENE_FIELDS,
-    append_curve,
     dataset_hash,
     dataset_seed,
     load_split_arrays,
     scenes_from_arrays,
-    set_seed,
 )
+from sqpd.models.penetration import measure_penetration
+from sqpd.models.poses import yaw_from_quaternion
+from sqpd.models.repulsion import Repulsion, RepulsionConfig, repulse
+from sqpd.models.scene import SceneBatch
+from sqpd.models.training.common import append_curve, set_seed
 
 REPULSION_KIND = "repulsion"
 ORIENTATION_WEIGHT = 0.1

@@ -38,8 +38,8 @@ from torch import Tensor
 from sqpd.client.schema import PUSH_DISTANCE
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
-from sqpd.models.evaluate import METRIC_VOXEL, load_test_scenes, predict_split
-from sqpd.models.evaluate_rpath import CloudScenes, load_cloud_scenes
+from sqpd.models.evaluation.gt_path import METRIC_VOXEL, load_test_scenes, predict_split
+from sqpd.models.evaluation.r_path import CloudScenes, load_cloud_scenes
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
 from sqpd.models.pipeline import GTPipeline, RPipeline, overlapping_before
@@ -297,8 +297,9 @@ class RenderedFigure:
         caption: one paragraph for the report.
         scenes: row name → the scene drawn there ("2", "3", "4" objects in Figure 4.6,
             "success" and "failure" in 4.7), numbered among the split's clean pushes with 2 or
-            more objects in file order (as :func:`~sqpd.models.evaluate.load_test_scenes` and
-            :func:`~sqpd.models.evaluate_rpath.load_cloud_scenes` load them).
+            more objects in file order (as
+            :func:`~sqpd.models.evaluation.gt_path.load_test_scenes` and
+            :func:`~sqpd.models.evaluation.r_path.load_cloud_scenes` load them).
         pixels: (width, height) of the PNG.
     """
 
@@ -377,7 +378,8 @@ def figure_4_6(
 ) -> RenderedFigure:
     """Figure 4.6: GT-path predictions without and with repulsion, one row per object count.
 
-    Runs ``gt_pipeline`` on the test split (:func:`~sqpd.models.evaluate.load_test_scenes`),
+    Runs ``gt_pipeline`` on the test split
+    (:func:`~sqpd.models.evaluation.gt_path.load_test_scenes`),
     and for each object count 2, 3, 4 draws the scene whose prediction without repulsion has
     the largest penetration ratio (2 mm voxels, as the tables): where repulsion changes the
     prediction the most. Panels: before the push; predicted without repulsion; with repulsion

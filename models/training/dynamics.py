@@ -22,29 +22,31 @@ from tqdm import tqdm
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
 from sqpd.models.checkpoints import save_dynamics
-from sqpd.models.dynamics_encoding import (
+from sqpd.models.data import (
+    SCENE_FIELDS,
+    dataset_hash,
+    dataset_seed,
+    load_split_arrays,
+    scenes_from_arrays,
+)
+from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
+from sqpd.models.nets.dynamics_encoding import (
     DynamicsInputs,
     apply_prediction,
     encode_push,
     motion_loss,
     motion_targets,
 )
-from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
 from sqpd.models.scene import SceneBatch
-from sqpd.models.training import (
-    SCENE_FIELDS,
+from sqpd.models.training.common import (
     TrainingState,
     append_curve,
     check_dataset,
     check_device,
     cosine_lr,
-    dataset_hash,
-    dataset_seed,
     epoch_range,
-    load_split_arrays,
     load_training_state,
     save_training_state,
-    scenes_from_arrays,
     set_seed,
 )
 

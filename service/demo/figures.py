@@ -6,7 +6,7 @@ table plane, filled in the object's colour with a tick from the centre along the
 the prediction panels also show the truth as dashed outlines, the truth panel the poses before
 the push as dotted ones. The push is an arrow from the pusher's start, as long as the push
 (0.10 m). World frame from above: x right, y up, metres. Drawn on matplotlib's Agg canvas (no
-display, no pyplot state) with the primitives of :mod:`sqpd.models.figures`.
+display, no pyplot state) with the primitives of :mod:`sqpd.models.evaluation.figures`.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from sqpd.client.schema import PUSH_DISTANCE
-from sqpd.models.figures import (
+from sqpd.models.evaluation.figures import (
     Objects,
     draw_objects,
     draw_push,
@@ -27,7 +27,7 @@ from sqpd.models.figures import (
     square_limits,
     style_panel,
 )
-from sqpd.service.demo_scene import DemoScene, Poses
+from sqpd.service.demo.scene import DemoScene, Poses
 
 #: Panel titles, in order.
 PANEL_TITLES = (

@@ -1,4 +1,4 @@
-"""Shared training plumbing: seeds, resumable training state, curves, dataset identity.
+"""Shared training plumbing: seeds, resumable training state, curves, argument checks.
 
 The resumable state is written like checkpoints, as safetensors + JSON (nothing is pickled):
 the model's tensors, the optimiser's per-parameter tensors, and a JSON file with the epoch, the
@@ -7,7 +7,6 @@ best validation metric, the optimiser's hyper-parameters and the RNG state.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -16,13 +15,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
 from sqpd.client.sim import dataset_format as fmt
-from sqpd.models.scene import SceneBatch
 
 STATE_VERSION = 1
 
@@ -35,16 +32,6 @@ def set_seed(seed: int) -> torch.Generator:
     """
     torch.manual_seed(seed)
     return torch.Generator().manual_seed(seed)
-
-
-def dataset_hash(root: str | Path) -> str:
-    """sha256 of the dataset's manifest, which lists every shard's sha256: one content hash."""
-    return hashlib.sha256((Path(root) / fmt.MANIFEST).read_bytes()).hexdigest()
-
-
-def dataset_seed(root: str | Path) -> int:
-    """The seed the dataset was generated with."""
-    return int(fmt.read_manifest(Path(root))["seed"])
 
 
 @dataclass
@@ -122,51 +109,6 @@ def append_curve(folder: Path, row: Mapping[str, Any]) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     with (folder / "curves.jsonl").open("a") as f:
         f.write(json.dumps(dict(row)) + "\n")
-
-
-def load_split_arrays(
-    root: str | Path, split: str, fields: tuple[str, ...], clean_only: bool = True
-) -> dict[str, Tensor]:
-    """All clean (status ok) records of a split, or all of them, stacked per field, as tensors.
-
-    Reads the shards directly (they are memory-mapped), which is much faster than going item by
-    item through :class:`~sqpd.models.data.PushDataset` when every record is needed.
-    """
-    manifest = fmt.read_manifest(Path(root))
-    if split not in manifest["splits"]:
-        raise ValueError(f"split {split!r} not in {root} (has {sorted(manifest['splits'])})")
-    chunks: dict[str, list[np.ndarray[Any, Any]]] = {f: [] for f in (*fields, "n_objects")}
-    for shard in manifest["splits"][split]["shards"]:
-        arrays = fmt.read_shard(Path(root) / shard["file"])
-        ok = np.asarray(arrays["status"]) == 0 if clean_only else slice(None)
-        for name in chunks:
-            chunks[name].append(np.asarray(arrays[name])[ok])
-    return {name: torch.from_numpy(np.concatenate(parts)) for name, parts in chunks.items()}
-
-
-def scenes_from_arrays(arrays: Mapping[str, Tensor], when: str = "before") -> SceneBatch:
-    """A :class:`SceneBatch` (float64) of the ground-truth objects ``before`` or ``after``."""
-    slots = arrays["sq_size"].shape[1]
-    mask = torch.arange(slots) < arrays["n_objects"].long()[:, None]
-    identity = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=torch.float64)
-    quaternions = torch.where(mask[..., None], arrays[f"quaternions_{when}"].double(), identity)
-    sizes = torch.where(mask[..., None], arrays["sq_size"].double(), torch.tensor(0.01).double())
-    exponents = torch.where(
-        mask[..., None], arrays["sq_exponents"].double(), torch.tensor(0.2).double()
-    )
-    return SceneBatch(sizes, exponents, arrays[f"positions_{when}"].double(), quaternions, mask)
-
-
-SCENE_FIELDS = (
-    "sq_size",
-    "sq_exponents",
-    "positions_before",
-    "quaternions_before",
-    "positions_after",
-    "quaternions_after",
-    "push_start",
-    "push_direction",
-)
 
 
 def check_device(device: str) -> None:

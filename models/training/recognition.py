@@ -27,16 +27,14 @@ from torch import Tensor, nn
 from tqdm import tqdm
 
 from sqpd.models.checkpoints import save_point_network
+from sqpd.models.data import dataset_hash, dataset_seed, load_split_arrays
 from sqpd.models.nets.recognition import RecognitionConfig, RecognitionNetwork, recognition_loss
-from sqpd.models.training import (
+from sqpd.models.training.common import (
     TrainingState,
     append_curve,
     check_common,
     cosine_lr,
-    dataset_hash,
-    dataset_seed,
     epoch_range,
-    load_split_arrays,
     load_training_state,
     save_training_state,
     set_seed,

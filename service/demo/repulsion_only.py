@@ -2,7 +2,7 @@
 
 It repulses seeded random scenes (no network, no simulator, no service) and prints the
 penetration before and after. The main demo, live MuJoCo pushes predicted through the service,
-is :mod:`sqpd.service.demo` (this floor knows nothing of the service).
+is :mod:`sqpd.service.demo.run` (this floor knows nothing of the service).
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from sqpd.models.evaluate import METRIC_VOXEL
+from sqpd.models.evaluation.gt_path import METRIC_VOXEL
 from sqpd.models.penetration import measure_penetration
 from sqpd.models.repulsion import RepulsionConfig, repulse
 from sqpd.models.scene_builder import SceneSpec, random_scenes

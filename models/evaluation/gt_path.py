@@ -26,10 +26,10 @@ from torch import Tensor
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
 from sqpd.models.checkpoints import load_dynamics
+from sqpd.models.data import SCENE_FIELDS, dataset_hash, load_split_arrays, scenes_from_arrays
 from sqpd.models.pipeline import GTPipeline
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
-from sqpd.models.training import SCENE_FIELDS, dataset_hash, load_split_arrays, scenes_from_arrays
 
 #: Voxel edge of the reported penetration ratio (m): within 1e-4 of the exact ratio at 1 mm, a
 #: few % of a shallow contact's ratio at 2 mm (platform notes; tests/models/test_penetration.py).
@@ -105,7 +105,7 @@ class PoseResult(Protocol):
 
 def postprocessed(predicted: SceneBatch, method: Callable[[SceneBatch], PoseResult]) -> SceneBatch:
     """``predicted`` with every scene replaced by ``method``'s poses for it (one scene at a
-    time, as :mod:`sqpd.models.postprocess` works)."""
+    time, as :mod:`sqpd.models.evaluation.baselines` works)."""
     positions, quaternions = predicted.positions.clone(), predicted.quaternions.clone()
     for b in range(predicted.num_scenes):
         result = method(predicted.select(slice(b, b + 1)))
@@ -114,15 +114,15 @@ def postprocessed(predicted: SceneBatch, method: Callable[[SceneBatch], PoseResu
 
 
 def mujoco_rows(predicted: SceneBatch, table_z: float) -> SceneBatch:
-    """``predicted`` depenetrated scene by scene in MuJoCo (:mod:`sqpd.models.postprocess`)."""
-    from sqpd.models.postprocess import mujoco_depenetrate
+    """``predicted`` depenetrated scene by scene in MuJoCo (see :mod:`.baselines`)."""
+    from sqpd.models.evaluation.baselines import mujoco_depenetrate
 
     return postprocessed(predicted, partial(mujoco_depenetrate, table_z=table_z))
 
 
 def min_translation_rows(predicted: SceneBatch) -> SceneBatch:
     """``predicted`` separated scene by scene by planar minimum translations (python-fcl)."""
-    from sqpd.models.postprocess import min_translation_separate
+    from sqpd.models.evaluation.baselines import min_translation_separate
 
     return postprocessed(predicted, min_translation_separate)
 
@@ -186,8 +186,8 @@ def evaluate_gt_path(
 
 
 def write_report(result: dict[str, Any], out_markdown: Path, command: str) -> None:
-    """Write (or replace) the GT-path section of the report (:mod:`sqpd.models.report`)."""
-    from sqpd.models.report import section, write_sections
+    """Write (or replace) the GT-path section of the report (see :mod:`.report`)."""
+    from sqpd.models.evaluation.report import section, write_sections
 
     notes = (
         f"Test split: {result['scenes']} clean pushes with 2–4 objects, data hash "
