@@ -9,7 +9,8 @@
 * :func:`minimum_separating_translation`, :func:`matching_separation_bound`,
   :func:`fcl_max_penetration`: exact pairwise penetration depths from python-fcl (Box and
   Cylinder primitives, not voxels; the fcl helpers live in
-  :mod:`sqpd.models.evaluation.baselines`), to judge how far each method moves the objects and how much penetration it leaves.
+  :mod:`sqpd.models.evaluation.baselines`), to judge how far each method moves the objects and
+  how much penetration it leaves.
 
 Every function takes one scene as a :class:`~sqpd.models.scene.SceneBatch` with B = 1 (world
 frame, metres, quaternions x, y, z, w); padded slots (mask False) are ignored. Objects must be

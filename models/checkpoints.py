@@ -22,6 +22,7 @@ it with safetensors, and compares the tensor names, shapes and dtypes with the m
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -38,12 +39,14 @@ from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNet
 from sqpd.models.nets.dynamics_encoding import FrameAdapter
 from sqpd.models.nets.recognition import RecognitionConfig, RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationConfig, SegmentationNetwork
+from sqpd.models.repulsion import RepulsionConfig
 
 FORMAT = "sqpd-checkpoint"
 FORMAT_VERSION = 1
 DYNAMICS_KIND = "dynamics"
 SEGMENTATION_KIND = "segmentation"
 RECOGNITION_KIND = "recognition"
+REPULSION_KIND = "repulsion"
 
 
 def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
@@ -331,6 +334,16 @@ def load_recognition(
     network = _load_point_network(path, RECOGNITION_KIND, device, verify_hash)
     assert isinstance(network, RecognitionNetwork)
     return network
+
+
+def load_repulsion_config(path: str | Path) -> RepulsionConfig:
+    """The :class:`RepulsionConfig` (with the learned β) stored in a repulsion checkpoint."""
+    sidecar = read_sidecar(path)
+    if sidecar.get("kind") != REPULSION_KIND:
+        raise ValueError(f"{path}: kind {sidecar.get('kind')!r} is not {REPULSION_KIND!r}")
+    config = RepulsionConfig(**sidecar["architecture"]["config"])
+    balance = float(read_tensors(path)["balance"])
+    return dataclasses.replace(config, balance=balance)
 
 
 def copy_checkpoint(

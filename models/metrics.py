@@ -34,7 +34,7 @@ import torch
 from torch import Tensor
 
 from sqpd.models.geometry import log_implicit_function, normalized_distance
-from sqpd.models.penetration import measure_penetration
+from sqpd.models.penetration import MEASUREMENT, PenetrationMeasure
 from sqpd.models.poses import planar_split, quaternion_to_matrix
 from sqpd.models.scene import SceneBatch
 
@@ -240,25 +240,21 @@ def scene_orientation_error(
     return scene_mean(orientation_error(pred_quaternions, true_quaternions, sizes, exponents, mask))
 
 
-def penetration_ratio(scene: SceneBatch, voxel_size: float) -> Tensor:
+def penetration_ratio(scene: SceneBatch, measure: PenetrationMeasure = MEASUREMENT) -> Tensor:
     """Penetration ratio of every scene (§4.3), percent.
 
-    For each object, the share of its object-centric voxels (edge ``voxel_size``) whose centre
-    lies inside any other object of the scene; averaged over the scene's objects
-    (:func:`~sqpd.models.penetration.measure_penetration`). The voxel-count error of the ratio
-    scales with the voxel size (see there).
+    For each object, the share of its object-centric voxels whose centre lies inside any other
+    object of the scene; averaged over the scene's objects. The voxel-count error of the ratio
+    scales with the voxel size (see :class:`~sqpd.models.penetration.PenetrationMeasure`).
 
     Args:
         scene: the scenes (world frame, metres).
-        voxel_size: voxel edge, metres.
+        measure: the measurement (default: the project's one, :data:`MEASUREMENT`).
 
     Returns:
         (B,) percent in [0, 100]; 0 for a scene without objects.
     """
-    if not voxel_size > 0:
-        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
-    report = measure_penetration(scene, voxel_size)
-    return report.scene_ratio(scene.mask) * 100.0
+    return measure(scene).scene_ratio(scene.mask) * 100.0
 
 
 # ---------------------------------------------------------------------------------------------

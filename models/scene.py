@@ -21,7 +21,6 @@ from torch import Tensor
 
 from sqpd.models.geometry import EXPONENT_MAX, EXPONENT_MIN
 
-
 #: What a padded slot holds: a 1 cm cube-like superquadric at the origin, unrotated. Any valid
 #: shape would do; one placeholder everywhere keeps padded batches comparable.
 PAD_SIZE = 0.01

@@ -310,9 +310,9 @@ def _add_train(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
 def _run_eval(args: argparse.Namespace) -> int:
     import shlex
 
+    from sqpd.models.checkpoints import load_repulsion_config
     from sqpd.models.evaluation.gt_path import write_report
     from sqpd.models.repulsion import RepulsionConfig
-    from sqpd.models.training.repulsion import load_repulsion_config
 
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
     unknown = sorted(set(sections) - set(EVAL_SECTIONS))

@@ -19,6 +19,7 @@ from sqpd.client.schema import ModelInfo
 from sqpd.models.checkpoints import (
     load_dynamics,
     load_recognition,
+    load_repulsion_config,
     load_segmentation,
     read_sidecar,
 )
@@ -27,7 +28,6 @@ from sqpd.models.pipeline import RPipeline
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
 from sqpd.models.segmenters import SEGMENTERS, make_segmenter
-from sqpd.models.training.repulsion import load_repulsion_config
 from sqpd.service.core import RecognizedScene
 
 BUNDLED = Path(__file__).resolve().parent.parent / "models" / "weights"

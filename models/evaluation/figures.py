@@ -38,7 +38,7 @@ from torch import Tensor
 from sqpd.client.schema import PUSH_DISTANCE
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
-from sqpd.models.evaluation.gt_path import METRIC_VOXEL, load_test_scenes, predict_split
+from sqpd.models.evaluation.gt_path import load_test_scenes, predict_split
 from sqpd.models.evaluation.r_path import CloudScenes, load_cloud_scenes
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
@@ -397,7 +397,7 @@ def figure_4_6(
     """
     test = load_test_scenes(data, limit=limit)
     predicted, repulsed = predict_split(gt_pipeline, test)
-    penetration = metrics.penetration_ratio(predicted, METRIC_VOXEL)
+    penetration = metrics.penetration_ratio(predicted)
     counts = test.object_counts
     chosen = max_penetration_scenes(penetration, counts, seed, FIGURE_4_6_COUNTS)
     if not chosen:
@@ -406,7 +406,7 @@ def figure_4_6(
     described = []
     for row, (count, b) in enumerate(chosen.items()):
         part = slice(b, b + 1)
-        pen_with = float(metrics.penetration_ratio(repulsed.select(part), METRIC_VOXEL)[0])
+        pen_with = float(metrics.penetration_ratio(repulsed.select(part))[0])
         errors = [
             float(metrics.scene_position_error(s.positions[part], test.after.positions[part],
                                                test.after.mask[part])[0])
@@ -554,7 +554,7 @@ def _draw_r_row(
             part.before, part.after.positions, part.after.quaternions, recognised,
             final.positions, final.quaternions,
         )[0]))  # fmt: skip
-        pens.append(float(metrics.penetration_ratio(final, METRIC_VOXEL)[0]))
+        pens.append(float(metrics.penetration_ratio(final)[0]))
     segments = int(segment_counts(labels)[0])
     rec = Objects.of(recognised, 0)
     truth_before, truth_after = Objects.of(part.before, 0), Objects.of(part.after, 0)

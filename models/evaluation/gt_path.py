@@ -5,8 +5,8 @@ thesis): the bundled dynamics network without and with repulsion, and with MuJoC
 depenetration or minimum-translation separation (python-fcl) instead of repulsion; optionally
 the imported official network without and with repulsion; and, for scale, "no motion" (every
 object left where it was). Metrics: position error (cm, xy), orientation error (degrees, modulo
-each box's symmetry, over boxes) and penetration ratio (%, 2 mm voxels). Writes Markdown and
-JSON.
+each box's symmetry, over boxes) and penetration ratio (%, measured by
+:data:`~sqpd.models.penetration.MEASUREMENT`). Writes Markdown and JSON.
 """
 
 from __future__ import annotations
@@ -30,10 +30,6 @@ from sqpd.models.data import SCENE_FIELDS, dataset_hash, load_split_arrays, scen
 from sqpd.models.pipeline import GTPipeline
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
-
-#: Voxel edge of the reported penetration ratio (m): within 1e-4 of the exact ratio at 1 mm, a
-#: few % of a shallow contact's ratio at 2 mm (platform notes; tests/models/test_penetration.py).
-METRIC_VOXEL = 0.002
 
 
 @dataclass(frozen=True)
@@ -71,7 +67,7 @@ def per_scene_metrics(predicted: SceneBatch, truth: SceneBatch) -> dict[str, Ten
         "orientation_error": metrics.scene_orientation_error(
             predicted.quaternions, truth.quaternions, truth.sizes, truth.exponents, mask
         ),
-        "penetration_ratio": metrics.penetration_ratio(predicted, METRIC_VOXEL),
+        "penetration_ratio": metrics.penetration_ratio(predicted),
     }
 
 

@@ -26,7 +26,7 @@ from sqpd.client.sim import dataset_format as fmt
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
 from sqpd.models.data import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
-from sqpd.models.evaluation.gt_path import METRIC_VOXEL, per_scene_metrics
+from sqpd.models.evaluation.gt_path import per_scene_metrics
 from sqpd.models.pipeline import GTPipeline, GTPrediction, RPipeline
 from sqpd.models.scene import SceneBatch
 
@@ -115,7 +115,7 @@ def _flow_rows(
                     final.positions,
                     final.quaternions,
                 ),
-                "penetration_ratio": metrics.penetration_ratio(final, METRIC_VOXEL),
+                "penetration_ratio": metrics.penetration_ratio(final),
             }
         )
     return rows

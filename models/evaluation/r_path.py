@@ -26,7 +26,6 @@ from torch import Tensor
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
 from sqpd.models.data import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
-from sqpd.models.evaluation.gt_path import METRIC_VOXEL
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
 from sqpd.models.pipeline import GTPipeline, RPipeline, overlapping_before
@@ -121,7 +120,7 @@ def _scene_rows(
         )
         rows[mode] = common | {
             "flow_error": flow,
-            "penetration_ratio": metrics.penetration_ratio(final, METRIC_VOXEL),
+            "penetration_ratio": metrics.penetration_ratio(final),
         }
     return rows
 

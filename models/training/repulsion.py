@@ -19,7 +19,7 @@ from torch import Tensor
 from tqdm import tqdm
 
 from sqpd.client.sim.dataset_format import TABLE_Z
-from sqpd.models.checkpoints import load_dynamics, save_checkpoint
+from sqpd.models.checkpoints import REPULSION_KIND, load_dynamics, save_checkpoint
 from sqpd.models.data import (
     SCENE_FIELDS,
     dataset_hash,
@@ -33,7 +33,6 @@ from sqpd.models.repulsion import Repulsion, RepulsionConfig, repulse
 from sqpd.models.scene import SceneBatch
 from sqpd.models.training.common import append_curve, set_seed
 
-REPULSION_KIND = "repulsion"
 ORIENTATION_WEIGHT = 0.1
 
 
@@ -213,15 +212,3 @@ def train_repulsion(config: RepulsionTrainConfig, command: str | None = None) ->
         metrics={"val": best, "train": asdict(config)},
     )
     return out / "best"
-
-
-def load_repulsion_config(path: str | Path) -> RepulsionConfig:
-    """The :class:`RepulsionConfig` (with the learned β) stored in a repulsion checkpoint."""
-    from sqpd.models.checkpoints import read_sidecar, read_tensors
-
-    sidecar = read_sidecar(path)
-    if sidecar.get("kind") != REPULSION_KIND:
-        raise ValueError(f"{path}: kind {sidecar.get('kind')!r} is not {REPULSION_KIND!r}")
-    config = RepulsionConfig(**sidecar["architecture"]["config"])
-    balance = float(read_tensors(path)["balance"])
-    return replace(config, balance=balance)

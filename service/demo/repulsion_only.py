@@ -13,8 +13,7 @@ from pathlib import Path
 
 import torch
 
-from sqpd.models.evaluation.gt_path import METRIC_VOXEL
-from sqpd.models.penetration import measure_penetration
+from sqpd.models.penetration import MEASUREMENT
 from sqpd.models.repulsion import RepulsionConfig, repulse
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 
@@ -30,10 +29,8 @@ def run_repulsion_demo(scenes: int, objects: int, seed: int, out: str | None) ->
     start = time.perf_counter()
     result = repulse(batch, config)
     elapsed = time.perf_counter() - start
-    before = measure_penetration(batch, METRIC_VOXEL)
-    after = measure_penetration(
-        batch.with_poses(result.positions, result.quaternions), METRIC_VOXEL
-    )
+    before = MEASUREMENT(batch)
+    after = MEASUREMENT(batch.with_poses(result.positions, result.quaternions))
     ratio_before = 100 * before.scene_ratio(batch.mask)
     ratio_after = 100 * after.scene_ratio(batch.mask)
     moved = result.displacement[..., :2].norm(dim=-1)

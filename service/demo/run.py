@@ -34,7 +34,8 @@ from sqpd.client.schema import PredictResponse
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.client.sim.episode import SceneConfig, simulate_scene
 from sqpd.models import metrics
-from sqpd.models.evaluation.gt_path import METRIC_VOXEL, per_scene_metrics
+from sqpd.models.evaluation.gt_path import per_scene_metrics
+from sqpd.models.penetration import MEASUREMENT
 from sqpd.models.scene import SceneBatch
 from sqpd.service.demo.scene import DemoScene, Poses, scene_from_record
 
@@ -251,7 +252,7 @@ def run_gt_demo(options: DemoOptions) -> int:
     print(
         f"timing: simulation {simulated:.1f} s; predict + repulsion {per_scene_ms:.0f} ms/scene "
         f"wall ({len(scenes)} requests, up to {options.concurrency} at once; median model call "
-        f"{compute:.0f} ms); penetration ratio on {1e3 * METRIC_VOXEL:.0f} mm voxels"
+        f"{compute:.0f} ms); penetration ratio on {1e3 * MEASUREMENT.voxel_size:.0f} mm voxels"
     )
     start = time.perf_counter()
     written = write_figures(scenes, rows, options.out_dir)

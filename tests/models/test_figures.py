@@ -16,7 +16,7 @@ from matplotlib import image
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.client.sim.generate import GenerateConfig, generate
 from sqpd.models import metrics
-from sqpd.models.checkpoints import load_dynamics
+from sqpd.models.checkpoints import load_dynamics, load_repulsion_config
 from sqpd.models.evaluation.figures import (
     DPI,
     FIGURE_4_6_TITLES,
@@ -27,9 +27,8 @@ from sqpd.models.evaluation.figures import (
     figure_inches,
     max_penetration_scenes,
 )
-from sqpd.models.evaluation.gt_path import METRIC_VOXEL, load_test_scenes
+from sqpd.models.evaluation.gt_path import load_test_scenes
 from sqpd.models.pipeline import GTPipeline
-from sqpd.models.training.repulsion import load_repulsion_config
 from sqpd.service.cli import main
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "weights"
@@ -121,7 +120,7 @@ def test_figure_4_6_shows_the_most_penetrating_scene_per_count(
     test = load_test_scenes(data)
     counts = test.object_counts
     step = gt.predict(test.before, test.push_start, test.push_direction, TABLE_Z, False)
-    penetration = metrics.penetration_ratio(step.predicted, METRIC_VOXEL)
+    penetration = metrics.penetration_ratio(step.predicted)
     present = sorted(set(counts.tolist()))
     assert sorted(int(c) for c in rendered.scenes) == present
     assert int((penetration[counts == 3] > 0).sum()) >= 2, "the choice would be untested"

@@ -18,7 +18,7 @@ from torch import Tensor
 
 from sqpd.models import metrics
 from sqpd.models.geometry import normalized_distance, volume
-from sqpd.models.penetration import measure_penetration
+from sqpd.models.penetration import PenetrationMeasure, measure_penetration
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 
@@ -429,7 +429,7 @@ def test_flow_error_validates_arguments() -> None:
 
 def test_penetration_ratio_of_separated_boxes_is_zero() -> None:
     boxes = scene([BOX, BOX], [E_BOX, E_BOX], [(0.0, 0.0, 0.04), (0.1005, 0.0, 0.04)])
-    assert metrics.penetration_ratio(boxes, 0.002).item() == 0.0
+    assert metrics.penetration_ratio(boxes, PenetrationMeasure(0.002)).item() == 0.0
 
 
 def _cap_volume(a: tuple[float, float, float], x0: float, e: float) -> float:
@@ -464,7 +464,7 @@ def test_penetration_ratio_of_a_known_slab(overlap: float) -> None:
     ratio = measure_penetration(pair, d).ratio[0].tolist()
     assert ratio[0] == pytest.approx(expected[0], abs=layer / vol[0])
     assert ratio[1] == pytest.approx(expected[1], abs=layer / vol[1])
-    percent = metrics.penetration_ratio(pair, d).item()
+    percent = metrics.penetration_ratio(pair, PenetrationMeasure(d)).item()
     assert percent == pytest.approx(100 * (ratio[0] + ratio[1]) / 2, rel=1e-12)
 
 
@@ -474,9 +474,11 @@ def test_penetration_ratio_is_percent_mean_over_objects() -> None:
     expected = [
         100 * float(report.ratio[s][scenes.mask[s]].mean()) for s in range(scenes.num_scenes)
     ]
-    assert metrics.penetration_ratio(scenes, 0.004).tolist() == pytest.approx(expected)
+    assert metrics.penetration_ratio(scenes, PenetrationMeasure(0.004)).tolist() == pytest.approx(
+        expected
+    )
     with pytest.raises(ValueError, match="voxel_size"):
-        metrics.penetration_ratio(scenes, 0.0)
+        PenetrationMeasure(0.0)
 
 
 # --- aggregation and tables ----------------------------------------------------------------------
