@@ -247,13 +247,13 @@ class Models:
 
 def load_models(folder: Path | None) -> Models:
     """The checkpoints of ``folder`` (None: the bundled ones), as the service loads them."""
-    dynamics, recognition, repulsion, missing = find_models(folder, RepulsionConfig())
-    if dynamics is None or recognition is None:
-        raise SystemExit(f"models missing: {missing}")
-    gt = GTPipeline(dynamics.model, repulsion)
-    seg, rec = recognition.segmentation, recognition.pipeline.recognition
+    found = find_models(folder, RepulsionConfig())
+    dynamics, seg, rec = found.dynamics, found.segmentation, found.recognition
+    if dynamics is None or seg is None or rec is None:
+        raise SystemExit(f"models missing: {found.missing}")
+    gt = GTPipeline(dynamics, found.repulsion)
     r_path = RPipeline(make_segmenter(DEFAULT_SEGMENTER, seg), rec, gt)
-    return Models(dynamics.model, seg, rec, repulsion, gt, r_path)
+    return Models(dynamics, seg, rec, found.repulsion, gt, r_path)
 
 
 def segmenters(models: Models) -> dict[str, Segmenter]:

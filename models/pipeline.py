@@ -1,133 +1,102 @@
-"""The GT path as one object: objects → dynamics network → repulsion → penetration figures.
+"""Every path of a request, in one place: recognition → dynamics → repulsion → measurement.
 
-Used by the service and by the evaluation alike, so both measure the same thing. Frames: world
-(robot base) frame, metres, quaternions (x, y, z, w); ``table_z`` is the table top's height.
+The service (:mod:`sqpd.service.core` only translates the wire to tensors and back) and the
+evaluation (``sqpd eval``) both call these classes, so they compute and measure the same thing.
+Frames: world (robot base) frame, metres, quaternions (x, y, z, w); ``table_z`` is the table
+top's height.
 
-:class:`RPipeline` is the recognition path in front of it: a scene cloud → segmentation →
-recognition → the recognised objects → :class:`GTPipeline`.
+- :class:`GTPipeline`: given objects → (dynamics network →) repulsion where asked → the
+  penetration figures (:data:`~sqpd.models.penetration.MEASUREMENT`), for one push
+  (:meth:`~GTPipeline.predict`), for chained pushes with ragged counts
+  (:meth:`~GTPipeline.rollout`) and for repulsion alone (:meth:`~GTPipeline.repulse`).
+- :class:`RPipeline`: scene clouds → segmentation → recognition → the recognised objects, then
+  :class:`GTPipeline`.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Protocol
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from sqpd.models.geometry import EXPONENT_MAX, EXPONENT_MIN
-from sqpd.models.nets.dynamics import DynamicsModel
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
-from sqpd.models.penetration import PenetrationReport, measure_penetration
+from sqpd.models.penetration import MEASUREMENT, PenetrationMeasure, PenetrationReport
 from sqpd.models.poses import yaw_from_quaternion
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
-from sqpd.models.scene import SceneBatch
+from sqpd.models.scene import SceneBatch, SceneObjects
 from sqpd.models.segmenters import LearnedSegmenter, Segmenter, SubsampledSegmenter, renumber
+
+
+class PushDynamics(Protocol):
+    """What predicts a push: :class:`sqpd.models.nets.dynamics.DynamicsModel`, or a test double."""
+
+    def predict(
+        self, scene: SceneBatch, push_start: Tensor, push_direction: Tensor, table_z: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """(B, N, 3) positions and (B, N, 4) quaternions (x, y, z, w) after a 0.10 m push.
+
+        Args:
+            scene: B scenes of up to N objects. push_start: (B, 3) metres.
+            push_direction: (B, 3); its horizontal part is used. table_z: (B,) metres.
+        """
+        ...
+
+
+@dataclass(frozen=True)
+class RepulsionStep:
+    """Repulsion of B scenes and their penetration before and after.
+
+    Attributes:
+        before: the input scenes. repulsed: the same objects after repulsion.
+        result: iterations, convergence and displacements.
+        penetration_before, penetration_repulsed: per-object figures (:data:`MEASUREMENT`).
+    """
+
+    before: SceneBatch
+    repulsed: SceneBatch
+    result: RepulsionResult
+    penetration_before: PenetrationReport
+    penetration_repulsed: PenetrationReport
 
 
 @dataclass(frozen=True)
 class GTPrediction:
-    """One GT-path step for B scenes.
+    """One push for B scenes.
 
     Attributes:
         before: the input scenes.
         predicted: the network's after-push poses (same objects).
-        repulsed: ``predicted`` after repulsion, or None when repulsion was off.
-        repulsion: the repulsion's iterations, convergence and displacements, or None.
+        repulsed: ``predicted`` after repulsion for the scenes that asked for it (the others
+            hold their predicted poses), or None when no scene asked.
+        use_repulsion: (B,) bool, the scenes repulsion ran on.
+        repulsion: the repulsion's result over all B scenes (zero displacement, 0 iterations and
+            not converged where it did not run), or None.
         penetration_predicted: penetration of ``predicted``.
         penetration_repulsed: penetration of ``repulsed``, or None.
+        overlapping_before: (B,) bool, see :func:`overlapping_before`; None unless asked for.
+        scenes: (B,) long, which scenes of the caller's batch these are (a ragged rollout's
+            later steps hold only the scenes with pushes left).
     """
 
     before: SceneBatch
     predicted: SceneBatch
     repulsed: SceneBatch | None
+    use_repulsion: Tensor
     repulsion: RepulsionResult | None
     penetration_predicted: PenetrationReport
     penetration_repulsed: PenetrationReport | None
+    overlapping_before: Tensor | None
+    scenes: Tensor
 
     @property
     def final(self) -> SceneBatch:
-        """The answer: repulsed poses when repulsion ran, else the network's."""
+        """The answer: repulsed poses where repulsion ran, else the network's."""
         return self.repulsed if self.repulsed is not None else self.predicted
-
-
-class GTPipeline:
-    """Ground-truth objects and a push → predicted poses, with and without repulsion.
-
-    Args:
-        dynamics: the dynamics model (network + frame adapter).
-        repulsion: repulsion settings (with the learned β).
-        measure_voxel: voxel edge (m) of the reported penetration figures; defaults to the
-            repulsion's own voxel size.
-    """
-
-    def __init__(
-        self,
-        dynamics: DynamicsModel,
-        repulsion: RepulsionConfig | None = None,
-        measure_voxel: float | None = None,
-    ) -> None:
-        self.dynamics = dynamics.eval()
-        self.repulsion = repulsion or RepulsionConfig()
-        self.measure_voxel = measure_voxel or self.repulsion.voxel_size
-
-    def _measure(self, scene: SceneBatch) -> PenetrationReport:
-        return measure_penetration(scene, self.measure_voxel, self.repulsion.distance)
-
-    def predict(
-        self,
-        scene: SceneBatch,
-        push_start: Tensor,
-        push_direction: Tensor,
-        table_z: Tensor | float,
-        use_repulsion: bool = True,
-    ) -> GTPrediction:
-        """One push for each of B scenes.
-
-        Args:
-            scene: B scenes, world frame.
-            push_start: (B, 3) pusher start, metres. push_direction: (B, 3) direction; its
-                horizontal part is used. The push travels the trained 0.10 m.
-            table_z: (B,) or one table-top height, metres.
-            use_repulsion: run the repulsion module on the network's prediction.
-        """
-        table = torch.as_tensor(table_z, dtype=scene.dtype).expand(scene.num_scenes)
-        positions, quaternions = self.dynamics.predict(scene, push_start, push_direction, table)
-        predicted = scene.with_poses(positions.to(scene.dtype), quaternions.to(scene.dtype))
-        if not use_repulsion:
-            return GTPrediction(scene, predicted, None, None, self._measure(predicted), None)
-        result = repulse(predicted, self.repulsion)
-        repulsed = scene.with_poses(result.positions, result.quaternions)
-        return GTPrediction(
-            scene, predicted, repulsed, result, self._measure(predicted), self._measure(repulsed)
-        )
-
-    def rollout(
-        self,
-        scene: SceneBatch,
-        push_starts: Sequence[Tensor],
-        push_directions: Sequence[Tensor],
-        table_z: Tensor | float,
-        use_repulsion: bool = True,
-    ) -> list[GTPrediction]:
-        """K pushes in a row, each prediction fed into the next (thesis §5.2.2).
-
-        Args:
-            push_starts, push_directions: K tensors of shape (B, 3) each.
-        """
-        if len(push_starts) != len(push_directions):
-            raise ValueError(
-                f"push_starts and push_directions differ in length: {len(push_starts)} "
-                f"vs {len(push_directions)}"
-            )
-        steps: list[GTPrediction] = []
-        current = scene
-        for start, direction in zip(push_starts, push_directions, strict=True):
-            step = self.predict(current, start, direction, table_z, use_repulsion)
-            steps.append(step)
-            current = step.final
-        return steps
 
 
 def overlapping_before(scene: SceneBatch, repulsion: RepulsionConfig | None = None) -> Tensor:
@@ -138,8 +107,187 @@ def overlapping_before(scene: SceneBatch, repulsion: RepulsionConfig | None = No
     flags a segmentation or recognition failure (the thesis's §4.5.2 symptom).
     """
     config = repulsion or RepulsionConfig()
-    report = measure_penetration(scene, config.voxel_size, config.distance)
+    report = PenetrationMeasure(config.voxel_size, config.distance)(scene)
     return report.scene_max_depth() > config.tolerance
+
+
+def _scatter_rows(base: Tensor, index: Tensor, rows: Tensor) -> Tensor:
+    out = base.clone()
+    out[index] = rows.to(base.dtype)
+    return out
+
+
+def _full_result(scene: SceneBatch, index: Tensor, part: RepulsionResult) -> RepulsionResult:
+    """A repulsion result over all B scenes of ``scene`` from one over ``scene.select(index)``."""
+    b = scene.num_scenes
+    depth = scene.sizes.new_zeros(b)
+    return RepulsionResult(
+        positions=_scatter_rows(scene.positions, index, part.positions),
+        quaternions=_scatter_rows(scene.quaternions, index, part.quaternions),
+        displacement=_scatter_rows(scene.positions.new_zeros(*scene.mask.shape, 3), index,
+                                   part.displacement),
+        iterations=_scatter_rows(torch.zeros(b, dtype=torch.long), index, part.iterations),
+        converged=_scatter_rows(torch.zeros(b, dtype=torch.bool), index, part.converged),
+        max_depth=_scatter_rows(depth, index, part.max_depth),
+        initial_max_depth=_scatter_rows(depth, index, part.initial_max_depth),
+    )  # fmt: skip
+
+
+class GTPipeline:
+    """Given objects and a push → predicted poses, with and without repulsion, and their
+    penetration figures.
+
+    Args:
+        dynamics: the dynamics model (network + frame adapter), or None for repulsion only
+            (:meth:`predict` and :meth:`rollout` then raise).
+        repulsion: repulsion settings (with the learned β).
+        measurement: how the reported penetration figures are measured.
+    """
+
+    def __init__(
+        self,
+        dynamics: PushDynamics | None,
+        repulsion: RepulsionConfig | None = None,
+        measurement: PenetrationMeasure = MEASUREMENT,
+    ) -> None:
+        module: object = dynamics
+        if isinstance(module, nn.Module):
+            module.eval()
+        self.dynamics = dynamics
+        self.repulsion = repulsion or RepulsionConfig()
+        self.measurement = measurement
+
+    def measure_before_after(
+        self, before: SceneBatch, after: SceneBatch
+    ) -> tuple[PenetrationReport, PenetrationReport]:
+        """Penetration of ``before`` and of ``after`` (the same B scenes at other poses) in one
+        measurement call: only the scenes of ``after`` whose poses differ are measured again."""
+        moved = ((after.positions != before.positions).any(-1)
+                 | (after.quaternions != before.quaternions).any(-1)).any(-1)  # fmt: skip
+        index = moved.nonzero().flatten()
+        both = self.measurement(SceneBatch.cat([before, after.select(index)]))
+        b, n = before.num_scenes, before.max_objects
+        ratio, depth = both.ratio[:b, :n], both.max_depth[:b, :n]
+        first = PenetrationReport(ratio=ratio, max_depth=depth)
+        second = PenetrationReport(
+            ratio=_scatter_rows(ratio, index, both.ratio[b:, :n]),
+            max_depth=_scatter_rows(depth, index, both.max_depth[b:, :n]),
+        )
+        return first, second
+
+    def repulse(self, scene: SceneBatch) -> RepulsionStep:
+        """Repulsion of B scenes, with their penetration before and after."""
+        result = repulse(scene, self.repulsion)
+        repulsed = scene.with_poses(result.positions, result.quaternions)
+        before, after = self.measure_before_after(scene, repulsed)
+        return RepulsionStep(scene, repulsed, result, before, after)
+
+    def predict(
+        self,
+        scene: SceneBatch,
+        push_start: Tensor,
+        push_direction: Tensor,
+        table_z: Tensor | float,
+        use_repulsion: bool | Tensor = True,
+        check_overlap: bool = False,
+    ) -> GTPrediction:
+        """One push for each of B scenes.
+
+        Args:
+            scene: B scenes, world frame.
+            push_start: (B, 3) pusher start, metres. push_direction: (B, 3) direction; its
+                horizontal part is used. The push travels the trained 0.10 m.
+            table_z: (B,) or one table-top height, metres.
+            use_repulsion: run the repulsion module on the network's prediction: for every
+                scene, or (B,) bool per scene.
+            check_overlap: also report :func:`overlapping_before` of the input.
+        """
+        if self.dynamics is None:
+            raise ValueError("this GTPipeline has no dynamics model (repulsion only)")
+        b, dtype = scene.num_scenes, scene.dtype
+        table = torch.as_tensor(table_z, dtype=dtype).reshape(-1).expand(b)
+        with torch.no_grad():
+            positions, quaternions = self.dynamics.predict(
+                scene, push_start.to(dtype), push_direction.to(dtype), table
+            )
+        predicted = scene.with_poses(positions.to(dtype), quaternions.to(dtype))
+        flags = torch.as_tensor(use_repulsion, dtype=torch.bool).reshape(-1).expand(b)
+        overlap = overlapping_before(scene, self.repulsion) if check_overlap else None
+        scenes = torch.arange(b)
+        if not bool(flags.any()):
+            measured = self.measurement(predicted)
+            return GTPrediction(
+                scene, predicted, None, flags, None, measured, None, overlap, scenes
+            )
+        index = flags.nonzero().flatten()
+        part = predicted.select(index) if len(index) < b else predicted
+        result = _full_result(predicted, index, repulse(part, self.repulsion))
+        repulsed = predicted.with_poses(result.positions, result.quaternions)
+        pen_predicted, pen_repulsed = self.measure_before_after(predicted, repulsed)
+        return GTPrediction(
+            scene, predicted, repulsed, flags, result, pen_predicted, pen_repulsed, overlap, scenes
+        )
+
+    def rollout(
+        self,
+        scene: SceneBatch,
+        push_starts: Sequence[Tensor],
+        push_directions: Sequence[Tensor],
+        table_z: Tensor | float,
+        use_repulsion: bool | Tensor = True,
+        push_counts: Tensor | None = None,
+        check_overlap: bool = False,
+    ) -> list[GTPrediction]:
+        """K pushes in a row, each prediction fed into the next (thesis §5.2.2).
+
+        Args:
+            push_starts, push_directions: K tensors of shape (B, 3) each.
+            table_z: (B,) or one table-top height, metres.
+            use_repulsion: for every scene, or (B,) bool.
+            push_counts: (B,) long, how many of the K pushes each scene takes (default: all).
+                Step k holds only the scenes with more than k pushes; its ``scenes`` says which.
+            check_overlap: report :func:`overlapping_before` of the input in step 0.
+        """
+        if len(push_starts) != len(push_directions):
+            raise ValueError(
+                f"push_starts and push_directions differ in length: {len(push_starts)} "
+                f"vs {len(push_directions)}"
+            )
+        b = scene.num_scenes
+        counts = torch.full((b,), len(push_starts)) if push_counts is None else push_counts
+        if counts.shape != (b,) or bool((counts > len(push_starts)).any()):
+            raise ValueError(f"push_counts must be (B,) = ({b},) values of at most K")
+        table = torch.as_tensor(table_z, dtype=scene.dtype).reshape(-1).expand(b)
+        flags = torch.as_tensor(use_repulsion, dtype=torch.bool).reshape(-1).expand(b)
+        steps: list[GTPrediction] = []
+        active = torch.arange(b)
+        current = scene
+        for k, (start, direction) in enumerate(zip(push_starts, push_directions, strict=True)):
+            keep = counts[active] > k
+            if not bool(keep.any()):
+                break
+            if not bool(keep.all()):
+                active, current = active[keep], current.select(keep)
+            step = self.predict(
+                current, start[active], direction[active], table[active], flags[active],
+                check_overlap=check_overlap and k == 0,
+            )  # fmt: skip
+            steps.append(replace(step, scenes=active))
+            current = step.final
+        return steps
+
+
+def pad_clouds(clouds: Sequence[Tensor]) -> tuple[Tensor, Tensor]:
+    """B clouds of P_b points each → (B, P, 3) padded with zeros and the (B, P) bool mask of the
+    real points (P = the largest P_b)."""
+    longest = max([1, *(len(c) for c in clouds)])
+    dtype = clouds[0].dtype if clouds else torch.float32
+    batch = torch.zeros(len(clouds), longest, 3, dtype=dtype)
+    mask = torch.zeros(len(clouds), longest, dtype=torch.bool)
+    for b, cloud in enumerate(clouds):
+        batch[b, : len(cloud)] = cloud
+        mask[b, : len(cloud)] = True
+    return batch, mask
 
 
 class RPipeline:
@@ -212,8 +360,7 @@ class RPipeline:
 
         Returns:
             A float64 :class:`SceneBatch` of (B, S) slots (S = the most objects kept in one
-            scene, at least 1), the recognised objects first, by decreasing point count, the
-            rest masked out (padded with a 1 cm sphere-like placeholder at the origin), and
+            scene, at least 1), the recognised objects first, by decreasing point count, and
             (B, S) long, the points segmented to each kept object (0 for padding). Objects are
             upright (yaw only) and rest on the table (see the class docstring).
         """
@@ -226,48 +373,43 @@ class RPipeline:
             raise ValueError(f"mask must be a bool tensor of shape ({b}, {p})")
         table = torch.as_tensor(table_z, dtype=torch.float64).cpu().reshape(-1).expand(b)
         chosen = SubsampledSegmenter(segmenter or self.segmenter, self.segmentation_points)
-        labels = chosen(clouds, mask).cpu()
-        labels = renumber(labels, self.min_points)
+        labels = renumber(chosen(clouds, mask).cpu(), self.min_points)
         labels = labels.masked_fill(~mask.cpu(), -1)
-        k = max(1, int(labels.max()) + 1)
+        per_scene = (labels.max(-1).values + 1).tolist()
         cpu_clouds = clouds.detach().to("cpu", torch.float32)
         generator = torch.Generator().manual_seed(self.seed)
-        objects: list[Tensor] = []
-        where: list[tuple[int, int]] = []
-        counts = torch.zeros(b, k, dtype=torch.long)
-        for scene in range(b):
-            for slot in range(int(labels[scene].max()) + 1):
+        samples: list[Tensor] = []
+        counts = torch.zeros(b, max([1, *per_scene]), dtype=torch.long)
+        for scene, k in enumerate(per_scene):
+            for slot in range(k):
                 points = cpu_clouds[scene][labels[scene] == slot]
                 n = len(points)
                 order = torch.randperm(n, generator=generator)
-                take = order[torch.arange(self.recognition_points) % n]
-                objects.append(points[take])
-                where.append((scene, slot))
+                samples.append(points[order[torch.arange(self.recognition_points) % n]])
                 counts[scene, slot] = n
-        sizes = torch.full((b, k, 3), 0.01, dtype=torch.float64)
-        exponents = torch.ones(b, k, 2, dtype=torch.float64)
-        positions = torch.zeros(b, k, 3, dtype=torch.float64)
-        quaternions = torch.zeros(b, k, 4, dtype=torch.float64)
-        quaternions[..., 3] = 1.0
-        scene_mask = torch.zeros(b, k, dtype=torch.bool)
-        if objects:
-            rec_device = next(self.recognition.parameters()).device
-            with torch.no_grad():
-                out = self.recognition(torch.stack(objects).to(rec_device))
-            rows = torch.tensor([w[0] for w in where])
-            cols = torch.tensor([w[1] for w in where])
-            size = out.size.double().cpu()
-            yaw = yaw_from_quaternion(out.quaternion.double().cpu())
-            upright = torch.zeros(len(objects), 4, dtype=torch.float64)
-            upright[:, 2], upright[:, 3] = torch.sin(yaw / 2), torch.cos(yaw / 2)
-            position = out.position.double().cpu().clone()
-            position[:, 2] = table[rows] + size[:, 2]
-            sizes[rows, cols] = size
-            exponents[rows, cols] = out.exponents.double().cpu().clamp(EXPONENT_MIN, EXPONENT_MAX)
-            positions[rows, cols] = position
-            quaternions[rows, cols] = upright
-            scene_mask[rows, cols] = True
-        return SceneBatch(sizes, exponents, positions, quaternions, scene_mask), counts
+        objects = self._recognise(samples, per_scene, table)
+        return SceneBatch.from_list(objects, max_objects=counts.shape[1]), counts
+
+    def _recognise(
+        self, samples: list[Tensor], per_scene: list[int], table: Tensor
+    ) -> list[SceneObjects]:
+        """Upright superquadrics for the (R, points, 3) ``samples``, split into scenes."""
+        if not samples:
+            none = torch.zeros(0, 4, dtype=torch.float64)
+            return [SceneObjects(none[:, :3], none[:, :2], none[:, :3], none)] * len(per_scene)
+        device = next(self.recognition.parameters()).device
+        with torch.no_grad():
+            out = self.recognition(torch.stack(samples).to(device))
+        scene_of = torch.repeat_interleave(torch.arange(len(per_scene)), torch.tensor(per_scene))
+        size = out.size.double().cpu()
+        yaw = yaw_from_quaternion(out.quaternion.double().cpu())
+        upright = torch.zeros(len(samples), 4, dtype=torch.float64)
+        upright[:, 2], upright[:, 3] = torch.sin(yaw / 2), torch.cos(yaw / 2)
+        position = out.position.double().cpu().clone()
+        position[:, 2] = table[scene_of] + size[:, 2]
+        exponents = out.exponents.double().cpu().clamp(EXPONENT_MIN, EXPONENT_MAX)
+        parts = [torch.split(t, per_scene) for t in (size, exponents, position, upright)]
+        return [SceneObjects(*part) for part in zip(*parts, strict=True)]
 
     def predict(
         self,

@@ -1,27 +1,24 @@
-"""The model core: the loaded models and the batched operations the service answers.
+"""The model core: the loaded models, and the wire ↔ tensor translation around the pipeline.
 
 Every operation takes a batch of validated wire requests and returns one result per request (a
 response model, or an exception for that request alone); the micro-batcher calls it from its
-single worker thread. Frames and units: the requests' frame (robot base), metres, radians,
-quaternions (x, y, z, w).
+single worker thread. All computation is :mod:`sqpd.models.pipeline`'s (the same code ``sqpd
+eval`` runs): this module packs the requests into one float32 :class:`SceneBatch`
+(:meth:`SceneBatch.from_list`), calls :class:`GTPipeline` / :class:`RPipeline` once per batch, and
+unpacks the tensors into response models. Frames and units: the requests' frame (robot base),
+metres, radians, quaternions (x, y, z, w).
 
-- ``repulse`` runs :func:`sqpd.models.repulsion.repulse` once on one :class:`SceneBatch` holding
-  every request of the batch (padded to the largest object count) and measures penetration before
-  and after with :func:`sqpd.models.penetration.measure_penetration`.
-- ``predict``, ``rollout`` (GT path) need a :class:`DynamicsModel`; the R path and ``recognize``
-  need a :class:`RecognitionModel`. A core built without them is a real state of the service (no
-  checkpoints found): those operations raise :class:`ModelNotLoaded` (HTTP 503 naming the model).
-  With the models present, the core composes them: recognition → dynamics → repulsion →
-  penetration, batched the same way as ``repulse``.
+``predict`` and ``rollout`` need a dynamics model; the R path and ``recognize`` need the
+segmentation and recognition networks. A core built without them is a real state of the service
+(no checkpoints found): those operations raise :class:`ModelNotLoaded` (HTTP 503 naming it).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
@@ -30,7 +27,6 @@ from torch import Tensor
 from sqpd import __version__
 from sqpd.client.schema import (
     MAX_OBJECTS,
-    PUSH_DISTANCE,
     ModelInfo,
     PenetrationStats,
     Pose,
@@ -38,6 +34,7 @@ from sqpd.client.schema import (
     PredictedPenetration,
     PredictRequest,
     PredictResponse,
+    Push,
     RecognizedObject,
     RecognizeRequest,
     RecognizeResponse,
@@ -53,13 +50,17 @@ from sqpd.client.schema import (
     Shape,
     Timing,
 )
-from sqpd.models.penetration import measure_penetration
-from sqpd.models.pipeline import overlapping_before
-from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
-from sqpd.models.scene import SceneBatch
+from sqpd.models.nets.recognition import RecognitionNetwork
+from sqpd.models.nets.segmentation import SegmentationNetwork
+from sqpd.models.penetration import MEASUREMENT, PenetrationMeasure, PenetrationReport
+from sqpd.models.pipeline import GTPipeline, GTPrediction, PushDynamics, RPipeline, pad_clouds
+from sqpd.models.repulsion import RepulsionConfig
+from sqpd.models.scene import SceneBatch, SceneObjects
+from sqpd.models.segmenters import SEGMENTERS, Segmenter, make_segmenter
 
 log = logging.getLogger(__name__)
 
+#: The service computes in float32 (the networks' dtype); ``sqpd eval`` in float64.
 DTYPE = torch.float32
 _NO_TIMING = Timing(queue=0.0, compute=0.0)
 
@@ -80,189 +81,122 @@ class ModelNotLoaded(RuntimeError):  # noqa: N818 - the name the API documents
         self.reason = reason
 
 
-class DynamicsModel(Protocol):
-    """What the pipeline provides for the push prediction (SQPD-Net dynamics).
-
-    Attributes:
-        info: its entry in ``/v1/models`` (name "dynamics", loaded=True, version, ...).
-    """
-
-    info: ModelInfo
-
-    def predict(
-        self, scene: SceneBatch, push_start: Tensor, push_direction: Tensor, table_z: Tensor
-    ) -> tuple[Tensor, Tensor]:
-        """The objects' poses after a push of ``PUSH_DISTANCE`` (0.10 m), without repulsion.
-
-        Args:
-            scene: B scenes of up to N objects (float32), request frame: metres, quaternions
-                (x, y, z, w); ``mask`` marks real objects.
-            push_start: (B, 3) pusher start, metres.
-            push_direction: (B, 3) unit push direction in the table plane (z = 0).
-            table_z: (B,) table-top height, metres.
-
-        Returns:
-            positions (B, N, 3) metres and quaternions (B, N, 4) (x, y, z, w) after the push;
-            padded entries are ignored.
-        """
-        ...
-
-    def warm_up(self) -> None:
-        """Run once on a small input so that the first request is not slow."""
-        ...
+# ------------------------------------------------------------------ wire <-> tensors
 
 
-@dataclass(frozen=True)
-class RecognizedScene:
-    """The objects found in one point cloud (K objects), request frame.
-
-    Attributes:
-        sizes: (K, 3) half-lengths, metres. exponents: (K, 2).
-        positions: (K, 3) metres. quaternions: (K, 4) (x, y, z, w).
-        num_points: (K,) points of the cloud assigned to each object.
-    """
-
-    sizes: Tensor
-    exponents: Tensor
-    positions: Tensor
-    quaternions: Tensor
-    num_points: Tensor
+def _scene_objects(objects: Sequence[SceneObject]) -> SceneObjects:
+    """One scene's wire objects as (K, ·) float32 tensors."""
+    rows = [(*o.shape.size, *o.shape.exponents, *o.pose.position, *o.pose.orientation)
+            for o in objects]  # fmt: skip
+    flat = torch.tensor(rows, dtype=DTYPE).reshape(len(objects), 12)
+    return SceneObjects(flat[:, :3], flat[:, 3:5], flat[:, 5:8], flat[:, 8:])
 
 
-class RecognitionModel(Protocol):
-    """What the pipeline provides for the R path (segmentation + superquadric recognition).
-
-    Attributes:
-        infos: its entries in ``/v1/models`` (e.g. "segmentation" and "recognition").
-    """
-
-    infos: list[ModelInfo]
-
-    def recognize(
-        self, clouds: Sequence[Tensor], table_z: Tensor, segmenter: str
-    ) -> list[RecognizedScene]:
-        """Objects in each cloud.
-
-        Args:
-            clouds: B clouds, each (P_b, 3) float32 metres in the request frame.
-            table_z: (B,) table-top height, metres.
-            segmenter: one of ``sqpd.client.schema.SEGMENTERS``.
-
-        Returns:
-            One :class:`RecognizedScene` per cloud, at most ``MAX_OBJECTS`` objects each.
-        """
-        ...
-
-    def warm_up(self) -> None:
-        """Run once on a small input."""
-        ...
+def wire_scene(scenes: Sequence[Sequence[SceneObject]]) -> SceneBatch:
+    """Wire scenes (lists of objects) as one padded float32 :class:`SceneBatch`."""
+    return SceneBatch.from_list([_scene_objects(objects) for objects in scenes], dtype=DTYPE)
 
 
-def repulsion_config(settings: Any) -> RepulsionConfig:
-    """A :class:`RepulsionConfig` from the service's ``RepulsionSettings``."""
-    return RepulsionConfig(
-        voxel_size=settings.voxel_size,
-        step_weight=settings.step_weight,
-        balance=settings.balance,
-        tolerance=settings.tolerance,
-        max_iterations=settings.max_iterations,
-        max_translation_step=settings.max_translation_step,
-        max_rotation_step=settings.max_rotation_step,
-        distance=settings.distance,
-    )
-
-
-# -------------------------------------------------------------------------- scene packing
-
-
-@dataclass(frozen=True)
-class _Scenes:
-    """Objects of several requests as one padded batch, plus the counts."""
-
-    batch: SceneBatch
-    counts: list[int]
-
-
-def _pack(scenes: Sequence[Sequence[SceneObject]]) -> _Scenes:
-    """One float32 :class:`SceneBatch` for ``scenes`` (lists of wire objects), padded."""
-    b = len(scenes)
-    n = max(1, *(len(s) for s in scenes)) if scenes else 1
-    sizes = np.full((b, n, 3), 0.01, dtype=np.float32)
-    exps = np.full((b, n, 2), 1.0, dtype=np.float32)
-    positions = np.zeros((b, n, 3), dtype=np.float32)
-    quats = np.zeros((b, n, 4), dtype=np.float32)
-    quats[..., 3] = 1.0
-    mask = np.zeros((b, n), dtype=bool)
-    for s, objects in enumerate(scenes):
-        for i, obj in enumerate(objects):
-            sizes[s, i] = obj.shape.size
-            exps[s, i] = obj.shape.exponents
-            positions[s, i] = obj.pose.position
-            quats[s, i] = obj.pose.orientation
-            mask[s, i] = True
-    batch = SceneBatch(
-        torch.from_numpy(sizes),
-        torch.from_numpy(exps),
-        torch.from_numpy(positions),
-        torch.from_numpy(quats),
-        torch.from_numpy(mask),
-    )
-    return _Scenes(batch, [len(s) for s in scenes])
-
-
-def _pose(position: Sequence[float], quaternion: Sequence[float]) -> Pose:
-    return Pose(
-        position=(float(position[0]), float(position[1]), float(position[2])),
-        orientation=(
-            float(quaternion[0]),
-            float(quaternion[1]),
-            float(quaternion[2]),
-            float(quaternion[3]),
-        ),
-    )
-
-
-def _stats(ratio: float, depth: float) -> PenetrationStats:
-    return PenetrationStats(ratio=min(100.0, max(0.0, 100.0 * ratio)), max_depth=max(0.0, depth))
-
-
-def _shapes(batch: SceneBatch, counts: Sequence[int]) -> list[list[Shape]]:
-    sizes, exps = batch.sizes.tolist(), batch.exponents.tolist()
+def _wire_poses(positions: Tensor, quaternions: Tensor, counts: Sequence[int]) -> list[list[Pose]]:
+    """(B, N, 3) and (B, N, 4) tensors → the first ``counts[b]`` poses of each scene."""
+    q = torch.nn.functional.normalize(quaternions.detach(), dim=-1).tolist()
+    p = positions.detach().tolist()
     return [
-        [Shape(size=tuple(sizes[s][i]), exponents=tuple(exps[s][i])) for i in range(c)]
+        [Pose(position=tuple(p[s][i]), orientation=tuple(q[s][i])) for i in range(c)]
         for s, c in enumerate(counts)
     ]
 
 
-def _poses(positions: Tensor, quaternions: Tensor, counts: Sequence[int]) -> list[list[Pose]]:
-    q = torch.nn.functional.normalize(quaternions.detach(), dim=-1)
-    p, ql = positions.detach().tolist(), q.tolist()
-    return [[_pose(p[s][i], ql[s][i]) for i in range(c)] for s, c in enumerate(counts)]
+def _wire_objects(scene: SceneBatch) -> list[list[SceneObject]]:
+    """The real objects of each scene as wire objects (recognised scenes: objects first)."""
+    counts = scene.counts.tolist()
+    sizes, exponents = scene.sizes.tolist(), scene.exponents.tolist()
+    poses = _wire_poses(scene.positions, scene.quaternions, counts)
+    return [
+        [
+            SceneObject(
+                shape=Shape(size=tuple(sizes[s][i]), exponents=tuple(exponents[s][i])),
+                pose=poses[s][i],
+            )
+            for i in range(c)
+        ]
+        for s, c in enumerate(counts)
+    ]
 
 
-@dataclass(frozen=True)
-class _StepResult:
-    """One batched step: per scene the answer objects, the repulsion info, the objects at their
-    final poses (the input of a next rollout step) and whether they overlapped before."""
+def _wire_stats(report: PenetrationReport, counts: Sequence[int]) -> list[list[PenetrationStats]]:
+    ratio, depth = report.ratio.tolist(), report.max_depth.tolist()
+    return [
+        [
+            PenetrationStats(
+                ratio=min(100.0, max(0.0, 100.0 * ratio[s][i])), max_depth=max(0.0, depth[s][i])
+            )
+            for i in range(c)
+        ]
+        for s, c in enumerate(counts)
+    ]
 
-    answers: list[list[PredictedObject]]
-    infos: list[RepulsionInfo | None]
-    finals: list[list[SceneObject]]
-    overlapping: list[bool]
+
+def _push_tensors(pushes: Sequence[Push]) -> tuple[Tensor, Tensor]:
+    start = torch.tensor([p.start for p in pushes], dtype=DTYPE).reshape(-1, 3)
+    direction = torch.tensor([p.direction for p in pushes], dtype=DTYPE).reshape(-1, 3)
+    return start, direction
+
+
+def _predicted_objects(
+    step: GTPrediction, before: Sequence[Sequence[SceneObject]]
+) -> tuple[list[list[PredictedObject]], list[RepulsionInfo | None]]:
+    """The answer objects and repulsion info of each scene of one pipeline step.
+
+    ``before`` gives each scene's objects as the answer echoes them (shape, pose before)."""
+    counts = [len(objects) for objects in before]
+    predicted = _wire_poses(step.predicted.positions, step.predicted.quaternions, counts)
+    pen_predicted = _wire_stats(step.penetration_predicted, counts)
+    flags = step.use_repulsion.tolist()
+    repulsed: list[list[Pose]] | None = None
+    pen_repulsed: list[list[PenetrationStats]] | None = None
+    infos: list[RepulsionInfo | None] = [None] * len(counts)
+    if step.repulsed is not None and step.penetration_repulsed is not None:
+        repulsed = _wire_poses(step.repulsed.positions, step.repulsed.quaternions, counts)
+        pen_repulsed = _wire_stats(step.penetration_repulsed, counts)
+    if step.repulsion is not None:
+        iterations, converged = step.repulsion.iterations.tolist(), step.repulsion.converged
+        for s, flag in enumerate(flags):
+            if flag:
+                infos[s] = RepulsionInfo(iterations=iterations[s], converged=bool(converged[s]))
+    answers = []
+    for s, objects in enumerate(before):
+        rep = flags[s] and repulsed is not None and pen_repulsed is not None
+        answers.append(
+            [
+                PredictedObject(
+                    shape=obj.shape,
+                    pose_before=obj.pose,
+                    pose_predicted=predicted[s][i],
+                    pose_repulsed=repulsed[s][i] if rep and repulsed is not None else None,
+                    penetration=PredictedPenetration(
+                        predicted=pen_predicted[s][i],
+                        repulsed=pen_repulsed[s][i] if rep and pen_repulsed is not None else None,
+                    ),
+                )
+                for i, obj in enumerate(objects)
+            ]
+        )
+    return answers, infos
 
 
 class ModelCore:
-    """The loaded models and the batched operations.
+    """The loaded models, the pipeline over them, and the batched operations.
 
     Args:
         repulsion: the repulsion module's settings.
-        measure_voxel_size: voxel edge of the reported penetration ratio and depth, metres.
+        measurement: how the reported penetration figures are measured.
         table_z: table-top height for requests that omit it, metres.
-        dynamics: the dynamics network, or None (predict/rollout answer ModelNotLoaded).
-        recognition: segmentation + recognition, or None (recognize and the R path answer
-            ModelNotLoaded).
-        missing: why each absent model is absent (model name → reason), for errors and
-            ``/v1/models``.
+        dynamics: the dynamics model, or None (predict/rollout answer ModelNotLoaded).
+        segmentation, recognition: the R path's networks, or None (recognize and the R path
+            answer ModelNotLoaded).
+        infos: the ``/v1/models`` entries of the loaded models.
+        missing: why each absent model is absent (model name → reason).
         segmenter: the R path's segmenter for requests that name none.
     """
 
@@ -270,19 +204,25 @@ class ModelCore:
         self,
         repulsion: RepulsionConfig | None = None,
         *,
-        measure_voxel_size: float = 0.005,
+        measurement: PenetrationMeasure = MEASUREMENT,
         table_z: float = 0.0,
-        dynamics: DynamicsModel | None = None,
-        recognition: RecognitionModel | None = None,
-        missing: dict[str, str] | None = None,
+        dynamics: PushDynamics | None = None,
+        segmentation: SegmentationNetwork | None = None,
+        recognition: RecognitionNetwork | None = None,
+        infos: Sequence[ModelInfo] = (),
+        missing: Mapping[str, str] | None = None,
         segmenter: str = "euclidean",
     ) -> None:
         self.repulsion_config = repulsion or RepulsionConfig()
+        self.gt = GTPipeline(dynamics, self.repulsion_config, measurement)
+        self.r: RPipeline | None = None
+        self.segmenters: dict[str, Segmenter] = {}
+        if segmentation is not None and recognition is not None:
+            self.r = RPipeline(segmentation, recognition, self.gt)
+            self.segmenters = {name: make_segmenter(name, segmentation) for name in SEGMENTERS}
         self.segmenter = segmenter
-        self.measure_voxel_size = measure_voxel_size
         self.table_z = table_z
-        self.dynamics = dynamics
-        self.recognition = recognition
+        self.infos = list(infos)
         self.missing = dict(missing or {})
         self.warmed = False
 
@@ -292,28 +232,24 @@ class ModelCore:
         models_dir: Path | None,
         repulsion: RepulsionConfig | None = None,
         *,
-        measure_voxel_size: float = 0.005,
+        measurement: PenetrationMeasure = MEASUREMENT,
         table_z: float = 0.0,
         segmenter: str = "euclidean",
     ) -> ModelCore:
-        """The core with whatever models ``models_dir`` (or the bundled folder) provides.
-
-        A ``dynamics`` checkpoint enables predict and rollout (GT path); a ``repulsion``
-        checkpoint supplies the learned β; ``segmentation`` and ``recognition`` checkpoints
-        enable recognize and the R path.
-        """
+        """The core with whatever models ``models_dir`` (or the bundled folder) provides
+        (:func:`sqpd.service.loading.find_models`)."""
         from sqpd.service.loading import find_models
 
-        dynamics, recognition, config, missing = find_models(
-            models_dir, repulsion or RepulsionConfig()
-        )
+        found = find_models(models_dir, repulsion or RepulsionConfig())
         return cls(
-            config,
-            measure_voxel_size=measure_voxel_size,
+            found.repulsion,
+            measurement=measurement,
             table_z=table_z,
-            dynamics=dynamics,
-            recognition=recognition,
-            missing=missing,
+            dynamics=found.dynamics,
+            segmentation=found.segmentation,
+            recognition=found.recognition,
+            infos=found.infos,
+            missing=found.missing,
             segmenter=segmenter,
         )
 
@@ -322,17 +258,14 @@ class ModelCore:
     @property
     def versions(self) -> dict[str, str]:
         out = {"repulsion": __version__}
-        if self.dynamics is not None:
-            out["dynamics"] = self.dynamics.info.version or "unknown"
-        if self.recognition is not None:
-            for info in self.recognition.infos:
-                out[info.name] = info.version or "unknown"
+        for info in self.infos:
+            out[info.name] = info.version or "unknown"
         return out
 
     def model_infos(self) -> list[ModelInfo]:
         """Entries of ``/v1/models``: every model, loaded or not."""
-        cfg = self.repulsion_config
-        infos = [
+        cfg, measure = self.repulsion_config, self.gt.measurement
+        out = [
             ModelInfo(
                 name="repulsion",
                 loaded=True,
@@ -344,6 +277,7 @@ class ModelCore:
                     "tolerance_m": cfg.tolerance,
                     "max_iterations": float(cfg.max_iterations),
                     "balance": cfg.balance,
+                    "measurement_voxel_size_m": measure.voxel_size,
                 },
                 input_shapes={
                     "sizes": ["B", "N", 3],
@@ -352,52 +286,45 @@ class ModelCore:
                     "quaternions": ["B", "N", 4],
                 },
                 output_shapes={"positions": ["B", "N", 3], "quaternions": ["B", "N", 4]},
-            )
+            ),
+            *self.infos,
         ]
-        if self.dynamics is not None:
-            infos.append(self.dynamics.info)
-        else:
-            infos.append(
-                ModelInfo(name="dynamics", loaded=False, detail=self.missing.get("dynamics"))
-            )
-        if self.recognition is not None:
-            infos.extend(self.recognition.infos)
-        else:
-            infos.append(
-                ModelInfo(name="recognition", loaded=False, detail=self.missing.get("recognition"))
-            )
-        return infos
+        names = {info.name for info in out}
+        for name in ("dynamics", "recognition"):
+            if name in self.missing and name not in names:
+                out.append(ModelInfo(name=name, loaded=False, detail=self.missing[name]))
+        return out
 
-    def _need_dynamics(self, operation: str) -> DynamicsModel:
-        if self.dynamics is None:
+    def _need_dynamics(self, operation: str) -> None:
+        if self.gt.dynamics is None:
             raise ModelNotLoaded(
                 "dynamics", operation, self.missing.get("dynamics", "no checkpoint")
             )
-        return self.dynamics
 
-    def _need_recognition(self, operation: str) -> RecognitionModel:
-        if self.recognition is None:
+    def _need_recognition(self, operation: str) -> RPipeline:
+        if self.r is None:
             raise ModelNotLoaded(
                 "recognition", operation, self.missing.get("recognition", "no checkpoint")
             )
-        return self.recognition
+        return self.r
 
     # ---------------------------------------------------------------------- lifecycle
 
     def warm_up(self) -> None:
         """Run every loaded model once on a small scene (first-call costs paid here)."""
-        obj = SceneObject.model_validate(
-            {"shape": {"size": [0.03, 0.03, 0.03], "exponents": [0.2, 0.2]},
-             "pose": {"position": [0.0, 0.0, 0.03], "orientation": [0, 0, 0, 1]}}
+        cube = SceneObjects(
+            torch.full((2, 3), 0.03), torch.full((2, 2), 0.2),
+            torch.tensor([[0.0, 0.0, 0.03], [0.05, 0.0, 0.03]]),
+            torch.tensor([[0.0, 0.0, 0.0, 1.0]] * 2),
         )  # fmt: skip
-        other = obj.model_copy(
-            update={"pose": Pose(position=(0.05, 0.0, 0.03), orientation=(0, 0, 0, 1))}
-        )
-        self.repulse([RepulseRequest(objects=[obj, other])])
-        if self.dynamics is not None:
-            self.dynamics.warm_up()
-        if self.recognition is not None:
-            self.recognition.warm_up()
+        scene = SceneBatch.from_list([cube], dtype=DTYPE)
+        self.gt.repulse(scene)
+        if self.gt.dynamics is not None:
+            push = torch.tensor([[-0.1, 0.0, 0.03]]), torch.tensor([[1.0, 0.0, 0.0]])
+            self.gt.predict(scene, *push, 0.0, check_overlap=True)
+        if self.r is not None:
+            cloud = torch.rand(1, 256, 3, generator=torch.Generator().manual_seed(0)) * 0.1
+            self.r.recognize_with_counts(cloud, 0.0, segmenter=self.segmenters["refined"])
         self.warmed = True
 
     def run(self, operation: str, requests: Sequence[Any]) -> Sequence[Any]:
@@ -415,304 +342,190 @@ class ModelCore:
 
     # ------------------------------------------------------------------------ repulse
 
-    def _repulse(self, batch: SceneBatch) -> RepulsionResult:
-        return repulse(batch, self.repulsion_config)
-
-    def _penetration(self, batch: SceneBatch) -> tuple[list[list[float]], list[list[float]]]:
-        report = measure_penetration(batch, self.measure_voxel_size)
-        ratio: list[list[float]] = report.ratio.tolist()
-        depth: list[list[float]] = report.max_depth.tolist()
-        return ratio, depth
-
-    def _before_after(
-        self, batch: SceneBatch, result: RepulsionResult, subset: Tensor | None = None
-    ) -> tuple[list[list[float]], list[list[float]], list[list[float]], list[list[float]]]:
-        """Per-object penetration before and after repulsion, in one measurement call.
-
-        ``result`` is the repulsion of ``batch`` (or of ``batch.select(subset)``). Returns the
-        figures of every scene of ``batch`` before, and of the repulsed scenes after: the ones
-        repulsion moved are measured again, the others keep their values.
-        """
-        rows = torch.arange(batch.num_scenes) if subset is None else subset
-        repulsed = batch.select(rows).with_poses(result.positions, result.quaternions)
-        moved = (result.displacement != 0).any(-1).any(-1).nonzero().flatten()
-        after = repulsed.select(moved)
-        both = SceneBatch.cat([batch, after])
-        ratio, depth = self._penetration(both)
-        b = batch.num_scenes
-        ratio0, depth0 = ratio[:b], depth[:b]
-        ratio1 = [ratio0[s] for s in rows.tolist()]
-        depth1 = [depth0[s] for s in rows.tolist()]
-        for k, s in enumerate(moved.tolist()):
-            ratio1[s], depth1[s] = ratio[b + k], depth[b + k]
-        return ratio0, depth0, ratio1, depth1
-
     def repulse(self, requests: Sequence[RepulseRequest]) -> list[RepulseResponse]:
-        """Repulsion of every request's scene in one call (one padded SceneBatch)."""
-        packed = _pack([r.objects for r in requests])
-        batch = packed.batch
-        result = self._repulse(batch)
-        ratio0, depth0, ratio1, depth1 = self._before_after(batch, result)
-        poses = _poses(result.positions, result.quaternions, packed.counts)
-        iterations, converged = result.iterations.tolist(), result.converged.tolist()
+        """Repulsion of every request's scene in one pipeline call (one padded SceneBatch)."""
+        scene = wire_scene([r.objects for r in requests])
+        step = self.gt.repulse(scene)
+        counts = [len(r.objects) for r in requests]
+        poses = _wire_poses(step.repulsed.positions, step.repulsed.quaternions, counts)
+        before = _wire_stats(step.penetration_before, counts)
+        after = _wire_stats(step.penetration_repulsed, counts)
+        iterations, converged = step.result.iterations.tolist(), step.result.converged.tolist()
         versions = self.versions
-        responses = []
-        for s, request in enumerate(requests):
-            objects = [
-                RepulsedObject(
-                    shape=obj.shape,
-                    pose_before=obj.pose,
-                    pose_repulsed=poses[s][i],
-                    penetration=RepulsedPenetration(
-                        before=_stats(ratio0[s][i], depth0[s][i]),
-                        repulsed=_stats(ratio1[s][i], depth1[s][i]),
-                    ),
-                )
-                for i, obj in enumerate(request.objects)
-            ]
-            responses.append(
-                RepulseResponse(
-                    objects=objects,
-                    repulsion=RepulsionInfo(
-                        iterations=int(iterations[s]), converged=bool(converged[s])
-                    ),
-                    models=versions,
-                    timing_ms=_NO_TIMING,
-                )
+        return [
+            RepulseResponse(
+                objects=[
+                    RepulsedObject(
+                        shape=obj.shape,
+                        pose_before=obj.pose,
+                        pose_repulsed=poses[s][i],
+                        penetration=RepulsedPenetration(before=before[s][i], repulsed=after[s][i]),
+                    )
+                    for i, obj in enumerate(request.objects)
+                ],
+                repulsion=RepulsionInfo(iterations=iterations[s], converged=bool(converged[s])),
+                models=versions,
+                timing_ms=_NO_TIMING,
             )
-        return responses
+            for s, request in enumerate(requests)
+        ]
 
     # ------------------------------------------------------------- predict, recognize
 
-    def _recognize_scenes(
-        self,
-        operation: str,
-        clouds: Sequence[np.ndarray[Any, Any]],
-        table_z: Sequence[float],
-        segmenters: Sequence[str | None],
-    ) -> list[RecognizedScene]:
-        """Recognise each cloud, one model call per segmenter asked for (None: the default)."""
-        model = self._need_recognition(operation)
-        names = [self.segmenter if s is None else s for s in segmenters]
-        scenes: list[RecognizedScene | None] = [None] * len(clouds)
+    def _table(self, request: PredictRequest | RolloutRequest | RecognizeRequest) -> float:
+        return self.table_z if request.table_z is None else request.table_z
+
+    def _recognize(
+        self, operation: str, requests: Sequence[PredictRequest | RolloutRequest | RecognizeRequest]
+    ) -> tuple[list[SceneObjects], list[list[int]]]:
+        """The objects found in each request's cloud (one pipeline call per segmenter asked
+        for), in request order, and the points segmented to each object."""
+        r_path = self._need_recognition(operation)
+        names = [self.segmenter if r.segmentation is None else r.segmentation for r in requests]
+        objects: list[SceneObjects | None] = [None] * len(requests)
+        points: list[list[int]] = [[] for _ in requests]
         for name in dict.fromkeys(names):
             index = [i for i, n in enumerate(names) if n == name]
-            tensors = [torch.as_tensor(np.array(clouds[i], dtype=np.float32)) for i in index]
-            table = torch.tensor([table_z[i] for i in index], dtype=DTYPE)
-            with torch.no_grad():
-                found = model.recognize(tensors, table, name)
-            if len(found) != len(index):
-                raise RuntimeError(f"recognition returned {len(found)} scenes for {len(index)}")
-            for i, scene in zip(index, found, strict=True):
-                scenes[i] = scene
-        return [s for s in scenes if s is not None]
+            clouds, mask = pad_clouds([_cloud(requests[i]) for i in index])
+            table = torch.tensor([self._table(requests[i]) for i in index], dtype=torch.float64)
+            scene, counts = r_path.recognize_with_counts(clouds, table, mask, self.segmenters[name])
+            for k, (i, found) in enumerate(zip(index, scene.to(DTYPE).to_list(), strict=True)):
+                objects[i] = found
+                points[i] = counts[k][scene.mask[k]].tolist()
+        return [o for o in objects if o is not None], points
 
-    def recognize(self, requests: Sequence[RecognizeRequest]) -> list[RecognizeResponse]:
-        """Objects found in each request's point cloud (one recognition call)."""
-        table = [self.table_z if r.table_z is None else r.table_z for r in requests]
-        scenes = self._recognize_scenes(
-            "recognize",
-            [r.point_cloud.points for r in requests],
-            table,
-            [r.segmentation for r in requests],
-        )
+    def recognize(
+        self, requests: Sequence[RecognizeRequest]
+    ) -> list[RecognizeResponse | BaseException]:
+        """Objects found in each request's point cloud."""
+        found, points = self._recognize("recognize", requests)
+        wire = _wire_objects(SceneBatch.from_list(found, dtype=DTYPE))
         versions = self.versions
         return [
-            RecognizeResponse(
+            _too_many(len(objects)) if len(objects) > MAX_OBJECTS
+            else RecognizeResponse(
                 objects=[
-                    RecognizedObject(shape=obj.shape, pose=obj.pose, num_points=count)
-                    for obj, count in zip(
-                        _scene_objects(scene), scene.num_points.tolist(), strict=True
-                    )
+                    RecognizedObject(shape=o.shape, pose=o.pose, num_points=n)
+                    for o, n in zip(objects, counts, strict=True)
                 ],
                 models=versions,
                 timing_ms=_NO_TIMING,
             )
-            for scene in scenes
-        ]
+            for objects, counts in zip(wire, points, strict=True)
+        ]  # fmt: skip
 
-    def _initial_objects(
+    def _initial(
         self, operation: str, requests: Sequence[PredictRequest | RolloutRequest]
-    ) -> list[list[SceneObject] | BaseException]:
-        """Each request's objects: given (GT path) or recognised (R path)."""
-        out: list[list[SceneObject] | BaseException] = [
-            list(r.objects) if r.objects is not None else [] for r in requests
-        ]
-        cloud_index = [i for i, r in enumerate(requests) if r.point_cloud is not None]
-        if cloud_index:
+    ) -> tuple[SceneBatch, list[list[SceneObject]], list[BaseException | None]]:
+        """Each request's scene before its first push (given objects, or recognised from its
+        cloud) as one float32 batch, the objects as the answers echo them, and a per-request
+        error (None where the request can go on)."""
+        errors: list[BaseException | None] = [None] * len(requests)
+        echo: list[list[SceneObject]] = [list(r.objects or []) for r in requests]
+        lists = [_scene_objects(objects) for objects in echo]
+        clouds = [i for i, r in enumerate(requests) if r.point_cloud is not None]
+        if clouds:
             try:
-                scenes = self._recognize_scenes(
-                    operation,
-                    [requests[i].point_cloud.points for i in cloud_index],  # type: ignore[union-attr]
-                    [self._table(requests[i]) for i in cloud_index],
-                    [requests[i].segmentation for i in cloud_index],
-                )
-                for i, scene in zip(cloud_index, scenes, strict=True):
-                    out[i] = _scene_objects(scene)
+                found, _ = self._recognize(operation, [requests[i] for i in clouds])
             except ModelNotLoaded as exc:
-                for i in cloud_index:
-                    out[i] = exc
-        return out
-
-    def _table(self, request: PredictRequest | RolloutRequest) -> float:
-        return self.table_z if request.table_z is None else request.table_z
-
-    def _step(
-        self,
-        scenes: Sequence[Sequence[SceneObject]],
-        pushes: Sequence[Any],
-        table_z: Sequence[float],
-        repulsion: Sequence[bool],
-        operation: str,
-    ) -> _StepResult:
-        """One push for each scene: dynamics → repulsion (where asked) → penetration."""
-        dynamics = self._need_dynamics(operation)
-        packed = _pack(scenes)
-        batch = packed.batch
-        overlapping: list[bool] = overlapping_before(batch, self.repulsion_config).tolist()
-        start = torch.tensor([p.start for p in pushes], dtype=DTYPE)
-        direction = torch.tensor([p.direction for p in pushes], dtype=DTYPE)
-        with torch.no_grad():
-            positions, quaternions = dynamics.predict(
-                batch, start, direction, torch.tensor(table_z, dtype=DTYPE)
-            )
-        predicted = batch.with_poses(positions.to(DTYPE), quaternions.to(DTYPE))
-        predicted_poses = _poses(predicted.positions, predicted.quaternions, packed.counts)
-        want = [s for s, flag in enumerate(repulsion) if flag]
-        repulsed_poses: dict[int, list[Pose]] = {}
-        infos: list[RepulsionInfo | None] = [None] * len(scenes)
-        ratio_r: dict[int, list[float]] = {}
-        depth_r: dict[int, list[float]] = {}
-        if not want:
-            ratio_p, depth_p = self._penetration(predicted)
-        else:
-            index = torch.tensor(want, dtype=torch.long)
-            sub = predicted.select(index)
-            result = self._repulse(sub)
-            # One measurement for the predicted scenes and the repulsed ones that moved.
-            ratio_p, depth_p, r_ratio, r_depth = self._before_after(predicted, result, index)
-            sub_poses = _poses(
-                result.positions, result.quaternions, [packed.counts[s] for s in want]
-            )
-            for k, s in enumerate(want):
-                repulsed_poses[s] = sub_poses[k]
-                ratio_r[s], depth_r[s] = r_ratio[k], r_depth[k]
-                infos[s] = RepulsionInfo(
-                    iterations=int(result.iterations[k]), converged=bool(result.converged[k])
-                )
-        answers: list[list[PredictedObject]] = []
-        finals: list[list[SceneObject]] = []
-        for s, objects in enumerate(scenes):
-            row, final = [], []
-            for i, obj in enumerate(objects):
-                rep = repulsed_poses.get(s)
-                row.append(
-                    PredictedObject(
-                        shape=obj.shape,
-                        pose_before=obj.pose,
-                        pose_predicted=predicted_poses[s][i],
-                        pose_repulsed=None if rep is None else rep[i],
-                        penetration=PredictedPenetration(
-                            predicted=_stats(ratio_p[s][i], depth_p[s][i]),
-                            repulsed=None if rep is None else _stats(ratio_r[s][i], depth_r[s][i]),
-                        ),
-                    )
-                )
-                final.append(
-                    SceneObject(
-                        shape=obj.shape, pose=predicted_poses[s][i] if rep is None else rep[i]
-                    )
-                )
-            answers.append(row)
-            finals.append(final)
-        return _StepResult(answers, infos, finals, overlapping)
+                found = []
+                for i in clouds:
+                    errors[i] = exc
+            wire = _wire_objects(SceneBatch.from_list(found, dtype=DTYPE)) if found else []
+            for i, objects, shown in zip(clouds, found, wire, strict=False):
+                lists[i], echo[i] = objects, shown
+                if len(shown) > MAX_OBJECTS:
+                    errors[i] = _too_many(len(shown))
+        return SceneBatch.from_list(lists, dtype=DTYPE), echo, errors
 
     def predict(self, requests: Sequence[PredictRequest]) -> list[PredictResponse | BaseException]:
-        """One push per request: (recognition →) dynamics → repulsion, batched."""
+        """One push per request: (recognition →) dynamics → repulsion, one pipeline call."""
         self._need_dynamics("predict")
-        initial = self._initial_objects("predict", requests)
-        ok = [i for i, o in enumerate(initial) if not isinstance(o, BaseException)]
-        out: list[Any] = [o if isinstance(o, BaseException) else _PENDING for o in initial]
-        if ok:
-            scenes = [initial[i] for i in ok]
-            step = self._step(
-                scenes,  # type: ignore[arg-type]
-                [requests[i].push for i in ok],
-                [self._table(requests[i]) for i in ok],
-                [requests[i].repulsion for i in ok],
-                "predict",
-            )
-            versions = self.versions
-            for k, i in enumerate(ok):
-                out[i] = PredictResponse(
-                    objects=step.answers[k],
-                    repulsion=step.infos[k],
-                    overlapping_before=step.overlapping[k],
-                    models=versions,
-                    timing_ms=_NO_TIMING,
-                )
-        return out
-
-    def rollout(self, requests: Sequence[RolloutRequest]) -> list[RolloutResponse | BaseException]:
-        """Chained pushes (thesis §5.2.2): step k of every request in one batched call."""
-        self._need_dynamics("rollout")
-        initial = self._initial_objects("rollout", requests)
-        out: list[Any] = [o if isinstance(o, BaseException) else _PENDING for o in initial]
-        ok = [i for i, o in enumerate(initial) if not isinstance(o, BaseException)]
-        current: dict[int, list[SceneObject]] = {i: initial[i] for i in ok}  # type: ignore[misc]
-        steps: dict[int, list[RolloutStep]] = {i: [] for i in ok}
-        longest = max((len(requests[i].pushes) for i in ok), default=0)
-        overlapping: dict[int, bool] = {}
-        for k in range(longest):
-            active = [i for i in ok if len(requests[i].pushes) > k]
-            step = self._step(
-                [current[i] for i in active],
-                [requests[i].pushes[k] for i in active],
-                [self._table(requests[i]) for i in active],
-                [requests[i].repulsion for i in active],
-                "rollout",
-            )
-            for j, i in enumerate(active):
-                steps[i].append(
-                    RolloutStep(
-                        push=requests[i].pushes[k], objects=step.answers[j], repulsion=step.infos[j]
-                    )
-                )
-                current[i] = step.finals[j]
-                overlapping.setdefault(i, step.overlapping[j])
+        scene, echo, errors = self._initial("predict", requests)
+        ok = [i for i, e in enumerate(errors) if e is None]
+        out: list[PredictResponse | BaseException] = [e or _PENDING for e in errors]
+        if not ok:
+            return out
+        index = torch.tensor(ok)
+        start, direction = _push_tensors([requests[i].push for i in ok])
+        step = self.gt.predict(
+            scene.select(index), start, direction,
+            torch.tensor([self._table(requests[i]) for i in ok], dtype=DTYPE),
+            torch.tensor([requests[i].repulsion for i in ok]), check_overlap=True,
+        )  # fmt: skip
+        answers, infos = _predicted_objects(step, [echo[i] for i in ok])
+        assert step.overlapping_before is not None
+        overlapping = step.overlapping_before.tolist()
         versions = self.versions
-        for i in ok:
-            out[i] = RolloutResponse(
-                steps=steps[i],
-                overlapping_before=overlapping[i],
+        for k, i in enumerate(ok):
+            out[i] = PredictResponse(
+                objects=answers[k],
+                repulsion=infos[k],
+                overlapping_before=overlapping[k],
                 models=versions,
                 timing_ms=_NO_TIMING,
             )
-        result: list[RolloutResponse | BaseException] = out
-        return result
+        return out
+
+    def rollout(self, requests: Sequence[RolloutRequest]) -> list[RolloutResponse | BaseException]:
+        """Chained pushes (thesis §5.2.2): every request in one ragged pipeline rollout."""
+        self._need_dynamics("rollout")
+        scene, echo, errors = self._initial("rollout", requests)
+        ok = [i for i, e in enumerate(errors) if e is None]
+        out: list[RolloutResponse | BaseException] = [e or _PENDING for e in errors]
+        if not ok:
+            return out
+        longest = max(len(requests[i].pushes) for i in ok)
+        pushes = [
+            _push_tensors([requests[i].pushes[min(k, len(requests[i].pushes) - 1)] for i in ok])
+            for k in range(longest)
+        ]
+        steps = self.gt.rollout(
+            scene.select(torch.tensor(ok)),
+            [p[0] for p in pushes], [p[1] for p in pushes],
+            torch.tensor([self._table(requests[i]) for i in ok], dtype=DTYPE),
+            torch.tensor([requests[i].repulsion for i in ok]),
+            push_counts=torch.tensor([len(requests[i].pushes) for i in ok]),
+            check_overlap=True,
+        )  # fmt: skip
+        answers: dict[int, list[RolloutStep]] = {i: [] for i in ok}
+        current = {i: echo[i] for i in ok}
+        for k, step in enumerate(steps):
+            active = [ok[j] for j in step.scenes.tolist()]
+            objects, infos = _predicted_objects(step, [current[i] for i in active])
+            finals = _wire_poses(step.final.positions, step.final.quaternions,
+                                 [len(current[i]) for i in active])  # fmt: skip
+            for j, i in enumerate(active):
+                answers[i].append(
+                    RolloutStep(push=requests[i].pushes[k], objects=objects[j], repulsion=infos[j])
+                )
+                current[i] = [
+                    SceneObject(shape=o.shape, pose=pose)
+                    for o, pose in zip(current[i], finals[j], strict=True)
+                ]
+        assert steps[0].overlapping_before is not None
+        overlapping = steps[0].overlapping_before.tolist()
+        versions = self.versions
+        for j, i in enumerate(ok):
+            out[i] = RolloutResponse(
+                steps=answers[i],
+                overlapping_before=overlapping[j],
+                models=versions,
+                timing_ms=_NO_TIMING,
+            )
+        return out
 
 
 _PENDING: Any = object()
 
 
-def _scene_objects(scene: RecognizedScene) -> list[SceneObject]:
-    k = int(scene.sizes.shape[0])
-    if k > MAX_OBJECTS:
-        raise RuntimeError(f"recognition found {k} objects, more than {MAX_OBJECTS}")
-    sizes, exps = scene.sizes.tolist(), scene.exponents.tolist()
-    poses = _poses(scene.positions[None], scene.quaternions[None], [k])[0]
-    return [
-        SceneObject(shape=Shape(size=tuple(sizes[i]), exponents=tuple(exps[i])), pose=poses[i])
-        for i in range(k)
-    ]
+def _cloud(request: PredictRequest | RolloutRequest | RecognizeRequest) -> Tensor:
+    assert request.point_cloud is not None
+    return torch.as_tensor(np.asarray(request.point_cloud.points, dtype=np.float32))
 
 
-__all__ = [
-    "PUSH_DISTANCE",
-    "DynamicsModel",
-    "ModelCore",
-    "ModelNotLoaded",
-    "RecognitionModel",
-    "RecognizedScene",
-    "repulsion_config",
-]
+def _too_many(count: int) -> RuntimeError:
+    return RuntimeError(f"recognition found {count} objects, more than {MAX_OBJECTS}")
+
+
+__all__ = ["DTYPE", "ModelCore", "ModelNotLoaded", "wire_scene"]

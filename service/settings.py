@@ -2,6 +2,7 @@
 
 Examples: ``SQPD_PORT=8080``, ``SQPD_MAX_DELAY_MS=2``, ``SQPD_ZENOH_MODE=client``,
 ``SQPD_ZENOH_CONNECT='["tcp/router:7447"]'``, ``SQPD_REPULSION__MAX_ITERATIONS=100``,
+``SQPD_MEASUREMENT__VOXEL_SIZE=0.002``,
 ``SQPD_AUTH_TOKEN=...``. Units: metres, seconds or milliseconds as named.
 
 Zenoh TLS and access control are session/router configuration, not settings of this service:
@@ -15,32 +16,12 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from sqpd.client.schema import MAX_OBJECTS, MAX_POINTS, MAX_PUSHES, SegmenterName
-
-
-class RepulsionSettings(BaseModel):
-    """The repulsion module's settings (see ``sqpd.models.repulsion.RepulsionConfig``)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    voxel_size: float = Field(default=0.005, gt=0, description="voxel edge, metres")
-    step_weight: float = Field(default=200.0, gt=0, description="gradient step weight ε, 1/m²")
-    balance: float = Field(default=1e-10, gt=-1, lt=1, description="β: translation vs yaw steps")
-    tolerance: float = Field(
-        default=0.005, ge=0, description="deepest penetration accepted, metres"
-    )
-    max_iterations: int = Field(default=50, ge=0, description="cap on gradient steps per scene")
-    max_translation_step: float | None = Field(default=0.005, gt=0, description="metres per step")
-    max_rotation_step: float | None = Field(default=0.2, gt=0, description="radians per step")
-    distance: Literal["radial", "normalized"] = "normalized"
-    measure_voxel_size: float = Field(
-        default=0.005,
-        gt=0,
-        description="voxel edge of the reported penetration ratio/depth, metres",
-    )
+from sqpd.models.penetration import PenetrationMeasure
+from sqpd.models.repulsion import RepulsionConfig
 
 
 class Settings(BaseSettings):
@@ -74,7 +55,12 @@ class Settings(BaseSettings):
         default=0.0, ge=0, description="how long a batch waits for more requests, from the first"
     )
     queue_size: int = Field(default=256, ge=1, description="queued requests; beyond it 503")
-    request_timeout_s: float = Field(default=30.0, gt=0, description="longest wait for an answer")
+    request_timeout_s: float = Field(
+        default=30.0,
+        gt=0,
+        description="request deadline, seconds from arrival (HTTP and Zenoh): past it a queued "
+        "request is dropped unrun and the caller gets 504 timeout",
+    )
 
     # Request limits and defaults
     max_points: int = Field(default=MAX_POINTS, ge=1, le=MAX_POINTS, description="points per cloud")
@@ -87,7 +73,18 @@ class Settings(BaseSettings):
     table_z: float = Field(
         default=0.0, allow_inf_nan=False, description="table-top height when a request omits it, m"
     )
-    repulsion: RepulsionSettings = Field(default_factory=lambda: RepulsionSettings())
+    repulsion: RepulsionConfig = Field(
+        default_factory=RepulsionConfig,
+        description="the repulsion module's settings (sqpd.models.repulsion.RepulsionConfig: "
+        "voxel_size, step_weight, balance, tolerance, max_iterations, max_translation_step, "
+        "max_rotation_step, distance); β comes from the models folder's repulsion checkpoint",
+    )
+    measurement: PenetrationMeasure = Field(
+        default_factory=PenetrationMeasure,
+        description="how reported penetration figures are measured "
+        "(sqpd.models.penetration.PenetrationMeasure: voxel_size, distance); the default is "
+        "the one sqpd eval uses",
+    )
     segmenter: SegmenterName = Field(
         default="euclidean",
         description="R-path segmenter for requests that name none (models/EVALUATION.md "

@@ -2,7 +2,7 @@
 
 It repulses seeded random scenes (no network, no simulator, no service) and prints the
 penetration before and after. The main demo, live MuJoCo pushes predicted through the service,
-is :mod:`sqpd.service.demo.run` (this floor knows nothing of the service).
+is :mod:`sqpd.service.demo.run` (this one runs the pipeline in-process, without the service).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from pathlib import Path
 
 import torch
 
-from sqpd.models.penetration import MEASUREMENT
-from sqpd.models.repulsion import RepulsionConfig, repulse
+from sqpd.models.pipeline import GTPipeline
+from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 
 
@@ -27,10 +27,9 @@ def run_repulsion_demo(scenes: int, objects: int, seed: int, out: str | None) ->
     batch = random_scenes(scenes, SceneSpec(min_objects=objects, max_objects=objects), seed)
     config = RepulsionConfig()
     start = time.perf_counter()
-    result = repulse(batch, config)
+    step = GTPipeline(None, config).repulse(batch)
     elapsed = time.perf_counter() - start
-    before = MEASUREMENT(batch)
-    after = MEASUREMENT(batch.with_poses(result.positions, result.quaternions))
+    result, before, after = step.result, step.penetration_before, step.penetration_repulsed
     ratio_before = 100 * before.scene_ratio(batch.mask)
     ratio_after = 100 * after.scene_ratio(batch.mask)
     moved = result.displacement[..., :2].norm(dim=-1)

@@ -33,10 +33,10 @@ from sqpd.client.http import SqpdClient, SqpdError
 from sqpd.client.schema import PredictResponse
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.client.sim.episode import SceneConfig, simulate_scene
-from sqpd.models import metrics
 from sqpd.models.evaluation.gt_path import per_scene_metrics
+from sqpd.models.evaluation.tables import aggregate_by_object_count, to_json, to_markdown
 from sqpd.models.penetration import MEASUREMENT
-from sqpd.models.scene import SceneBatch
+from sqpd.models.scene import SceneBatch, SceneObjects
 from sqpd.service.demo.scene import DemoScene, Poses, scene_from_record
 
 if TYPE_CHECKING:
@@ -160,26 +160,17 @@ def predict_scenes(
 
 def scene_batch(scenes: Sequence[DemoScene], stage: str) -> SceneBatch:
     """The scenes at one stage (``before``, ``predicted``, ``repulsed``, ``truth``) as a float64
-    :class:`SceneBatch`, padded like the dataset (1 cm boxes at the origin, masked out)."""
-    slots = max(s.num_objects for s in scenes)
-    b = len(scenes)
-    sizes = np.full((b, slots, 3), 0.01)
-    exponents = np.full((b, slots, 2), 0.2)
-    positions = np.zeros((b, slots, 3))
-    quaternions = np.tile(np.array([0.0, 0.0, 0.0, 1.0]), (b, slots, 1))
-    mask = np.zeros((b, slots), dtype=bool)
-    for k, scene in enumerate(scenes):
+    :class:`SceneBatch`."""
+    lists = []
+    for scene in scenes:
         poses: Poses | None = getattr(scene, stage)
         if poses is None:
             raise ValueError(f"scene {scene.index} has no {stage} poses")
-        n = scene.num_objects
-        sizes[k, :n], exponents[k, :n] = scene.sizes, scene.exponents
-        positions[k, :n], quaternions[k, :n] = poses.positions, poses.quaternions
-        mask[k, :n] = True
-    return SceneBatch(
-        torch.from_numpy(sizes), torch.from_numpy(exponents), torch.from_numpy(positions),
-        torch.from_numpy(quaternions), torch.from_numpy(mask),
-    )  # fmt: skip
+        arrays = (scene.sizes, scene.exponents, poses.positions, poses.quaternions)
+        lists.append(
+            SceneObjects(*(torch.from_numpy(np.asarray(a, dtype=np.float64)) for a in arrays))
+        )
+    return SceneBatch.from_list(lists, dtype=torch.float64)
 
 
 def _note(values: dict[str, Tensor], k: int) -> str:
@@ -244,8 +235,8 @@ def run_gt_demo(options: DemoOptions) -> int:
     truth = scene_batch(scenes, "truth")
     rows = {label: per_scene_metrics(scene_batch(scenes, stage), truth) for label, stage in ROWS}
     counts = truth.mask.sum(-1)
-    tables = [metrics.aggregate_by_object_count(v, counts) for v in rows.values()]
-    print(metrics.to_markdown(tables, list(rows)))
+    tables = [aggregate_by_object_count(v, counts) for v in rows.values()]
+    print(to_markdown(tables, list(rows)))
     compute = float(np.median([r.timing_ms.compute for r in responses]))
     per_scene_ms = 1e3 * predicted_in / len(scenes)
     print(f"service: {where}; models: {_versions(responses)}{balance}")
@@ -261,7 +252,7 @@ def run_gt_demo(options: DemoOptions) -> int:
         f"in {time.perf_counter() - start:.1f} s"
     )
     if options.json_path is not None:
-        options.json_path.write_text(metrics.to_json(tables, list(rows)))
+        options.json_path.write_text(to_json(tables, list(rows)))
         print(f"wrote {options.json_path}")
     if options.rerun_path is not None:
         from sqpd.service.demo.rerun import write_recording

@@ -23,7 +23,7 @@ from sqpd.client.schema import ModelInfo
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 from sqpd.service.app import create_app
-from sqpd.service.core import ModelCore, repulsion_config
+from sqpd.service.core import ModelCore
 from sqpd.service.engine import CoreFactory
 from sqpd.service.settings import Settings
 
@@ -79,17 +79,15 @@ class NearestObjectDynamics:
         shift = 0.1 * push_direction[:, None, :] * moved[..., None]
         return scene.positions + shift, scene.quaternions
 
-    def warm_up(self) -> None:
-        return None
-
 
 def fake_dynamics_core(settings: Settings) -> ModelCore:
     """A core with the settings' repulsion, :class:`NearestObjectDynamics` and no recognition."""
     return ModelCore(
-        repulsion_config(settings.repulsion),
-        measure_voxel_size=settings.repulsion.measure_voxel_size,
+        settings.repulsion,
+        measurement=settings.measurement,
         table_z=settings.table_z,
         dynamics=NearestObjectDynamics(),
+        infos=[NearestObjectDynamics.info],
         missing={"recognition": "this test core has no recognition model"},
     )
 

@@ -14,10 +14,11 @@ import pytest
 import torch
 
 from sqpd.client import codec
+from sqpd.client.schema import SceneObject
 from sqpd.models.checkpoints import load_dynamics
 from sqpd.models.pipeline import GTPipeline
 from sqpd.models.scene import SceneBatch
-from sqpd.service.core import repulsion_config
+from sqpd.service.core import wire_scene
 from sqpd.service.loading import BUNDLED, find_models
 from sqpd.service.settings import Settings
 from tests.service.helpers import ServiceProcess, free_port, post, scene_objects
@@ -38,16 +39,7 @@ def service() -> Iterator[ServiceProcess]:
 
 
 def _scene(objects: list[dict[str, Any]]) -> SceneBatch:
-    def column(key: str, field: str) -> torch.Tensor:
-        return torch.tensor([[o[key][field] for o in objects]], dtype=torch.float32)
-
-    return SceneBatch(
-        column("shape", "size"),
-        column("shape", "exponents"),
-        column("pose", "position"),
-        column("pose", "orientation"),
-        torch.ones((1, len(objects)), dtype=torch.bool),
-    )
+    return wire_scene([[SceneObject.model_validate(o) for o in objects]])
 
 
 def test_models_lists_the_bundled_dynamics(service: ServiceProcess) -> None:
@@ -66,7 +58,7 @@ def test_predict_matches_the_pipeline_on_the_same_checkpoint(service: ServicePro
         status_m, answer_m = post(client, f"{service.url}/v1/predict", body, codec.MSGPACK)
     assert status == 200, answer
     assert status_m == 200, answer_m
-    _, _, repulsion, _ = find_models(None, repulsion_config(Settings().repulsion))
+    repulsion = find_models(None, Settings().repulsion).repulsion
     pipeline = GTPipeline(load_dynamics(BUNDLED / "dynamics"), repulsion)
     scene = _scene(objects)
     step = pipeline.predict(scene, torch.tensor([PUSH["start"]]), torch.tensor([PUSH["direction"]]),

@@ -24,7 +24,7 @@ class GatedCore(ModelCore):
     """A core whose warm-up and repulse wait for gates (to observe not-ready and a full queue)."""
 
     def __init__(self, base: ModelCore) -> None:
-        super().__init__(base.repulsion_config, missing=base.missing)
+        super().__init__(base.repulsion_config, infos=base.infos, missing=base.missing)
         self.warm_gate = threading.Event()
         self.work_gate = threading.Event()
         self.working = threading.Event()
