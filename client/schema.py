@@ -49,9 +49,10 @@ from pydantic import (
 from pydantic_core import PydanticCustomError
 
 API_VERSION = "v1"
-#: Smallest superquadric exponent e1, e2 the models accept (sqpd.models.geometry.EXPONENT_MIN).
+#: Smallest superquadric exponent e1, e2 the models accept (the one definition; sqpd.models
+#: imports it).
 EXPONENT_MIN = 0.1
-#: Largest superquadric exponent (sqpd.models.geometry.EXPONENT_MAX).
+#: Largest superquadric exponent (the one definition).
 EXPONENT_MAX = 2.0
 #: Largest superquadric half-length, metres: a 60 cm object, far beyond the 19 cm of the
 #: training data; larger objects would make the voxel work of one request unbounded.
@@ -280,7 +281,7 @@ TableZ = Annotated[
     ),
 ]
 
-#: Segmenters of the R path (the names of :mod:`sqpd.models.segmenters`).
+#: Segmenters of the R path (:mod:`sqpd.models.segmenters` implements them under these names).
 SEGMENTERS = ("euclidean", "learned", "refined")
 SegmenterName = Literal["euclidean", "learned", "refined"]
 Segmentation = Annotated[

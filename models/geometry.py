@@ -17,9 +17,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-#: Exponent bounds the geometry is tested for. Networks clamp their outputs to narrower bounds.
-EXPONENT_MIN = 0.1
-EXPONENT_MAX = 2.0
+# The exponent bounds the geometry is tested for (networks clamp their outputs to narrower ones)
+# are the wire schema's, defined once there so that the torch-free client knows them too.
 
 # Coordinates are clamped to at least this magnitude (metres) before taking logs. It keeps the
 # log finite at the centre and on the coordinate planes; 1e-12 m is far below any voxel size.

@@ -22,7 +22,7 @@ from typing import Protocol
 import torch
 from torch import Tensor, nn
 
-from sqpd.models.geometry import EXPONENT_MAX, EXPONENT_MIN
+from sqpd.client.schema import EXPONENT_MAX, EXPONENT_MIN
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
 from sqpd.models.penetration import MEASUREMENT, PenetrationMeasure, PenetrationReport

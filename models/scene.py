@@ -19,7 +19,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from sqpd.models.geometry import EXPONENT_MAX, EXPONENT_MIN
+from sqpd.client.schema import EXPONENT_MAX, EXPONENT_MIN
 
 #: What a padded slot holds: a 1 cm cube-like superquadric at the origin, unrotated. Any valid
 #: shape would do; one placeholder everywhere keeps padded batches comparable.

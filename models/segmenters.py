@@ -30,9 +30,8 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from torch import Tensor
 
+from sqpd.client.schema import SEGMENTERS
 from sqpd.models.nets.segmentation import SegmentationNetwork, match_labels
-
-SEGMENTERS = ("learned", "refined", "euclidean")
 
 
 class Segmenter(Protocol):

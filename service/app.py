@@ -7,7 +7,8 @@ Routes (API v1; metres, radians, quaternions x, y, z, w): ``POST /v1/predict``,
 Bodies are ``application/json`` or ``application/msgpack`` (request ``Content-Type``, response
 ``Accept``; 415 / 406 otherwise). The body is read as a stream and refused with 413 as soon as
 it passes ``max_body_bytes``, with or without a Content-Length. Every error answer is an
-:class:`~sqpd.client.schema.ErrorBody` naming the field and the rule.
+:class:`~sqpd.client.schema.ErrorBody` naming the field and the rule; a request not answered
+within ``request_timeout_s`` of its arrival (the engine's deadline) gets 504 ``timeout``.
 """
 
 from __future__ import annotations
@@ -61,7 +62,7 @@ _ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     415: {"model": ErrorBody, "description": "Content-Type neither JSON nor msgpack"},
     422: {"model": ErrorBody, "description": "invalid request: the fields and rules broken"},
     503: {"model": ErrorBody, "description": "not ready, queue full or model not loaded"},
-    504: {"model": ErrorBody, "description": "no answer within the request timeout"},
+    504: {"model": ErrorBody, "description": "no answer within the request deadline"},
 }
 
 _SUMMARIES = {
@@ -203,15 +204,10 @@ def create_app(
                     )  # fmt: skip
                 body = await _read_body(request, cfg.max_body_bytes)
                 parsed = engine.parse(operation, body, media)
-                future = engine.submit(operation, parsed)
-                try:
-                    result = await asyncio.wait_for(
-                        asyncio.wrap_future(future), cfg.request_timeout_s
-                    )
-                except TimeoutError:
-                    future.cancel()
-                    raise
-                response = _encode(result, reply_media)
+                # The engine owns the deadline (from the request's arrival): its future fails
+                # with a 504 DeadlineExceeded in time; a cancelled await cancels the request.
+                future = engine.submit(operation, parsed, since=start)
+                response = _encode(await asyncio.wrap_future(future), reply_media)
             except Exception as exc:
                 response = _error_response(exc, reply_media)
                 status = response.status_code

@@ -6,10 +6,18 @@ request and closes when it holds ``max_batch_size`` requests or when ``max_delay
 since that first request was queued (0: take only what is already waiting, never wait). Each
 batch is split by operation and every group is one call of the handler, so the model runs once
 for many requests. The worker thread is the only thread that runs model code.
+
+A request may carry a deadline: if it has passed when its group is about to run, the request is
+answered with :class:`DeadlineExceeded` and never reaches the handler (its client has given up).
+:class:`DeadlineTimer` is the one thread that fails the futures of requests still queued or
+running at their deadline (the engine uses it; a heap, not a thread per request).
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
+import logging
 import queue
 import threading
 import time
@@ -18,6 +26,8 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+log = logging.getLogger(__name__)
+
 
 class QueueFull(RuntimeError):  # noqa: N818 - the name the API documents
     """The batcher's queue is full: the service is overloaded (HTTP 503)."""
@@ -25,6 +35,21 @@ class QueueFull(RuntimeError):  # noqa: N818 - the name the API documents
 
 class BatcherClosed(RuntimeError):  # noqa: N818 - the name the API documents
     """The batcher has been stopped."""
+
+
+class DeadlineExceeded(TimeoutError):  # noqa: N818 - the name the API documents
+    """A request's deadline passed before it was answered (HTTP 504 ``timeout``).
+
+    Attributes:
+        waited_s: seconds the request had waited when it was given up.
+        timeout_s: the deadline in seconds from the request's arrival, when known.
+    """
+
+    def __init__(self, waited_s: float, timeout_s: float | None = None) -> None:
+        self.waited_s = waited_s
+        self.timeout_s = timeout_s
+        limit = "its deadline" if timeout_s is None else f"the request deadline of {timeout_s:g} s"
+        super().__init__(f"no answer within {limit} (waited {waited_s:.3f} s)")
 
 
 @dataclass(frozen=True)
@@ -51,6 +76,9 @@ class BatchObserver(Protocol):
 
     def queued(self, operation: str, queue_s: float) -> None: ...
 
+    def expired(self, operation: str, queue_s: float) -> None:
+        """A request dropped unrun: its deadline passed after ``queue_s`` in the queue."""
+
     def depth(self, depth: int) -> None: ...
 
 
@@ -64,6 +92,7 @@ class _Job:
     operation: str
     payload: Any
     enqueued: float
+    deadline: float | None = None
     future: Future[Completed] = field(default_factory=Future)
 
 
@@ -132,8 +161,17 @@ class MicroBatcher:
         self._thread.join(timeout)
         self._thread = None
 
-    def submit(self, operation: str, payload: Any) -> Future[Completed]:
+    def submit(
+        self, operation: str, payload: Any, deadline: float | None = None
+    ) -> Future[Completed]:
         """Queue one request; the future resolves to a :class:`Completed` or raises.
+
+        Args:
+            operation: the handler's operation name (requests are grouped by it).
+            payload: what the handler gets for this request.
+            deadline: a :func:`time.perf_counter` instant; if it has passed when the request's
+                group is about to run, the future raises :class:`DeadlineExceeded` and the
+                handler never sees the payload. None: no deadline.
 
         Raises:
             QueueFull: the queue holds ``queue_size`` requests.
@@ -141,7 +179,7 @@ class MicroBatcher:
         """
         if self._closed:
             raise BatcherClosed("the service is shutting down")
-        job = _Job(operation, payload, time.perf_counter())
+        job = _Job(operation, payload, time.perf_counter(), deadline)
         try:
             self._queue.put_nowait(job)
         except queue.Full:
@@ -204,12 +242,30 @@ class MicroBatcher:
         except Exception as exc:
             return exc
 
+    def _unexpired(self, operation: str, jobs: list[_Job]) -> list[_Job]:
+        """``jobs`` less those past their deadline, which are answered DeadlineExceeded."""
+        now = time.perf_counter()
+        kept = []
+        for job in jobs:
+            if job.deadline is None or job.deadline > now:
+                kept.append(job)
+                continue
+            waited = now - job.enqueued
+            if self._observer is not None:
+                self._observer.expired(operation, waited)
+            job.future.set_exception(DeadlineExceeded(waited))
+        return kept
+
     def _execute(self, batch: list[_Job]) -> None:
         live = [job for job in batch if job.future.set_running_or_notify_cancel()]
         groups: dict[str, list[_Job]] = {}
         for job in live:
             groups.setdefault(job.operation, []).append(job)
-        for operation, jobs in groups.items():
+        for operation, group in groups.items():
+            # Checked per group: an earlier group's model call may outlast a deadline.
+            jobs = self._unexpired(operation, group)
+            if not jobs:
+                continue
             start = time.perf_counter()
             try:
                 results: Sequence[Any] = self._handler(operation, [j.payload for j in jobs])
@@ -233,3 +289,108 @@ class MicroBatcher:
                     job.future.set_exception(result)
                 else:
                     job.future.set_result(Completed(result, queued, compute, len(jobs)))
+
+
+class TimerHandle:
+    """One callback scheduled on a :class:`DeadlineTimer`; :meth:`cancel` it once moot."""
+
+    __slots__ = ("_callback", "_timer")
+
+    def __init__(self, timer: DeadlineTimer, callback: Callable[[], None]) -> None:
+        self._timer = timer
+        self._callback: Callable[[], None] | None = callback
+
+    def cancel(self) -> None:
+        """Drop the callback (and what it references) unless it has run; idempotent."""
+        self._timer._cancel(self)
+
+
+class DeadlineTimer:
+    """One daemon thread that calls callbacks at :func:`time.perf_counter` instants.
+
+    Built for one entry per request at hundreds of requests per second: scheduling is a heap
+    push, cancelling drops the callback at once and leaves a tombstone that is popped at its
+    instant or swept when tombstones are most of the heap. Callbacks run in the timer thread
+    and must be quick (failing a future is). The thread starts with the first entry.
+    """
+
+    def __init__(self, name: str = "sqpd-deadlines") -> None:
+        self._name = name
+        self._heap: list[tuple[float, int, TimerHandle]] = []
+        self._order = itertools.count()
+        self._tombstones = 0
+        self._cond = threading.Condition()
+        self._thread: threading.Thread | None = None
+        self._closed = False
+
+    def __len__(self) -> int:
+        """Entries not yet run nor cancelled."""
+        with self._cond:
+            return len(self._heap) - self._tombstones
+
+    def schedule(self, when: float, callback: Callable[[], None]) -> TimerHandle:
+        """Call ``callback()`` in the timer thread at ``when`` (at once if it has passed).
+
+        Raises:
+            BatcherClosed: after :meth:`close`.
+        """
+        handle = TimerHandle(self, callback)
+        with self._cond:
+            if self._closed:
+                raise BatcherClosed("the service is shutting down")
+            heapq.heappush(self._heap, (when, next(self._order), handle))
+            if self._thread is None:
+                self._thread = threading.Thread(target=self._run, name=self._name, daemon=True)
+                self._thread.start()
+            elif self._heap[0][2] is handle:
+                self._cond.notify()  # a new earliest entry: wake the thread to wait less
+        return handle
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the thread; entries not yet run are dropped."""
+        with self._cond:
+            self._closed = True
+            for entry in self._heap:
+                entry[2]._callback = None
+            self._heap.clear()
+            self._tombstones = 0
+            self._cond.notify()
+            thread = self._thread
+        if thread is not None and thread is not threading.current_thread():
+            thread.join(timeout)
+
+    def _cancel(self, handle: TimerHandle) -> None:
+        with self._cond:
+            if handle._callback is None:
+                return
+            handle._callback = None
+            self._tombstones += 1
+            if self._tombstones > 64 and 2 * self._tombstones > len(self._heap):
+                self._heap = [entry for entry in self._heap if entry[2]._callback is not None]
+                heapq.heapify(self._heap)
+                self._tombstones = 0
+
+    def _next(self) -> Callable[[], None] | None:
+        """Wait for the earliest due callback and take it; None once closed."""
+        with self._cond:
+            while not self._closed:
+                if not self._heap:
+                    self._cond.wait()
+                    continue
+                wait = self._heap[0][0] - time.perf_counter()
+                if wait > 0:
+                    self._cond.wait(wait)
+                    continue
+                handle = heapq.heappop(self._heap)[2]
+                callback, handle._callback = handle._callback, None
+                if callback is not None:
+                    return callback
+                self._tombstones -= 1
+            return None
+
+    def _run(self) -> None:
+        while (callback := self._next()) is not None:
+            try:
+                callback()
+            except Exception:
+                log.exception("a deadline callback failed")

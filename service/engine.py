@@ -4,15 +4,21 @@ HTTP and Zenoh differ only in how bytes arrive and leave; both call :class:`Engi
 :meth:`Engine.parse` (bytes → validated request, or :class:`RequestError`),
 :meth:`Engine.submit` (→ a future of the response model, timing filled in), and
 :func:`error_body` (any exception → HTTP status + :class:`ErrorBody`).
+
+The engine is the one source of request deadlines (``request_timeout_s`` from a request's
+arrival): the batcher drops a request whose deadline has passed before its model call, and the
+future fails with :class:`~sqpd.service.batcher.DeadlineExceeded` (504 ``timeout``) at the
+deadline even while the request is queued or running, so a stuck request is still answered.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future
+from concurrent.futures import Future, InvalidStateError
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
@@ -29,8 +35,15 @@ from sqpd.client.schema import (
     WireModel,
     error_details,
 )
-from sqpd.service.batcher import BatcherClosed, Completed, MicroBatcher, QueueFull
-from sqpd.service.core import ModelCore, ModelNotLoaded, repulsion_config
+from sqpd.service.batcher import (
+    BatcherClosed,
+    Completed,
+    DeadlineExceeded,
+    DeadlineTimer,
+    MicroBatcher,
+    QueueFull,
+)
+from sqpd.service.core import ModelCore, ModelNotLoaded
 from sqpd.service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -89,7 +102,12 @@ def error_body(exc: BaseException) -> tuple[int, ErrorBody]:
     elif isinstance(exc, NotReady | BatcherClosed):
         err = RequestError(503, "not_ready", str(exc))
     elif isinstance(exc, TimeoutError):
-        err = RequestError(504, "timeout", "no answer within the service's request timeout")
+        message = (
+            str(exc)  # names the deadline in seconds
+            if isinstance(exc, DeadlineExceeded) and exc.timeout_s is not None
+            else "no answer within the service's request timeout"
+        )
+        err = RequestError(504, "timeout", message)
     elif isinstance(exc, codec.CodecError):
         err = RequestError(
             400,
@@ -132,6 +150,10 @@ class Metrics:
             registry=r,
             buckets=(0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1, 2, 5),
         )  # fmt: skip
+        self.expired_requests = Counter(
+            "sqpd_expired_requests", "Requests dropped unrun: their deadline passed in the queue",
+            ["operation"], registry=r,
+        )  # fmt: skip
         self.queue_depth = Gauge("sqpd_queue_depth", "Requests waiting", registry=r)
         self.ready = Gauge("sqpd_ready", "1 when the models are loaded and warm", registry=r)
 
@@ -141,6 +163,10 @@ class Metrics:
         self.compute_time.labels(operation).observe(compute_s)
 
     def queued(self, operation: str, queue_s: float) -> None:
+        self.queue_time.labels(operation).observe(queue_s)
+
+    def expired(self, operation: str, queue_s: float) -> None:
+        self.expired_requests.labels(operation).inc()
         self.queue_time.labels(operation).observe(queue_s)
 
     def depth(self, depth: int) -> None:
@@ -155,15 +181,26 @@ def default_core(settings: Settings) -> ModelCore:
     """The core with the models of ``settings.models_dir`` (or the bundled ones)."""
     return ModelCore.load(
         settings.models_dir,
-        repulsion_config(settings.repulsion),
-        measure_voxel_size=settings.repulsion.measure_voxel_size,
+        settings.repulsion,
+        measurement=settings.measurement,
         table_z=settings.table_z,
         segmenter=settings.segmenter,
     )
 
 
+def _settle(future: Future[WireModel], outcome: WireModel | BaseException) -> None:
+    """Answer ``future`` unless it is answered or cancelled already (the deadline timer, the
+    batcher and a caller's cancel race to settle it; the first one wins)."""
+    with contextlib.suppress(InvalidStateError):
+        if isinstance(outcome, BaseException):
+            future.set_exception(outcome)
+        else:
+            future.set_result(outcome)
+
+
 class Engine:
-    """Core + batcher + metrics; started once per process by the app's lifespan.
+    """Core + batcher + deadline timer + metrics; started once per process by the app's
+    lifespan.
 
     Args:
         settings: the service settings.
@@ -186,6 +223,7 @@ class Engine:
             queue_size=settings.queue_size,
             observer=self.metrics,
         )
+        self._deadlines = DeadlineTimer()
         self._context = {
             "max_points": settings.max_points,
             "max_objects": settings.max_objects,
@@ -227,6 +265,7 @@ class Engine:
 
     def stop(self) -> None:
         self.batcher.stop()
+        self._deadlines.close()
 
     # ------------------------------------------------------------------- request path
 
@@ -265,43 +304,64 @@ class Engine:
     def parse(self, operation: str, body: bytes, media: str) -> WireModel:
         return self.validate(operation, self.decode(body, media))
 
-    def submit(self, operation: str, request: WireModel) -> Future[WireModel]:
+    def submit(
+        self,
+        operation: str,
+        request: WireModel,
+        timeout_s: float | None = None,
+        *,
+        since: float | None = None,
+    ) -> Future[WireModel]:
         """Queue a validated request; the future gives the response with ``timing_ms`` set.
 
+        The request's deadline is ``timeout_s`` (``settings.request_timeout_s`` when None)
+        after ``since`` (the :func:`time.perf_counter` instant the transport received the
+        request; now when None). Past it the batcher drops the request unrun, and the future
+        raises :class:`DeadlineExceeded` even while the request is still queued or running.
+        Cancelling the future drops the request if it has not run yet.
+
         Raises:
-            NotReady, QueueFull, BatcherClosed (all 503).
+            NotReady, QueueFull, BatcherClosed (all 503); DeadlineExceeded (504) when the
+            deadline has passed already.
         """
         if not self.ready:
             raise NotReady(
                 "the models are still loading" if self.load_error is None
                 else f"the models failed to load: {self.load_error}"
             )  # fmt: skip
-        inner = self.batcher.submit(operation, request)
+        timeout = self.settings.request_timeout_s if timeout_s is None else timeout_s
+        arrived = time.perf_counter() if since is None else since
+        deadline = arrived + timeout
+        if deadline <= time.perf_counter():
+            raise DeadlineExceeded(time.perf_counter() - arrived, timeout)
+        inner = self.batcher.submit(operation, request, deadline)
         outer: Future[WireModel] = Future()
+
+        def expire() -> None:
+            _settle(outer, DeadlineExceeded(time.perf_counter() - arrived, timeout))
 
         def done(f: Future[Completed]) -> None:
             if f.cancelled():
                 outer.cancel()
                 return
             exc = f.exception()
-            if exc is not None:
-                if outer.set_running_or_notify_cancel():
-                    outer.set_exception(exc)
-                return
-            c = f.result()
-            response = c.value.model_copy(
-                update={
-                    "timing_ms": Timing(queue=1e3 * c.queue_s, compute=1e3 * c.compute_s),
-                    "batch_size": c.batch_size,
-                }
-            )
-            if outer.set_running_or_notify_cancel():
-                outer.set_result(response)
+            if isinstance(exc, DeadlineExceeded):
+                expire()  # dropped unrun by the batcher: the same error as the timer's
+            elif exc is not None:
+                _settle(outer, exc)
+            else:
+                c = f.result()
+                timing = Timing(queue=1e3 * c.queue_s, compute=1e3 * c.compute_s)
+                update = {"timing_ms": timing, "batch_size": c.batch_size}
+                _settle(outer, c.value.model_copy(update=update))
 
-        def cancel_inner(f: Future[WireModel]) -> None:
+        timer = self._deadlines.schedule(deadline, expire)
+
+        def finished(f: Future[WireModel]) -> None:
+            timer.cancel()  # answered: the timer entry lets go of the future at once
             if f.cancelled():
                 inner.cancel()
 
+        outer.add_done_callback(finished)
         inner.add_done_callback(done)
-        outer.add_done_callback(cancel_inner)
         return outer

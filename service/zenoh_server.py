@@ -13,6 +13,10 @@ inside them); workers decode and validate, submit to the micro-batcher, and the 
 completion hands the reply back to the pool. Every query gets exactly one reply, then it is
 dropped (a query is answered when its object is dropped).
 
+Deadlines: the engine's, as on HTTP, counted from the callback (time spent waiting for a worker
+counts). A query not answered within ``request_timeout_s`` gets an error reply with the 504
+``timeout`` body (a request still queued then is dropped unrun); a stream sample publishes it.
+
 Sessions: peer mode on loopback by default (multicast scouting off, explicit
 ``tcp/127.0.0.1`` endpoints); client mode against a ``zenohd`` router via ``zenoh_mode`` and
 ``zenoh_connect``. TLS and access control are Zenoh configuration: pass a JSON5 file as
@@ -123,12 +127,12 @@ class ZenohServer:
     def _query_callback(self, operation: str) -> Any:
         def callback(query: Any) -> None:
             # Only a hand-off here: no blocking work, no Zenoh calls in a callback.
-            self._hand_off(self._serve_query, operation, query)
+            self._hand_off(self._serve_query, operation, query, time.perf_counter())
 
         return callback
 
     def _on_sample(self, sample: Any) -> None:
-        self._hand_off(self._serve_sample, sample)
+        self._hand_off(self._serve_sample, sample, time.perf_counter())
 
     # ---------------------------------------------------------------------- workers
 
@@ -136,11 +140,11 @@ class ZenohServer:
         payload = carrier.payload
         return b"" if payload is None else bytes(payload.to_bytes())
 
-    def _serve_query(self, operation: str, query: Any) -> None:
-        start = time.perf_counter()
+    def _serve_query(self, operation: str, query: Any, start: float) -> None:
+        """Parse and submit one query that arrived at ``start`` (the deadline counts from it)."""
         try:
             request = self.engine.parse(operation, self._payload(query), ENCODING)
-            future = self.engine.submit(operation, request)
+            future = self.engine.submit(operation, request, since=start)
         except Exception as exc:
             self._reply(query, operation, start, exc)
             return
@@ -179,14 +183,14 @@ class ZenohServer:
             query.drop()
             self.engine.metrics.answered("zenoh", operation, status, time.perf_counter() - start)
 
-    def _serve_sample(self, sample: Any) -> None:
-        start = time.perf_counter()
+    def _serve_sample(self, sample: Any, start: float) -> None:
+        """Parse and submit one stream sample that arrived at ``start``."""
         key = str(sample.key_expr)
         robot = key.rsplit("/", 1)[-1]
         out_key = f"{self.prefix}/predictions/{robot}"
         try:
             request = self.engine.parse("predict", self._payload(sample), ENCODING)
-            future = self.engine.submit("predict", request)
+            future = self.engine.submit("predict", request, since=start)
         except Exception as exc:
             self._publish(out_key, start, exc)
             return

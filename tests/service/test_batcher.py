@@ -1,4 +1,5 @@
-"""The micro-batcher on its own: batch-size cap, delay from the first request, full queue."""
+"""The micro-batcher on its own: batch-size cap, delay from the first request, full queue; and
+the deadline timer (order, cancelling, sweeping cancelled entries)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from sqpd.service.batcher import BatcherClosed, MicroBatcher, QueueFull
+from sqpd.service.batcher import BatcherClosed, DeadlineTimer, MicroBatcher, QueueFull
 
 
 def _echo(calls: list[int]) -> Any:
@@ -124,3 +125,36 @@ def test_a_request_that_breaks_the_batch_does_not_fail_its_batch_mates() -> None
     assert calls[0] == 3  # one batch first, then each request alone
     assert calls[1:] == [1, 1, 1]
     batcher.stop()
+
+
+def test_deadline_timer_runs_due_callbacks_in_order_and_skips_cancelled_ones() -> None:
+    timer = DeadlineTimer()
+    fired: list[str] = []
+    done = threading.Event()
+    now = time.perf_counter()
+    timer.schedule(now + 0.4, lambda: fired.append("later"))  # starts the thread
+    cancelled = timer.schedule(now + 0.3, lambda: fired.append("cancelled"))
+    timer.schedule(now + 0.2, lambda: fired.append("early"))  # wakes it: a new earliest one
+    timer.schedule(now - 1.0, lambda: fired.append("overdue"))  # runs at once
+    timer.schedule(now + 0.5, done.set)
+    cancelled.cancel()
+    cancelled.cancel()  # idempotent
+    assert done.wait(5)
+    assert fired == ["overdue", "early", "later"]
+    assert len(timer) == 0
+    timer.close()
+    with pytest.raises(BatcherClosed):
+        timer.schedule(now, done.set)
+
+
+def test_deadline_timer_sweeps_cancelled_entries() -> None:
+    """Answered requests cancel their entries: the heap must not keep them until their instant."""
+    timer = DeadlineTimer()
+    far = time.perf_counter() + 60
+    handles = [timer.schedule(far, lambda: None) for _ in range(200)]
+    for handle in handles[:150]:
+        handle.cancel()
+    assert len(timer) == 50
+    assert len(timer._heap) < 150  # swept once tombstones were most of the heap
+    timer.close()
+    assert len(timer) == 0

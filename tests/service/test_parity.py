@@ -114,7 +114,7 @@ def test_predict_matches_the_pipeline_on_penetrating_scenes(
 
 def test_ragged_rollouts_match_the_pipeline(served: tuple[str, GTPipeline]) -> None:
     url, pipeline = served
-    requests = []
+    requests: list[dict[str, Any]] = []
     for count, seed, angle in SCENES[:2]:
         objects = scene_objects(count, seed=seed)
         pushes = [_push(objects, angle + 0.3 * k) for k in range(3 if count == 2 else 1)]
