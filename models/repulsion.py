@@ -21,20 +21,16 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from sqpd.models.penetration import (
+from sqpd.models.columns import (
     ColumnObjects,
-    Distance,
-    FlatObjects,
-    PairEntries,
     candidate_points,
     column_candidates,
-    entry_depths,
-    inside_entries,
     planar_gradient,
     upright_objects,
     voxel_depth_gradient,
     voxel_depths,
 )
+from sqpd.models.penetration import Distance, FlatObjects, PairEntries, entry_depths, inside_entries
 from sqpd.models.poses import quaternion_to_matrix, yaw_matrix
 from sqpd.models.scene import SceneBatch
 
@@ -144,7 +140,7 @@ def repulse(
             when None. It is clamped to [−0.999, 0.999].
         differentiable: keep the graph of every step so that the result is differentiable in
             ``balance`` (and in the input poses). Costs second derivatives; for training.
-            Otherwise ∇V comes in closed form (:func:`~sqpd.models.penetration.planar_gradient`)
+            Otherwise ∇V comes in closed form (:func:`~sqpd.models.columns.planar_gradient`)
             from voxels culled column by column, with the same result up to float rounding.
 
     Returns:

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from sqpd.client.schema import ModelInfo
+from sqpd.models import BUNDLED_WEIGHTS
 from sqpd.models.checkpoints import (
     load_dynamics,
     load_recognition,
@@ -24,7 +25,7 @@ from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
 from sqpd.models.repulsion import RepulsionConfig
 
-BUNDLED = Path(__file__).resolve().parent.parent / "models" / "weights"
+BUNDLED = BUNDLED_WEIGHTS
 
 _SCENE_SHAPES: dict[str, list[int | str]] = {
     "sizes": ["B", "N", 3], "exponents": ["B", "N", 2],

@@ -27,6 +27,7 @@ from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
 from sqpd.models.checkpoints import load_dynamics
 from sqpd.models.data import SCENE_FIELDS, dataset_hash, load_split_arrays, scenes_from_arrays
+from sqpd.models.evaluation.tables import aggregate_by_object_count, to_json, to_markdown
 from sqpd.models.pipeline import GTPipeline
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
@@ -165,11 +166,11 @@ def evaluate_gt_path(
                 min_translation_rows(predicted), test.after
             )
             timings["min_translation"] = time.perf_counter() - start
-    tables = [metrics.aggregate_by_object_count(v, counts) for v in rows.values()]
+    tables = [aggregate_by_object_count(v, counts) for v in rows.values()]
     methods = list(rows)
     return {
-        "markdown": metrics.to_markdown(tables, methods, bold_best=False),
-        "json": json.loads(metrics.to_json(tables, methods)),
+        "markdown": to_markdown(tables, methods, bold_best=False),
+        "json": json.loads(to_json(tables, methods)),
         "scenes": int(test.before.num_scenes),
         "data_hash": dataset_hash(data),
         "dynamics": str(dynamics),

@@ -26,6 +26,12 @@ from torch import Tensor
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
 from sqpd.models.data import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
+from sqpd.models.evaluation.tables import (
+    MetricTable,
+    aggregate_by_object_count,
+    to_json,
+    to_markdown,
+)
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
 from sqpd.models.pipeline import GTPipeline, RPipeline, overlapping_before
@@ -163,16 +169,16 @@ def evaluate_r_path(
             values = {
                 key: torch.cat([c[mode][key] for c in per_scene[name]]) for key, _ in R_COLUMNS
             }
-            tables.append(metrics.aggregate_by_object_count(values, counts))
+            tables.append(aggregate_by_object_count(values, counts))
             methods.append(f"{name} {mode} repulsion")
     return {
-        "markdown": metrics.to_markdown(tables, methods, columns=R_COLUMNS),
+        "markdown": to_markdown(tables, methods, columns=R_COLUMNS),
         "json": {"rows": _json_rows(tables, methods)},
         "scenes": int(scenes.before.num_scenes),
         "seconds": seconds,
     }
 
 
-def _json_rows(tables: list[metrics.MetricTable], methods: list[str]) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = json.loads(metrics.to_json(tables, methods))["rows"]
+def _json_rows(tables: list[MetricTable], methods: list[str]) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = json.loads(to_json(tables, methods))["rows"]
     return rows

@@ -7,12 +7,8 @@ import math
 import pytest
 import torch
 
-from sqpd.models.penetration import (
-    Distance,
-    measure_penetration,
-    penetration_potential,
-    potential_and_planar_gradient,
-)
+from sqpd.models.columns import potential_and_planar_gradient
+from sqpd.models.penetration import Distance, measure_penetration, penetration_potential
 from sqpd.models.poses import quaternion_to_matrix, yaw_from_quaternion
 from sqpd.models.repulsion import Repulsion, RepulsionConfig, _yaw_quaternion_product, repulse
 from sqpd.models.scene import SceneBatch

@@ -1,0 +1,151 @@
+"""``sqpd eval``: evaluate the models on the test split and write the thesis tables.
+
+torch is imported only when the command runs, so building the parser needs no torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from sqpd.models import BUNDLED_WEIGHTS
+
+if TYPE_CHECKING:
+    from sqpd.models.repulsion import RepulsionConfig
+
+#: The models bundled with the package (``models/weights``), found without importing torch.
+
+#: The sections of ``sqpd eval``, in the order they run.
+EVAL_SECTIONS = ("gt", "r", "steps", "figures")
+
+
+def _run_eval(args: argparse.Namespace) -> int:
+    import shlex
+
+    from sqpd.models.checkpoints import load_repulsion_config
+    from sqpd.models.evaluation.gt_path import write_report
+    from sqpd.models.repulsion import RepulsionConfig
+
+    sections = [s.strip() for s in args.sections.split(",") if s.strip()]
+    unknown = sorted(set(sections) - set(EVAL_SECTIONS))
+    if unknown or not sections:
+        raise ValueError(f"--sections: unknown {unknown}; choose from {', '.join(EVAL_SECTIONS)}")
+    if args.threads is not None:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    models = Path(args.models)
+    dynamics = args.dynamics or str(models / "dynamics")
+    repulsion_path = args.repulsion or (
+        str(models / "repulsion") if (models / "repulsion.json").exists() else None
+    )
+    repulsion = load_repulsion_config(repulsion_path) if repulsion_path else RepulsionConfig()
+    command = shlex.join(["sqpd", *args.argv])
+    out = Path(args.out)
+    if "gt" in sections:
+        from sqpd.models.evaluation.gt_path import evaluate_gt_path
+
+        result = evaluate_gt_path(args.data, dynamics, repulsion, args.official, args.limit)
+        write_report(result, out, command)
+        print(result["markdown"])
+    if {"r", "steps", "figures"} & set(sections):
+        _run_eval_models(args, sections, models, dynamics, repulsion, command, out)
+    print(f"wrote {out}")
+    return 0
+
+
+def _run_eval_models(
+    args: argparse.Namespace,
+    sections: list[str],
+    models: Path,
+    dynamics: str,
+    repulsion: RepulsionConfig,
+    command: str,
+    out: Path,
+) -> None:
+    from sqpd.models.checkpoints import load_dynamics, load_recognition, load_segmentation
+    from sqpd.models.evaluation.report import section, write_sections
+    from sqpd.models.pipeline import GTPipeline, RPipeline
+    from sqpd.models.segmenters import make_segmenter
+
+    gt = GTPipeline(load_dynamics(dynamics), repulsion)
+    segmentation_path = args.segmentation or str(models / "segmentation")
+    recognition = load_recognition(args.recognition or str(models / "recognition"))
+    segmentation = load_segmentation(segmentation_path)
+    segmenters = tuple(s.strip() for s in args.segmenters.split(",") if s.strip())
+    if "r" in sections:
+        from sqpd.models.evaluation.r_path import evaluate_r_path
+
+        r = evaluate_r_path(args.data, gt, segmentation, recognition, segmenters, args.r_limit)
+        notes = (
+            f"Test split: {r['scenes']} clean pushes with 2–4 objects, segmented from the "
+            "camera cloud before the push. Seconds per segmenter (segmentation, recognition, "
+            f"prediction, metrics): {', '.join(f'{k} {v:.0f}' for k, v in r['seconds'].items())}."
+        )
+        write_sections(out, [section("r_path", command, r["markdown"], r["json"], notes)])
+        print(r["markdown"])
+    if "steps" in sections:
+        from sqpd.models.evaluation.multistep import evaluate_multistep
+
+        r_path = RPipeline(make_segmenter(args.default_segmenter, segmentation), recognition, gt)
+        m = evaluate_multistep(args.data, gt, args.steps, r_path, args.limit)
+        notes = (
+            f"{m['sequences']} sequences of {args.steps} clean pushes (objects: "
+            f"{m['object_counts']}); each cell is without / with repulsion, the prediction fed "
+            f"back each step. R path: segmenter `{args.default_segmenter}`, objects recognised "
+            "once from the first cloud; flow error from the scene before push 1 to the truth "
+            "after push k."
+        )
+        write_sections(out, [section("multistep", command, m["markdown"], m["json"], notes)])
+        print(m["markdown"])
+    if "figures" in sections:
+        from sqpd.models.evaluation.figures import figure_4_6, figure_4_7, figures_section
+
+        default = out.parent / "evaluation_figures"
+        folder = Path(args.figures) if args.figures is not None else default
+        rendered = [
+            figure_4_6(args.data, gt, folder, limit=args.limit),
+            figure_4_7(args.data, gt, segmentation, recognition, folder, limit=args.r_limit),
+        ]
+        markdown, data = figures_section(rendered, out)
+        notes = (
+            "Figure 4.6 chooses among the GT section's test scenes (`--limit`), Figure 4.7 "
+            "among the R-path section's (`--r-limit`)."
+        )
+        write_sections(out, [section("figures", command, markdown, data, notes)])
+        for figure in rendered:
+            print(f"wrote {figure.path}")
+
+
+def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``eval`` to the ``sqpd`` sub-commands."""
+    ev = sub.add_parser("eval", help="evaluate the models on the test split (thesis tables)")
+    ev.add_argument("--data", default="data/push", help="dataset folder")
+    ev.add_argument("--models", default=str(BUNDLED_WEIGHTS), help="models folder")
+    ev.add_argument("--dynamics", default=None, help="dynamics checkpoint (default: in --models)")
+    ev.add_argument("--repulsion", default=None, help="repulsion checkpoint with the learned beta")
+    ev.add_argument("--segmentation", default=None, help="segmentation checkpoint")
+    ev.add_argument("--recognition", default=None, help="recognition checkpoint")
+    ev.add_argument("--official", default=None, help="imported official dynamics checkpoint")
+    ev.add_argument(
+        "--sections", default=",".join(EVAL_SECTIONS),
+        help="comma list of gt, r (R path), steps (multi-step), figures (Figures 4.6 and 4.7)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--figures", default=None, metavar="DIR",
+        help="folder of figure_4_6.png and figure_4_7.png (default: evaluation_figures/ "
+        "beside --out)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--segmenters", default="ground-truth,learned,refined,euclidean",
+        help="segmenters of the R-path section",
+    )  # fmt: skip
+    ev.add_argument("--default-segmenter", default="euclidean", help="segmenter of the R path "
+                    "in the multi-step section")  # fmt: skip
+    ev.add_argument("--steps", type=int, default=5, help="pushes per sequence (multi-step)")
+    ev.add_argument("--out", default="models/EVALUATION.md", help="Markdown report (+ .json)")
+    ev.add_argument("--limit", type=int, default=None, help="at most this many scenes / sequences")
+    ev.add_argument("--r-limit", type=int, default=None, help="at most this many R-path scenes")
+    ev.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    ev.set_defaults(handler=_run_eval)
