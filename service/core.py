@@ -57,6 +57,7 @@ from sqpd.models.pipeline import GTPipeline, GTPrediction, PushDynamics, RPipeli
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch, SceneObjects
 from sqpd.models.segmenters import SEGMENTERS, Segmenter, make_segmenter
+from sqpd.service.loading import find_models
 
 log = logging.getLogger(__name__)
 
@@ -238,8 +239,6 @@ class ModelCore:
     ) -> ModelCore:
         """The core with whatever models ``models_dir`` (or the bundled folder) provides
         (:func:`sqpd.service.loading.find_models`)."""
-        from sqpd.service.loading import find_models
-
         found = find_models(models_dir, repulsion or RepulsionConfig())
         return cls(
             found.repulsion,
