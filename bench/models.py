@@ -48,6 +48,7 @@ if __package__ in (None, ""):  # run as a script: make ``bench`` importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.repulsion import OtherLoad, machine, ms, quantile, table
+from sqpd.client.schema import SEGMENTERS
 from sqpd.client.sim.dataset_format import MANIFEST, TABLE_Z
 from sqpd.models.data import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
 from sqpd.models.geometry import sample_surface
@@ -63,7 +64,7 @@ from sqpd.models.poses import quaternion_to_matrix
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
-from sqpd.models.segmenters import SEGMENTERS, make_segmenter, matched_iou
+from sqpd.models.segmenters import make_segmenter, matched_iou
 from sqpd.models.training.dynamics import DynamicsTrainConfig, training_loss
 from sqpd.models.training.recognition import RecognitionTrainConfig
 from sqpd.models.training.segmentation import SegmentationTrainConfig

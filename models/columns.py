@@ -76,10 +76,8 @@ class ColumnObjects:
     @staticmethod
     def from_scene(scene: SceneBatch, voxel_size: float) -> ColumnObjects:
         """Flatten ``scene``'s real objects and lay out their columns at ``voxel_size`` metres."""
-        b, n = scene.mask.shape
-        scene_of, slot_of = scene.mask.nonzero(as_tuple=True)
-        index = torch.full((b, n), -1, dtype=torch.long)
-        index[scene_of, slot_of] = torch.arange(scene_of.shape[0])
+        n = scene.max_objects
+        scene_of, slot_of, index = scene.packed_index()
         sizes = scene.sizes[scene_of, slot_of].detach()
         exponents = scene.exponents[scene_of, slot_of].detach()
         columns = voxel_columns(sizes, exponents, voxel_size)

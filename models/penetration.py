@@ -60,10 +60,7 @@ class FlatObjects:
     @staticmethod
     def from_scene(scene: SceneBatch, voxel_size: float) -> FlatObjects:
         """Flatten ``scene``'s real objects and voxelise them at ``voxel_size`` metres."""
-        b, n = scene.mask.shape
-        scene_of, slot_of = scene.mask.nonzero(as_tuple=True)
-        index = torch.full((b, n), -1, dtype=torch.long)
-        index[scene_of, slot_of] = torch.arange(scene_of.shape[0])
+        scene_of, slot_of, index = scene.packed_index()
         sizes = scene.sizes[scene_of, slot_of]
         exponents = scene.exponents[scene_of, slot_of]
         grid = voxelize_batch(sizes, exponents, voxel_size)

@@ -175,17 +175,24 @@ class _LoopState:
     initial_depth: Tensor
 
     @staticmethod
-    def start(m: int, b: int, like: Tensor) -> _LoopState:
-        """Zero offsets for M objects of B scenes, dtype of ``like``."""
-        return _LoopState(
-            xy=like.new_zeros((m, 2)),
-            yaw=like.new_zeros(m),
+    def start(
+        scene: SceneBatch, objects: FlatObjects | ColumnObjects
+    ) -> tuple[Tensor, Tensor, _LoopState]:
+        """The (M, 3, 3) rotations and (M, 3) positions of the M packed objects as given, and
+        the state of zero offsets."""
+        rotation = quaternion_to_matrix(scene.quaternions[objects.scene, objects.slot])
+        position = scene.positions[objects.scene, objects.slot]
+        m, b = position.shape[0], scene.num_scenes
+        state = _LoopState(
+            xy=position.new_zeros((m, 2)),
+            yaw=position.new_zeros(m),
             active=torch.ones(b, dtype=torch.bool),
             iterations=torch.zeros(b, dtype=torch.long),
             converged=torch.zeros(b, dtype=torch.bool),
-            depth_now=like.new_zeros(b),
-            initial_depth=like.new_zeros(b),
+            depth_now=position.new_zeros(b),
+            initial_depth=position.new_zeros(b),
         )
+        return rotation, position, state
 
     def check(self, deepest: Tensor, step: int, cfg: RepulsionConfig) -> bool:
         """Record the (B,) deepest penetration of this step; True when the loop must stop."""
@@ -213,12 +220,9 @@ class _LoopState:
 def _repulse_analytic(scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor) -> RepulsionResult:
     """:func:`repulse` without a graph: column-culled voxels, closed-form ∇V (no autograd)."""
     objects = ColumnObjects.from_scene(scene, cfg.voxel_size)
-    m = objects.sizes.shape[0]
-    b = scene.num_scenes
-    base_rotation = quaternion_to_matrix(scene.quaternions[objects.scene, objects.slot])
-    base_position = scene.positions[objects.scene, objects.slot]
+    m, b = objects.sizes.shape[0], scene.num_scenes
+    base_rotation, base_position, state = _LoopState.start(scene, objects)
     upright = upright_objects(base_rotation)
-    state = _LoopState.start(m, b, base_position)
     volume_element = cfg.voxel_size**3
 
     for step in range(cfg.max_iterations + 1):
@@ -246,11 +250,8 @@ def _repulse_analytic(scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor) -> 
 def _repulse_autograd(scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor) -> RepulsionResult:
     """:func:`repulse` with the graph of every step kept (∇V by autograd, create_graph)."""
     objects = FlatObjects.from_scene(scene, cfg.voxel_size)
-    m = objects.sizes.shape[0]
     b = scene.num_scenes
-    base_rotation = quaternion_to_matrix(scene.quaternions[objects.scene, objects.slot])
-    base_position = scene.positions[objects.scene, objects.slot]
-    state = _LoopState.start(m, b, base_position)
+    base_rotation, base_position, state = _LoopState.start(scene, objects)
     state.xy, state.yaw = state.xy.requires_grad_(), state.yaw.requires_grad_()
     volume_element = cfg.voxel_size**3
 

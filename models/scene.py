@@ -4,10 +4,11 @@ Frames and units: poses are in the world (robot base) frame, positions in metres
 as quaternions scalar-last (x, y, z, w). ``mask`` marks the real objects of each scene; padded
 entries may hold anything finite and are ignored.
 
-A batch has two forms, as pytorch3d's ``Pointclouds`` has: a list of per-scene objects
-(:class:`SceneObjects`, K_b objects each) and the padded tensors of :class:`SceneBatch` (N slots,
-the real objects first). :meth:`SceneBatch.from_list` and :meth:`SceneBatch.to_list` convert
-between them; every packer of the project goes through these two.
+A batch has three forms, as pytorch3d's ``Pointclouds`` has: a list of per-scene objects
+(:class:`SceneObjects`, K_b objects each), the padded tensors of :class:`SceneBatch` (N slots,
+the real objects first) and the packed list of all M real objects
+(:meth:`SceneBatch.packed_index`). :meth:`SceneBatch.from_list` and :meth:`SceneBatch.to_list`
+convert between list and padded; every packer of the project goes through them.
 """
 
 from __future__ import annotations
@@ -156,6 +157,19 @@ class SceneBatch:
             )
             for s, m in enumerate(self.mask)
         ]
+
+    def packed_index(self) -> tuple[Tensor, Tensor, Tensor]:
+        """The packed form's bookkeeping: the M real objects of all scenes in one flat list.
+
+        Returns:
+            scene (M,) and slot (M,) long of each packed object, and (B, N) long, the packed
+            index of each slot (−1 for padding).
+        """
+        b, n = self.mask.shape
+        scene, slot = self.mask.nonzero(as_tuple=True)
+        index = torch.full((b, n), -1, dtype=torch.long)
+        index[scene, slot] = torch.arange(scene.shape[0])
+        return scene, slot, index
 
     @property
     def counts(self) -> Tensor:

@@ -27,6 +27,7 @@ from torch import Tensor
 from sqpd import __version__
 from sqpd.client.schema import (
     MAX_OBJECTS,
+    SEGMENTERS,
     ModelInfo,
     PenetrationStats,
     Pose,
@@ -56,7 +57,7 @@ from sqpd.models.penetration import MEASUREMENT, PenetrationMeasure, Penetration
 from sqpd.models.pipeline import GTPipeline, GTPrediction, PushDynamics, RPipeline, pad_clouds
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch, SceneObjects
-from sqpd.models.segmenters import SEGMENTERS, Segmenter, make_segmenter
+from sqpd.models.segmenters import Segmenter, make_segmenter
 from sqpd.service.loading import find_models
 
 log = logging.getLogger(__name__)
@@ -437,22 +438,30 @@ class ModelCore:
                     errors[i] = _too_many(len(shown))
         return SceneBatch.from_list(lists, dtype=DTYPE), echo, errors
 
+    def _pending(
+        self, operation: str, requests: Sequence[PredictRequest | RolloutRequest]
+    ) -> tuple[SceneBatch, list[list[SceneObject]], list[int], list[Any]]:
+        """What predict and rollout start from: the scenes of the requests that can go on
+        (:meth:`_initial`), their objects as echoed, their indices, and the result list with
+        each other request's error in place."""
+        self._need_dynamics(operation)
+        scene, echo, errors = self._initial(operation, requests)
+        ok = [i for i, e in enumerate(errors) if e is None]
+        out: list[Any] = [e or _PENDING for e in errors]
+        return scene.select(torch.tensor(ok, dtype=torch.long)), [echo[i] for i in ok], ok, out
+
     def predict(self, requests: Sequence[PredictRequest]) -> list[PredictResponse | BaseException]:
         """One push per request: (recognition →) dynamics → repulsion, one pipeline call."""
-        self._need_dynamics("predict")
-        scene, echo, errors = self._initial("predict", requests)
-        ok = [i for i, e in enumerate(errors) if e is None]
-        out: list[PredictResponse | BaseException] = [e or _PENDING for e in errors]
+        scene, echo, ok, out = self._pending("predict", requests)
         if not ok:
             return out
-        index = torch.tensor(ok)
         start, direction = _push_tensors([requests[i].push for i in ok])
         step = self.gt.predict(
-            scene.select(index), start, direction,
+            scene, start, direction,
             torch.tensor([self._table(requests[i]) for i in ok], dtype=DTYPE),
             torch.tensor([requests[i].repulsion for i in ok]), check_overlap=True,
         )  # fmt: skip
-        answers, infos = _predicted_objects(step, [echo[i] for i in ok])
+        answers, infos = _predicted_objects(step, echo)
         assert step.overlapping_before is not None
         overlapping = step.overlapping_before.tolist()
         versions = self.versions
@@ -468,10 +477,7 @@ class ModelCore:
 
     def rollout(self, requests: Sequence[RolloutRequest]) -> list[RolloutResponse | BaseException]:
         """Chained pushes (thesis §5.2.2): every request in one ragged pipeline rollout."""
-        self._need_dynamics("rollout")
-        scene, echo, errors = self._initial("rollout", requests)
-        ok = [i for i, e in enumerate(errors) if e is None]
-        out: list[RolloutResponse | BaseException] = [e or _PENDING for e in errors]
+        scene, echo, ok, out = self._pending("rollout", requests)
         if not ok:
             return out
         longest = max(len(requests[i].pushes) for i in ok)
@@ -480,7 +486,7 @@ class ModelCore:
             for k in range(longest)
         ]
         steps = self.gt.rollout(
-            scene.select(torch.tensor(ok)),
+            scene,
             [p[0] for p in pushes], [p[1] for p in pushes],
             torch.tensor([self._table(requests[i]) for i in ok], dtype=DTYPE),
             torch.tensor([requests[i].repulsion for i in ok]),
@@ -488,7 +494,7 @@ class ModelCore:
             check_overlap=True,
         )  # fmt: skip
         answers: dict[int, list[RolloutStep]] = {i: [] for i in ok}
-        current = {i: echo[i] for i in ok}
+        current = dict(zip(ok, echo, strict=True))
         for k, step in enumerate(steps):
             active = [ok[j] for j in step.scenes.tolist()]
             objects, infos = _predicted_objects(step, [current[i] for i in active])

@@ -326,13 +326,11 @@ def _new_figure(rows: int, columns: int) -> tuple[Figure, NDArray[np.object_]]:
     return figure, axes
 
 
-def _title(figure: Figure, text: str) -> None:
-    """The figure's title, in the band above the panels' own titles."""
-    height = float(figure.get_size_inches()[1])
-    figure.suptitle(text, fontsize=10, y=1.0 - 0.12 / height, va="top")
-
-
-def _save(figure: Figure, path: Path) -> tuple[int, int]:
+def _save(figure: Figure, title: str, path: Path) -> tuple[int, int]:
+    """Title ``figure`` (in the band above the panels' own titles) and write it as ``path``;
+    returns its (width, height) in pixels."""
+    height_inches = float(figure.get_size_inches()[1])
+    figure.suptitle(title, fontsize=10, y=1.0 - 0.12 / height_inches, va="top")
     path.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(path, format="png")
     width, height = figure.get_size_inches() * DPI
@@ -438,13 +436,13 @@ def figure_4_6(
             f"{count} objects: test scene {b} ({int((counts == count).sum())} scenes), "
             f"penetration {float(penetration[b]):.1f} % → {pen_with:.1f} %"
         )
-    _title(
+    path = Path(out_dir) / "figure_4_6.png"
+    pixels = _save(
         figure,
         "GT path seen from above, per object count the scene repulsion changes the most; "
         f"arrow: the {PUSH_DISTANCE:.2f} m push; dashed: simulated truth; dotted: before",
+        path,
     )
-    path = Path(out_dir) / "figure_4_6.png"
-    pixels = _save(figure, path)
     caption = (
         "**Figure 4.6 (layout).** Object pose predictions of the GT path (bundled SQPD-Net "
         "dynamics) and the repulsion module on the simulated test split, one row per object "
@@ -647,13 +645,13 @@ def figure_4_7(
         )
         axes[row][0].set_ylabel(f"{case} {name}\ny (m)")
         described.append(f"{case} {text}")
-    _title(
+    path = Path(out_dir) / "figure_4_7.png"
+    pixels = _save(
         figure,
         "R path seen from above: (a) the learned segmentation succeeds, (b) it fails; arrow: "
         f"the {PUSH_DISTANCE:.2f} m push; dashed: true objects; dotted: before the push",
+        path,
     )
-    path = Path(out_dir) / "figure_4_7.png"
-    pixels = _save(figure, path)
     overlapping = int(sweep.overlap.sum())
     fails = (
         "where it fails (labels spread over objects, the recognised objects overlap before "

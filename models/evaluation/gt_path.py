@@ -47,17 +47,29 @@ class TestScenes:
         return self.before.mask.sum(-1)
 
 
-def load_test_scenes(data: str | Path, split: str = "test", limit: int | None = None) -> TestScenes:
-    """Clean pushes of ``split`` with 2 or more objects (at most ``limit``)."""
-    arrays = load_split_arrays(data, split, SCENE_FIELDS)
+def multi_object_arrays(
+    data: str | Path, split: str, fields: tuple[str, ...], limit: int | None
+) -> dict[str, Tensor]:
+    """``fields`` of the clean pushes of ``split`` with 2 or more objects (at most ``limit``):
+    the scenes every evaluation section scores (the thesis leaves one-object scenes out)."""
+    arrays = load_split_arrays(data, split, fields)
     keep = arrays["n_objects"] >= 2
-    arrays = {k: v[keep][:limit] for k, v in arrays.items()}
+    return {k: v[keep][:limit] for k, v in arrays.items()}
+
+
+def scored_scenes(arrays: dict[str, Tensor]) -> TestScenes:
+    """The :class:`TestScenes` of :data:`SCENE_FIELDS` arrays."""
     return TestScenes(
         scenes_from_arrays(arrays, "before"),
         scenes_from_arrays(arrays, "after"),
         arrays["push_start"].double(),
         arrays["push_direction"].double(),
     )
+
+
+def load_test_scenes(data: str | Path, split: str = "test", limit: int | None = None) -> TestScenes:
+    """Clean pushes of ``split`` with 2 or more objects (at most ``limit``)."""
+    return scored_scenes(multi_object_arrays(data, split, SCENE_FIELDS, limit))
 
 
 def per_scene_metrics(predicted: SceneBatch, truth: SceneBatch) -> dict[str, Tensor]:

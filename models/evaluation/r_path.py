@@ -25,7 +25,8 @@ from torch import Tensor
 
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
-from sqpd.models.data import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
+from sqpd.models.data import SCENE_FIELDS
+from sqpd.models.evaluation.gt_path import TestScenes, multi_object_arrays, scored_scenes
 from sqpd.models.evaluation.tables import (
     MetricTable,
     aggregate_by_object_count,
@@ -35,7 +36,6 @@ from sqpd.models.evaluation.tables import (
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
 from sqpd.models.pipeline import GTPipeline, RPipeline, overlapping_before
-from sqpd.models.scene import SceneBatch
 from sqpd.models.segmenters import (
     LabelSegmenter,
     LearnedSegmenter,
@@ -58,13 +58,10 @@ R_COLUMNS: tuple[tuple[str, str], ...] = (
 
 
 @dataclass(frozen=True)
-class CloudScenes:
-    """Test scenes with their clouds: true objects before/after, pushes, clouds, labels."""
+class CloudScenes(TestScenes):
+    """Test scenes with their clouds before the push: (B, P, 3) points, metres, and (B, P)
+    labels (object i, −1 for none)."""
 
-    before: SceneBatch
-    after: SceneBatch
-    push_start: Tensor
-    push_direction: Tensor
     clouds: Tensor
     labels: Tensor
 
@@ -83,18 +80,14 @@ def load_cloud_scenes(
     data: str | Path, split: str = "test", limit: int | None = None
 ) -> CloudScenes:
     """Clean pushes of ``split`` with 2 or more objects, with their before-push clouds."""
-    arrays = load_split_arrays(data, split, (*SCENE_FIELDS, "cloud_before", "labels_before"))
-    keep = arrays["n_objects"] >= 2
-    arrays = {k: v[keep][:limit] for k, v in arrays.items()}
+    fields = (*SCENE_FIELDS, "cloud_before", "labels_before")
+    arrays = multi_object_arrays(data, split, fields, limit)
+    scenes = scored_scenes(arrays)
     # Stored labels: 0 = table (removed from these clouds), i + 1 = object i.
     return CloudScenes(
-        scenes_from_arrays(arrays, "before"),
-        scenes_from_arrays(arrays, "after"),
-        arrays["push_start"].double(),
-        arrays["push_direction"].double(),
-        arrays["cloud_before"].float(),
-        arrays["labels_before"].long() - 1,
-    )
+        scenes.before, scenes.after, scenes.push_start, scenes.push_direction,
+        arrays["cloud_before"].float(), arrays["labels_before"].long() - 1,
+    )  # fmt: skip
 
 
 def _scene_rows(

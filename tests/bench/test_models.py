@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from bench.models import OBJECT_COUNTS, PATH_ROWS, SEGMENTATION_ROW, main
-from sqpd.models.segmenters import SEGMENTERS
+from sqpd.client.schema import SEGMENTERS
 
 
 def table_rows(output: str, title: str) -> list[list[str]]:
