@@ -18,7 +18,6 @@ from pydantic import ValidationError
 from sqpd.client import codec
 from sqpd.client.schema import (
     REQUEST_MODELS,
-    RESPONSE_MODELS,
     ErrorBody,
     ErrorDetail,
     Operation,
@@ -158,6 +157,27 @@ class RetryPolicy:
 
 NO_RETRY = RetryPolicy(attempts=1)
 
+
+def retry_wait(
+    policy: RetryPolicy,
+    error: SqpdError,
+    attempt: int,
+    retry_after: float | None = None,
+    cause: BaseException | None = None,
+) -> float:
+    """Retry or raise: the seconds to wait before retrying attempt ``attempt`` (0-based), which
+    failed with ``error`` (``retry_after``: the service's ``Retry-After``, seconds).
+
+    Raises:
+        SqpdError: ``error`` itself (chained to ``cause`` when given) when ``policy`` gives up.
+    """
+    if not policy.should_retry(error, attempt):
+        if cause is None:
+            raise error
+        raise error from cause
+    return policy.delay(attempt, retry_after)
+
+
 # ------------------------------------------------------------------------- request building
 
 
@@ -231,6 +251,17 @@ def encode_request(request: WireModel | Mapping[str, Any], media: str) -> bytes:
         raise SqpdError(None, "client_validation_error", f"cannot encode: {exc}") from None
 
 
+def request_body(
+    operation: Operation,
+    request: WireModel | Mapping[str, Any] | None,
+    fields: Mapping[str, Any],
+    validate: bool,
+    media: str,
+) -> bytes:
+    """The bytes to send for ``operation``: :func:`build_request`, then :func:`encode_request`."""
+    return encode_request(build_request(operation, request, fields, validate), media)
+
+
 def parse_response(model: type[W], payload: bytes, media: str | None, attempts: int = 1) -> W:
     """The typed answer from its bytes.
 
@@ -242,10 +273,6 @@ def parse_response(model: type[W], payload: bytes, media: str | None, attempts: 
     except (codec.CodecError, ValidationError) as exc:
         raise SqpdError(None, "bad_response", f"cannot read the {model.__name__}: {exc}",
                         attempts=attempts) from None  # fmt: skip
-
-
-def response_model(operation: Operation) -> type[WireModel]:
-    return RESPONSE_MODELS[operation]
 
 
 Sleep = Callable[[float], None]

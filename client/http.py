@@ -29,9 +29,9 @@ from sqpd.client._common import (
     RetryPolicy,
     Sleep,
     SqpdError,
-    build_request,
-    encode_request,
     parse_response,
+    request_body,
+    retry_wait,
 )
 from sqpd.client._operations import Objects, SyncOperations
 from sqpd.client.schema import (
@@ -107,6 +107,34 @@ class _Base:
             return parse_response(model, response.content, media, attempt + 1)
         raise SqpdError.from_payload(response.status_code, response.content, media, attempt + 1)
 
+    def _answer_or_wait(
+        self, result: httpx.Response | httpx.HTTPError, model: type[R], attempt: int
+    ) -> R | float:
+        """What attempt ``attempt`` (0-based) came to: the typed answer, or the seconds to wait
+        before the next attempt.
+
+        Raises:
+            SqpdError: the service's refusal, or the transport error (chained to the httpx
+                exception), once the retry policy gives up.
+        """
+        if isinstance(result, httpx.HTTPError):
+            error = self._transport_error(result, attempt)
+            return retry_wait(self.retry, error, attempt, cause=result)
+        try:
+            return self._answer(result, model, attempt)
+        except SqpdError as error:
+            return retry_wait(self.retry, error, attempt, _retry_after(result))
+
+    def _request(
+        self, http: httpx.Client | httpx.AsyncClient, method: str, path: str, body: bytes | None
+    ) -> httpx.Request:
+        return http.build_request(
+            method, self.url + path, content=body, headers=self.headers, timeout=self.timeout
+        )
+
+    def _body(self, operation: Operation, request: Any, fields: Mapping[str, Any]) -> bytes:
+        return request_body(operation, request, fields, self.validate, self.media)
+
     @staticmethod
     def _transport_error(exc: httpx.HTTPError, attempt: int) -> SqpdError:
         if isinstance(exc, httpx.TimeoutException) and not isinstance(
@@ -165,31 +193,21 @@ class SqpdClient(_Base, SyncOperations):
     def _send(self, method: str, path: str, body: bytes | None, model: type[R]) -> R:
         attempt = 0
         while True:
-            retry_after = None
+            result: httpx.Response | httpx.HTTPError
             try:
-                response = self.http.request(
-                    method, self.url + path, content=body, headers=self.headers,
-                    timeout=self.timeout,
-                )  # fmt: skip
-                retry_after = _retry_after(response)
-                return self._answer(response, model, attempt)
+                result = self.http.send(self._request(self.http, method, path, body))
             except httpx.HTTPError as exc:
-                error = self._transport_error(exc, attempt)
-                cause: BaseException = exc
-            except SqpdError as exc:
-                error, cause = exc, exc
-            if not self.retry.should_retry(error, attempt):
-                if error is cause:
-                    raise error
-                raise error from cause
-            self.sleep(self.retry.delay(attempt, retry_after))
+                result = exc
+            outcome = self._answer_or_wait(result, model, attempt)
+            if isinstance(outcome, WireModel):
+                return outcome
+            self.sleep(outcome)
             attempt += 1
 
     def _op(
         self, operation: Operation, request: Any, fields: Mapping[str, Any], model: type[R]
     ) -> R:
-        built = build_request(operation, request, fields, self.validate)
-        return self._send("POST", f"/v1/{operation}", encode_request(built, self.media), model)
+        return self._send("POST", f"/v1/{operation}", self._body(operation, request, fields), model)
 
     def models(self) -> ModelsResponse:
         """Every model of the service (``GET /v1/models``): name, version, metrics, shapes."""
@@ -238,31 +256,21 @@ class AsyncSqpdClient(_Base):
     async def _send(self, method: str, path: str, body: bytes | None, model: type[R]) -> R:
         attempt = 0
         while True:
-            retry_after = None
+            result: httpx.Response | httpx.HTTPError
             try:
-                response = await self.http.request(
-                    method, self.url + path, content=body, headers=self.headers,
-                    timeout=self.timeout,
-                )  # fmt: skip
-                retry_after = _retry_after(response)
-                return self._answer(response, model, attempt)
+                result = await self.http.send(self._request(self.http, method, path, body))
             except httpx.HTTPError as exc:
-                error = self._transport_error(exc, attempt)
-                cause: BaseException = exc
-            except SqpdError as exc:
-                error, cause = exc, exc
-            if not self.retry.should_retry(error, attempt):
-                if error is cause:
-                    raise error
-                raise error from cause
-            await self.sleep(self.retry.delay(attempt, retry_after))
+                result = exc
+            outcome = self._answer_or_wait(result, model, attempt)
+            if isinstance(outcome, WireModel):
+                return outcome
+            await self.sleep(outcome)
             attempt += 1
 
     async def _op(
         self, operation: Operation, request: Any, fields: Mapping[str, Any], model: type[R]
     ) -> R:
-        built = build_request(operation, request, fields, self.validate)
-        body = encode_request(built, self.media)
+        body = self._body(operation, request, fields)
         return await self._send("POST", f"/v1/{operation}", body, model)
 
     async def predict(

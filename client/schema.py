@@ -112,6 +112,16 @@ def _context_cap(info: ValidationInfo, key: str, hard: int) -> int:
     return hard
 
 
+def _check_count(
+    count: int, info: ValidationInfo, key: str, hard: int, error: str, message: str
+) -> None:
+    """Raise ``error`` (``message`` may name ``{cap}`` and ``{count}``) when ``count`` is over
+    the cap: ``hard``, or a lower one the validation context sets under ``key``."""
+    cap = _context_cap(info, key, hard)
+    if count > cap:
+        raise PydanticCustomError(error, message, {"cap": cap, "count": count})
+
+
 def _validate_points(value: Any, info: ValidationInfo) -> NDArray[np.float32]:
     try:
         array = np.asarray(value, dtype=np.float32)
@@ -127,12 +137,8 @@ def _validate_points(value: Any, info: ValidationInfo) -> NDArray[np.float32]:
             "points_shape", "points must have shape (N, 3), got {shape}",
             {"shape": str(tuple(array.shape))},
         )  # fmt: skip
-    cap = _context_cap(info, "max_points", MAX_POINTS)
-    if array.shape[0] > cap:
-        raise PydanticCustomError(
-            "too_many_points", "points must hold at most {cap} points, got {count}",
-            {"cap": cap, "count": int(array.shape[0])},
-        )  # fmt: skip
+    _check_count(int(array.shape[0]), info, "max_points", MAX_POINTS, "too_many_points",
+                 "points must hold at most {cap} points, got {count}")  # fmt: skip
     if not bool(np.isfinite(array).all()):
         raise PydanticCustomError("finite_number", "points must be finite (no NaN or inf)")
     return array
@@ -255,12 +261,8 @@ class Push(WireModel):
 def _check_objects(value: list[SceneObject] | None, info: ValidationInfo) -> None:
     if value is None:
         return
-    cap = _context_cap(info, "max_objects", MAX_OBJECTS)
-    if len(value) > cap:
-        raise PydanticCustomError(
-            "too_many_objects", "at most {cap} objects per scene, got {count}",
-            {"cap": cap, "count": len(value)},
-        )  # fmt: skip
+    _check_count(len(value), info, "max_objects", MAX_OBJECTS, "too_many_objects",
+                 "at most {cap} objects per scene, got {count}")  # fmt: skip
     total = sum(8 * math.prod(o.shape.size) for o in value)
     if total > MAX_TOTAL_VOLUME:
         raise PydanticCustomError(
@@ -371,12 +373,8 @@ class RolloutRequest(_SceneInput):
     @field_validator("pushes")
     @classmethod
     def _pushes_cap(cls, value: list[Push], info: ValidationInfo) -> list[Push]:
-        cap = _context_cap(info, "max_pushes", MAX_PUSHES)
-        if len(value) > cap:
-            raise PydanticCustomError(
-                "too_many_pushes", "at most {cap} pushes per rollout, got {count}",
-                {"cap": cap, "count": len(value)},
-            )  # fmt: skip
+        _check_count(len(value), info, "max_pushes", MAX_PUSHES, "too_many_pushes",
+                     "at most {cap} pushes per rollout, got {count}")  # fmt: skip
         return value
 
 

@@ -31,9 +31,9 @@ from sqpd.client._common import (
     RetryPolicy,
     Sleep,
     SqpdError,
-    build_request,
-    encode_request,
     parse_response,
+    request_body,
+    retry_wait,
 )
 from sqpd.client._operations import SyncOperations
 from sqpd.client.schema import (
@@ -193,16 +193,15 @@ class ZenohClient(SyncOperations):
             try:
                 return self._query_once(key, payload, model, attempt)
             except SqpdError as error:
-                if not self.retry.should_retry(error, attempt):
-                    raise
-            self.sleep(self.retry.delay(attempt))
+                wait = retry_wait(self.retry, error, attempt)
+            self.sleep(wait)
             attempt += 1
 
     def _op(
         self, operation: Operation, request: Any, fields: Mapping[str, Any], model: type[R]
     ) -> R:
-        built = build_request(operation, request, fields, self.validate)
-        return self._query(operation, encode_request(built, codec.MSGPACK), model)
+        body = request_body(operation, request, fields, self.validate, codec.MSGPACK)
+        return self._query(operation, body, model)
 
     def models(self) -> ModelsResponse:
         """The service's models. The Zenoh server declares no models queryable, so this asks
@@ -230,12 +229,8 @@ class ZenohClient(SyncOperations):
         fields as :meth:`predict`); the answer arrives on ``<prefix>/predictions/<robot>``."""
         if not robot or "/" in robot or "*" in robot:
             raise ValueError(f"robot must be one key chunk without '/' or '*', got {robot!r}")
-        built = build_request("predict", request, fields, self.validate)
-        self.session.put(
-            f"{self.prefix}/scenes/{robot}",
-            encode_request(built, codec.MSGPACK),
-            encoding=codec.MSGPACK,
-        )
+        body = request_body("predict", request, fields, self.validate, codec.MSGPACK)
+        self.session.put(f"{self.prefix}/scenes/{robot}", body, encoding=codec.MSGPACK)
 
     def subscribe_predictions(self, robot: str, callback: PredictionCallback) -> Subscription:
         """Call ``callback(robot, answer)`` for every answer published for ``robot`` (``"*"``
