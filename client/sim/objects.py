@@ -97,13 +97,6 @@ class ObjectSpec:
         """Mass in kg."""
         return self.volume * self.density
 
-    @property
-    def footprint_radius(self) -> float:
-        """Radius of the circle around the object's footprint on the table (m)."""
-        if self.kind == "box":
-            return float(np.hypot(self.dims[0], self.dims[1]) / 2.0)
-        return self.dims[0]
-
 
 @dataclass(frozen=True)
 class MaterialRanges:

@@ -14,22 +14,8 @@ from bench.baselines import (
     planar_translation,
 )
 from sqpd.models.repulsion import RepulsionConfig, repulse
-from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
-
-
-def boxes(half: list[list[float]], xy: list[list[float]], yaw: list[float]) -> SceneBatch:
-    """One scene of upright boxes (half extents in m) resting on a table at z = 0."""
-    a = torch.tensor(half, dtype=torch.float64)
-    p = torch.zeros((len(half), 3), dtype=torch.float64)
-    p[:, :2] = torch.tensor(xy, dtype=torch.float64)
-    p[:, 2] = a[:, 2]
-    theta = torch.tensor(yaw, dtype=torch.float64)
-    q = torch.zeros((len(half), 4), dtype=torch.float64)
-    q[:, 2], q[:, 3] = torch.sin(theta / 2), torch.cos(theta / 2)
-    e = torch.full((len(half), 2), 0.2, dtype=torch.float64)
-    mask = torch.ones((1, len(half)), dtype=torch.bool)
-    return SceneBatch(a[None], e[None], p[None], q[None], mask)
+from tests.helpers import boxes
 
 
 @pytest.mark.parametrize(("objects", "index"), [(2, 0), (3, 1), (3, 3)])

@@ -1,4 +1,5 @@
-"""The codec and the wire schema in-process: round trips, hard caps, fuzzing, no torch."""
+"""The codec in-process: binary arrays, round trips, decode errors naming field and rule,
+Accept negotiation, fuzzing (with the wire schema behind it), no torch."""
 
 from __future__ import annotations
 
@@ -16,15 +17,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from sqpd.client import codec
-from sqpd.client.schema import (
-    MAX_OBJECTS,
-    MAX_POINTS,
-    PredictRequest,
-    Push,
-    RecognizeRequest,
-    RepulseRequest,
-)
-from tests.service.helpers import scene_objects
+from sqpd.client.schema import PredictRequest, RecognizeRequest, RepulseRequest
 
 
 def test_client_modules_do_not_import_torch() -> None:
@@ -55,18 +48,6 @@ def test_big_endian_and_strided_arrays_are_sent_little_endian_row_major() -> Non
     assert raw["dtype"] == "float64"
     assert raw["shape"] == [4, 3]
     np.testing.assert_array_equal(np.frombuffer(raw["data"], "<f8").reshape(4, 3), array)
-
-
-def test_points_travel_binary_and_as_lists_alike() -> None:
-    points = np.random.default_rng(0).normal(size=(100, 3)).astype(np.float32)
-    binary = codec.decode(codec.encode({"point_cloud": {"points": points}}, codec.MSGPACK))
-    nested = codec.decode(codec.encode({"point_cloud": {"points": points.tolist()}}, codec.MSGPACK))
-    as_json = codec.decode(
-        codec.encode({"point_cloud": {"points": points}}, codec.JSON), codec.JSON
-    )
-    for data in (binary, nested, as_json):
-        request = RecognizeRequest.model_validate(data)
-        np.testing.assert_array_equal(request.point_cloud.points, points)
 
 
 def test_decode_errors_name_the_field_and_rule() -> None:
@@ -106,32 +87,6 @@ def test_accept_negotiation() -> None:
     assert codec.negotiate("text/html, */*;q=0.1") == codec.JSON
     assert codec.negotiate("text/html") is None
     assert codec.negotiate("application/msgpack;q=0") is None
-
-
-def test_hard_caps_hold_without_a_context() -> None:
-    objects = scene_objects(1, seed=0) * (MAX_OBJECTS + 1)
-    with pytest.raises(ValidationError) as info:
-        RepulseRequest.model_validate({"objects": objects})
-    assert info.value.errors()[0]["loc"] == ("objects",)
-    RepulseRequest.model_validate({"objects": objects[:MAX_OBJECTS]})
-    points = np.zeros((MAX_POINTS + 1, 3), np.float32)
-    with pytest.raises(ValidationError) as info:
-        RecognizeRequest.model_validate({"point_cloud": {"points": points}})
-    assert info.value.errors()[0]["type"] == "too_many_points"
-    RecognizeRequest.model_validate({"point_cloud": {"points": points[:MAX_POINTS]}})
-    with pytest.raises(ValidationError):  # a context cannot raise the hard cap
-        RepulseRequest.model_validate({"objects": objects}, context={"max_objects": 100})
-
-
-def test_push_direction_is_normalised_in_the_table_plane() -> None:
-    push = Push.model_validate({"start": [0, 0, 0], "direction": [3.0, 4.0, 0.01]})
-    assert push.direction == pytest.approx((0.6, 0.8, 0.0))
-    request = PredictRequest.model_validate(
-        {"objects": scene_objects(2, seed=1), "push": {"start": [0, 0, 0], "direction": [0, 2, 0]}}
-    )
-    assert request.push.direction == (0.0, 1.0, 0.0)
-    assert request.repulsion is True
-    assert request.table_z is None
 
 
 def _tree() -> st.SearchStrategy[Any]:

@@ -31,6 +31,7 @@ from sqpd.models.nets.dynamics_encoding import (
 from sqpd.models.poses import matrix_to_quaternion, quaternion_to_matrix, yaw_matrix
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
+from tests.helpers import REPO_ROOT
 
 F64 = torch.float64
 OFFICIAL_TABLE_Z = 0.243
@@ -41,14 +42,7 @@ OFFICIAL_TABLE_Z = 0.243
 
 def _official_dir() -> Path | None:
     env = os.environ.get("SQPD_OFFICIAL_DIR")
-    root = (
-        Path(env)
-        if env
-        else Path(__file__).resolve().parents[2].parent
-        / "shared"
-        / "reference"
-        / "official-sqpdnet"
-    )
+    root = Path(env) if env else REPO_ROOT.parent / "shared" / "reference" / "official-sqpdnet"
     needed = ("motion_2d_model_best.pkl", "motion_2d_reference_io.json")
     return root if all((root / f).is_file() for f in needed) else None
 
@@ -261,17 +255,21 @@ def test_padded_and_unpadded_scenes_predict_the_same() -> None:
     names = ("sizes", "exponents", "positions", "quaternions", "mask")
     padded = SceneBatch(*(cat(getattr(scene, f), getattr(junk, f)) for f in names))
     real = torch.tensor([0, 2, 3])
-    model = _random_model(1)
+    # In float64: padding changes the number of egos and columns, so the matrix products run
+    # with other shapes, and BLAS blocks (and rounds) them differently on different CPUs: in
+    # float32 that alone gives differences of several 1e-7 (seen: 4.8e-7 on one x86 CPU). In
+    # float64 the same reordering stays near 1e-16, so a 1e-12 bound still means "the padded
+    # slots change nothing" and no rounding-order luck is needed.
+    model = _random_model(1).double()
     with torch.no_grad():
         plain = model(scene, start, direction, torch.zeros(b, dtype=F64))
         pad = model(padded, start, direction, torch.zeros(b, dtype=F64))
-    # Bit-identical on our CPU build; the tolerance only allows for BLAS blocking that depends
-    # on the batch size (padding changes the number of egos and columns).
-    torch.testing.assert_close(pad.delta[:, real], plain.delta, atol=1e-7, rtol=0.0)
-    torch.testing.assert_close(pad.positions[:, real], plain.positions, atol=1e-9, rtol=0.0)
-    torch.testing.assert_close(pad.quaternions[:, real], plain.quaternions, atol=1e-9, rtol=0.0)
+    assert plain.delta.dtype == F64
+    torch.testing.assert_close(pad.delta[:, real], plain.delta, atol=1e-12, rtol=0.0)
+    torch.testing.assert_close(pad.positions[:, real], plain.positions, atol=1e-12, rtol=0.0)
+    torch.testing.assert_close(pad.quaternions[:, real], plain.quaternions, atol=1e-12, rtol=0.0)
     assert torch.equal(pad.positions[:, [1, 4]], padded.positions[:, [1, 4]])
-    assert torch.equal(pad.delta[:, [1, 4]], torch.zeros(b, 2, 3))
+    assert torch.equal(pad.delta[:, [1, 4]], torch.zeros(b, 2, 3, dtype=F64))
 
 
 def test_encoding_is_table_height_invariant() -> None:

@@ -9,9 +9,8 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from sqpd.client.schema import EXPONENT_MAX, EXPONENT_MIN
 from sqpd.models.geometry import (
-    EXPONENT_MAX,
-    EXPONENT_MIN,
     implicit_function,
     log_implicit_function,
     normalized_distance,

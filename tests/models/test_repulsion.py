@@ -118,7 +118,10 @@ def test_rigid_planar_motion_of_the_scene_moves_the_result_the_same_way(
 
 
 def test_padding_does_not_change_the_result(penetrating: SceneBatch) -> None:
-    one = penetrating.select(slice(3, 4))
+    # In float64: the padded and the trimmed scene run the matrix products with other shapes,
+    # which BLAS may block (and round) differently on other CPUs; in float32 an exact match
+    # would be luck. In float64 that reordering stays near 1e-16, far below the 1e-12 bound.
+    one = penetrating.select(slice(3, 4)).to(F64)
     count = int(one.mask.sum())
     trimmed = SceneBatch(
         one.sizes[:, :count],
@@ -128,8 +131,11 @@ def test_padding_does_not_change_the_result(penetrating: SceneBatch) -> None:
         one.mask[:, :count],
     )
     full, short = repulse(one), repulse(trimmed)
-    assert torch.equal(full.positions[:, :count], short.positions)
+    assert count < one.max_objects  # the scene has padded slots
+    assert int(short.iterations[0]) > 0  # and something to repulse
     assert torch.equal(full.iterations, short.iterations)
+    torch.testing.assert_close(full.positions[:, :count], short.positions, atol=1e-12, rtol=0.0)
+    torch.testing.assert_close(full.quaternions[:, :count], short.quaternions, atol=1e-12, rtol=0.0)
 
 
 def test_iteration_cap_is_reported_as_not_converged() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import http.client
 import json
 import math
 import socket
@@ -251,35 +252,63 @@ def test_validation_rules_name_field_and_rule(
 
 
 @pytest.mark.parametrize(
-    ("array", "rule"),
+    ("array", "rule", "message"),
     [
-        ({"dtype": "float32", "shape": [2, 3], "data": b"\0" * 20}, "array_byte_count"),
-        ({"dtype": "complex64", "shape": [1, 3], "data": b"\0" * 24}, "array_dtype"),
-        ({"dtype": "float32", "shape": [-1, 3], "data": b"\0" * 12}, "array_shape"),
-        ({"dtype": "float32", "shape": "1,3", "data": b"\0" * 12}, "array_shape"),
+        ({"dtype": "float32", "shape": [2, 3], "data": b"\0" * 20}, "array_byte_count",
+         "binary array data has 20 bytes, but shape [2, 3] of float32 needs 24"),
+        ({"dtype": "complex64", "shape": [1, 3], "data": b"\0" * 24}, "array_dtype",
+         "binary array dtype must be one of ['bool', 'float16', 'float32', 'float64', 'int16', "
+         "'int32', 'int64', 'int8', 'uint16', 'uint32', 'uint8'] (little-endian), "
+         "got 'complex64'"),
+        ({"dtype": "float32", "shape": [-1, 3], "data": b"\0" * 12}, "array_shape",
+         "binary array shape must be a list of at most 8 non-negative integers"),
+        ({"dtype": "float32", "shape": "1,3", "data": b"\0" * 12}, "array_shape",
+         "binary array shape must be a list of at most 8 non-negative integers"),
     ],
-)
+    ids=["byte-count", "dtype", "negative-shape", "string-shape"],
+)  # fmt: skip
 def test_bad_binary_arrays_are_400_naming_the_field(
-    services: Services, client: httpx.Client, array: dict[str, Any], rule: str
+    services: Services, client: httpx.Client, array: dict[str, Any], rule: str, message: str
 ) -> None:
     data = codec.encode({"point_cloud": {"points": array}}, codec.MSGPACK)
     status, answer = post(client, f"{services.a.url}/v1/recognize", data, codec.MSGPACK)
-    assert status == 400
-    assert answer["error"]["details"][0] == {
-        "field": "point_cloud.points",
-        "rule": rule,
-        "message": answer["error"]["details"][0]["message"],
-    }
+    assert status == 400, answer
+    assert answer["error"]["code"] == "decode_error"
+    assert answer["error"]["details"] == [
+        {"field": "point_cloud.points", "rule": rule, "message": message}
+    ]
+    assert answer["error"]["message"] == (
+        f"cannot decode the {codec.MSGPACK} body: point_cloud.points: {message}"
+    )
+
+
+# Bodies that are not JSON / msgpack at all: refused by the decoder (400 decode_error, naming
+# the whole body), before validation (422) could look at them. (body, media) → (field, rule).
+_DEPTH = ".".join(["0"] * 32)  # JSON nested 100 deep: refused at the 33rd level (max_depth 32)
+UNDECODABLE: list[tuple[bytes, str, str, str]] = [
+    (b"{not json", codec.JSON, "<body>", "malformed"),
+    (b"{not json", codec.MSGPACK, "<body>", "malformed"),  # one int, then extra bytes
+    (b"\xc1", codec.JSON, "<body>", "malformed"),  # not UTF-8
+    (b"\xc1", codec.MSGPACK, "<body>", "malformed"),  # 0xc1: never used in msgpack
+    (b"[" * 100 + b"]" * 100, codec.JSON, _DEPTH, "max_depth"),
+    (b"[" * 100 + b"]" * 100, codec.MSGPACK, "<body>", "malformed"),
+    (b'{"objects": [1, 2', codec.JSON, "<body>", "malformed"),  # cut short
+    (b'{"objects": [1, 2', codec.MSGPACK, "<body>", "malformed"),
+]
 
 
 @pytest.mark.parametrize(
-    "body", [b"{not json", b"\xc1", b"[" * 100 + b"]" * 100, b'{"objects": [1, 2'], ids=str
+    ("body", "media", "field", "rule"),
+    UNDECODABLE,
+    ids=[f"{b[:10]!r}-{m.split('/')[1]}" for b, m, _, _ in UNDECODABLE],
 )
-def test_undecodable_bodies_are_400(services: Services, client: httpx.Client, body: bytes) -> None:
-    for media in (codec.JSON, codec.MSGPACK):
-        status, answer = post(client, f"{services.a.url}/v1/repulse", body, media)
-        assert status in (400, 422), answer
-        assert answer["error"]["details"]
+def test_undecodable_bodies_are_400(
+    services: Services, client: httpx.Client, body: bytes, media: str, field: str, rule: str
+) -> None:
+    status, answer = post(client, f"{services.a.url}/v1/repulse", body, media)
+    assert status == 400, answer
+    assert answer["error"]["code"] == "decode_error"
+    assert [(d["field"], d["rule"]) for d in answer["error"]["details"]] == [(field, rule)]
 
 
 def test_media_types(services: Services, client: httpx.Client) -> None:
@@ -319,21 +348,46 @@ def test_oversize_bodies_are_413(services: Services, client: httpx.Client) -> No
     assert "content-length" not in r.request.headers
     assert r.status_code == 413
     assert "streamed" in r.json()["error"]["message"]
-    # A lying Content-Length is caught by the stream count too (raw socket).
-    with socket.create_connection(("127.0.0.1", services.a.settings.port), timeout=10) as s:
-        s.sendall(
-            b"POST /v1/recognize HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
-            b"Transfer-Encoding: chunked\r\n\r\n"
-        )
-        try:
-            for _ in range(20):
-                s.sendall(b"10000\r\n" + b" " * 65536 + b"\r\n")
-            s.sendall(b"0\r\n\r\n")
-        except OSError:
-            pass
-        reply = s.recv(65536)
-    assert reply.startswith(b"HTTP/1.1 413")
+
+
+def _post_announcing(port: int, announced: int, body: bytes) -> tuple[int, Any]:
+    """POST ``body`` to ``/v1/recognize`` with a ``Content-Length: announced`` header that need
+    not be ``len(body)``; (status, decoded JSON answer)."""
+    connection = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    try:
+        connection.putrequest("POST", "/v1/recognize")
+        connection.putheader("Content-Type", codec.JSON)
+        connection.putheader("Content-Length", str(announced))
+        connection.endheaders()
+        connection.send(body)
+        response = connection.getresponse()
+        return response.status, json.loads(response.read())
+    finally:
+        connection.close()
+
+
+def test_a_lying_content_length_is_refused_and_the_service_stays_up(
+    services: Services, client: httpx.Client
+) -> None:
+    port, cap = services.a.settings.port, services.a.settings.max_body_bytes
+    # More announced than the cap, a few bytes sent: 413 from the header, without waiting for
+    # the rest of the body.
+    status, answer = _post_announcing(port, 2 * cap, b'{"point_cloud": {}}')
+    assert status == 413, answer
+    assert answer["error"]["code"] == "payload_too_large"
+    assert answer["error"]["message"] == f"body of {2 * cap} bytes exceeds the cap of {cap} bytes"
+    # Less announced than sent: only the announced 16 bytes are read as the body, which is
+    # then malformed JSON (the parser stops at char 16); the rest is not taken as body.
+    body = json.dumps({"point_cloud": {"points": [[0.0, 0.0, 0.0]]}}).encode()
+    status, answer = _post_announcing(port, 16, body)
+    assert status == 400, answer
+    assert answer["error"]["code"] == "decode_error"
+    detail = answer["error"]["details"][0]
+    assert (detail["field"], detail["rule"]) == ("<body>", "malformed")
+    assert detail["message"].endswith("(char 16)")
     assert client.get(f"{services.a.url}/readyz").status_code == 200
+    status, answer = post(client, f"{services.a.url}/v1/repulse", REPULSE)
+    assert status == 200, answer
 
 
 def test_twenty_concurrent_clients_are_batched(services: Services, client: httpx.Client) -> None:

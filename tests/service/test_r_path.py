@@ -21,12 +21,12 @@ from sqpd.client.schema import EXPONENT_MAX, EXPONENT_MIN
 from sqpd.models.checkpoints import save_point_network
 from sqpd.models.nets.recognition import RecognitionConfig, RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationConfig, SegmentationNetwork
-from sqpd.service.loading import BUNDLED
 from sqpd.service.settings import Settings
+from tests.helpers import BUNDLED_WEIGHTS
 from tests.service.helpers import ServiceProcess, free_port, post
 
 pytestmark = pytest.mark.skipif(
-    not (BUNDLED / "dynamics.json").exists(), reason="no bundled dynamics checkpoint"
+    not (BUNDLED_WEIGHTS / "dynamics.json").exists(), reason="no bundled dynamics checkpoint"
 )
 
 
@@ -34,7 +34,7 @@ pytestmark = pytest.mark.skipif(
 def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceProcess]:
     folder: Path = tmp_path_factory.mktemp("r-path-models")
     for name in ("dynamics.json", "dynamics.safetensors"):
-        shutil.copy(BUNDLED / name, folder / name)
+        shutil.copy(BUNDLED_WEIGHTS / name, folder / name)
     torch.manual_seed(0)
     save_point_network(folder / "segmentation", SegmentationNetwork(SegmentationConfig.small()))
     save_point_network(folder / "recognition", RecognitionNetwork(RecognitionConfig.small()))

@@ -44,12 +44,14 @@ def test_zenoh_errors_are_error_replies_with_the_error_body(zenoh_a: Any) -> Non
     assert answer["error"]["status"] == 422
     fields = {d["field"] for d in answer["error"]["details"]}
     assert fields == {"objects", "extra"}
-    ok, answer = zenoh_call(zenoh_a, "sqpd/v1/repulse", b"\xc1\xc1")
-    assert not ok
-    assert answer["error"]["code"] == "decode_error"
-    ok, answer = zenoh_call(zenoh_a, "sqpd/v1/recognize", b"")
-    assert not ok
-    assert answer["error"]["status"] in (400, 422)
+    # Payloads that are not msgpack: 400 decode_error naming the whole payload, never 422.
+    for key, payload in (("sqpd/v1/repulse", b"\xc1\xc1"), ("sqpd/v1/recognize", b"")):
+        ok, answer = zenoh_call(zenoh_a, key, payload)
+        assert not ok
+        assert answer["error"]["status"] == 400, (key, answer)
+        assert answer["error"]["code"] == "decode_error"
+        details = [(d["field"], d["rule"]) for d in answer["error"]["details"]]
+        assert details == [("<body>", "malformed")], (key, details)
 
 
 def test_concurrent_zenoh_queries_are_batched(services: Services, zenoh_a: Any) -> None:
@@ -159,4 +161,12 @@ def test_fuzzed_zenoh_payloads_get_a_4xx_error_reply(zenoh_a: Any, payload: Any)
     data = payload if isinstance(payload, bytes) else codec.encode(payload, codec.MSGPACK)
     ok, answer = zenoh_call(zenoh_a, "sqpd/v1/repulse", data, timeout=20)
     assert not ok
-    assert 400 <= answer["error"]["status"] < 500
+    # Which 4xx is decided here, independently: undecodable → 400, decodable but invalid → 422.
+    try:
+        codec.decode(data, codec.MSGPACK)
+    except codec.CodecError:
+        expected = (400, "decode_error")
+    else:
+        expected = (422, "validation_error")
+    assert (answer["error"]["status"], answer["error"]["code"]) == expected, answer
+    assert answer["error"]["details"]

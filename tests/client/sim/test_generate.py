@@ -17,6 +17,7 @@ from sqpd.client.sim.generate import GenerateConfig, generate
 from sqpd.client.sim.objects import ObjectSpec, footprint_polygon, polygons_overlap
 from sqpd.client.sim.push import tilt_angles
 from sqpd.service.cli import main
+from tests.helpers import assert_png
 
 SEED = 7
 VOXEL = 0.001
@@ -267,7 +268,7 @@ def test_inspect_prints_statistics_and_writes_a_sheet(
     out = capsys.readouterr().out
     stats = json.loads(out[: out.rindex("}") + 1])
     assert stats["splits"]["train"]["records"] == 12
-    assert sheet.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert_png(sheet)
 
 
 def test_inspect_of_a_missing_dataset_fails_clearly(

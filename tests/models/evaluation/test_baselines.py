@@ -9,7 +9,7 @@ from bench.baselines import matching_separation_bound, planar_translation
 from sqpd.models.evaluation.baselines import fcl_max_penetration, min_translation_separate
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
-from tests.models.test_bench_baselines import boxes
+from tests.helpers import boxes
 
 TOLERANCE = 0.0005
 

@@ -1,20 +1,18 @@
-"""Figures 4.6 and 4.7 of ``sqpd eval`` on a tiny simulated dataset and the bundled checkpoints:
-the PNGs, the report's figures section and the choice of scenes."""
+"""Figures 4.6 and 4.7 of ``sqpd eval`` on a small simulated dataset and the bundled checkpoints:
+the PNGs, the report's figures section, the choice of scenes; the footprint outlines they draw."""
 
 from __future__ import annotations
 
 import json
-import struct
+import math
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 import torch
-from matplotlib import image
 
 from sqpd.client.sim.dataset_format import TABLE_Z
-from sqpd.client.sim.generate import GenerateConfig, generate
 from sqpd.models import metrics
 from sqpd.models.checkpoints import load_dynamics, load_repulsion_config
 from sqpd.models.evaluation.figures import (
@@ -26,28 +24,27 @@ from sqpd.models.evaluation.figures import (
     figure_4_6,
     figure_inches,
     max_penetration_scenes,
+    superquadric_outline,
 )
 from sqpd.models.evaluation.gt_path import load_test_scenes
 from sqpd.models.pipeline import GTPipeline
 from sqpd.service.cli import main
-
-WEIGHTS = Path(__file__).resolve().parents[2] / "models" / "weights"
-PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+from tests.helpers import assert_png, simulate_dataset
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("push_figures")
-    # Seed 0: two of the four 3-object predictions penetrate (3.8 % and 2.8 %).
-    generate(GenerateConfig(out=out, seed=0, train=0, val=0, test=12, shard_size=12,
-                            object_counts=(2, 3, 4), progress=False))  # fmt: skip
-    return out
+    # Not the shared tiny dataset: the choice of Figure 4.6's scenes is tested only where some
+    # predictions penetrate. Seed 0: two of the four 3-object predictions penetrate (3.8 % and
+    # 2.8 %).
+    return simulate_dataset(tmp_path_factory.mktemp("push_figures"), seed=0, train=0, val=0,
+                            test=12, shard_size=12, object_counts=(2, 3, 4))  # fmt: skip
 
 
 @pytest.fixture(scope="module")
-def gt() -> GTPipeline:
-    repulsion = load_repulsion_config(WEIGHTS / "repulsion")
-    return GTPipeline(load_dynamics(WEIGHTS / "dynamics"), repulsion)
+def gt(bundled_weights: Path) -> GTPipeline:
+    repulsion = load_repulsion_config(bundled_weights / "repulsion")
+    return GTPipeline(load_dynamics(bundled_weights / "dynamics"), repulsion)
 
 
 @pytest.fixture(scope="module")
@@ -62,20 +59,6 @@ def report(data: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 def expected_pixels(rows: int, columns: int) -> tuple[int, int]:
     width, height = figure_inches(rows, columns)
     return round(width * DPI), round(height * DPI)
-
-
-def check_png(path: Path, pixels: tuple[int, int]) -> None:
-    """A PNG of ``pixels`` (width, height) that shows something."""
-    data = path.read_bytes()
-    assert data[:8] == PNG_SIGNATURE, f"{path} is not a PNG"
-    assert data[12:16] == b"IHDR"
-    assert struct.unpack(">II", data[16:24]) == pixels
-    rgb = np.asarray(image.imread(path))[..., :3]
-    assert rgb.shape[:2] == (pixels[1], pixels[0])
-    assert float(rgb.var()) > 1e-3, "the picture is (almost) uniform"
-    assert (rgb.min(axis=-1) < 0.9).mean() > 0.02, "the picture is (almost) blank"
-    saturated = rgb.max(axis=-1) - rgb.min(axis=-1) > 0.3
-    assert saturated.sum() > 1000, "no coloured objects"
 
 
 def section(report: Path) -> dict[str, Any]:
@@ -93,8 +76,9 @@ def test_eval_writes_both_figures_beside_the_report(report: Path, data: Path) ->
     ]
     counts = load_test_scenes(data).object_counts
     rows_4_6 = len(set(counts.tolist()) & {2, 3, 4})
-    check_png(folder / "figure_4_6.png", expected_pixels(rows_4_6, len(FIGURE_4_6_TITLES)))
-    check_png(folder / "figure_4_7.png", expected_pixels(5, len(FIGURE_4_7_TITLES)))
+    size_4_6 = expected_pixels(rows_4_6, len(FIGURE_4_6_TITLES))
+    assert_png(folder / "figure_4_6.png", size_4_6, coloured=1000)
+    assert_png(folder / "figure_4_7.png", expected_pixels(5, len(FIGURE_4_7_TITLES)), coloured=1000)
     assert [tuple(e["pixels"]) for e in entries] == [
         expected_pixels(rows_4_6, len(FIGURE_4_6_TITLES)),
         expected_pixels(5, len(FIGURE_4_7_TITLES)),
@@ -130,7 +114,7 @@ def test_figure_4_6_shows_the_most_penetrating_scene_per_count(
         assert float(penetration[scene]) == pytest.approx(best, abs=1e-9)
         assert f"test scene {scene}" in rendered.caption
     assert rendered.pixels == expected_pixels(len(present), len(FIGURE_4_6_TITLES))
-    check_png(rendered.path, rendered.pixels)
+    assert_png(rendered.path, rendered.pixels, coloured=1000)
 
 
 def test_max_penetration_ties_are_broken_by_the_seed() -> None:
@@ -156,3 +140,25 @@ def test_segmentation_scenes_prefer_clean_successes_and_overlapping_failures() -
     none = torch.zeros(3, dtype=torch.bool)
     # No clean success, no overlap: the best IoU, then the lowest of the others.
     assert choose_segmentation_scenes(low, none, none, torch.tensor([2, 3, 4])) == (1, 0)
+
+
+@pytest.mark.parametrize(("e2", "yaw"), [(0.2, 0.0), (1.0, 0.7), (0.5, -2.1)])
+def test_outline_lies_on_the_superquadric_footprint(e2: float, yaw: float) -> None:
+    a1, a2, centre = 0.05, 0.02, (0.4, -0.1, 0.3)
+    outline = superquadric_outline((a1, a2, 0.04), e2, centre, yaw, points=200)
+    assert outline.shape == (201, 2)
+    np.testing.assert_allclose(outline[0], outline[-1])
+    c, s = math.cos(yaw), math.sin(yaw)
+    local = (outline - np.array(centre[:2])) @ np.array([[c, -s], [s, c]])
+    implicit = np.abs(local[:, 0] / a1) ** (2 / e2) + np.abs(local[:, 1] / a2) ** (2 / e2)
+    np.testing.assert_allclose(implicit, 1.0, atol=1e-9)
+    np.testing.assert_allclose(np.abs(local).max(axis=0), (a1, a2), rtol=1e-9)
+    # The closed curve goes once around the centre: its area is the superellipse's,
+    # 4 a1 a2 Γ(1 + e2/2)² / Γ(1 + e2).
+    x, y = local[:, 0], local[:, 1]
+    area = 0.5 * abs(float(np.dot(x[:-1], y[1:]) - np.dot(x[1:], y[:-1])))
+    exact = 4 * a1 * a2 * math.gamma(1 + e2 / 2) ** 2 / math.gamma(1 + e2)
+    assert area == pytest.approx(exact, rel=2e-2)
+    if e2 == 0.2:  # nearly a box: corners nearly reach (a1, a2)
+        assert (np.abs(local[:, 0]) > 0.85 * a1).any()
+        assert (np.abs(local[:, 0] * local[:, 1]) > 0.7 * a1 * a2).any()

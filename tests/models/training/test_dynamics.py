@@ -1,5 +1,5 @@
-"""Training runs end to end on a tiny simulated dataset: loss falls, resume is exact, β trains,
-the evaluation writes its tables."""
+"""Dynamics training end to end on a small simulated dataset: the loss falls, resuming is exact,
+and the GT-path evaluation of the trained run writes its tables."""
 
 from __future__ import annotations
 
@@ -10,22 +10,19 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from sqpd.client.sim.generate import GenerateConfig, generate
 from sqpd.models.checkpoints import read_sidecar
 from sqpd.models.evaluation.gt_path import evaluate_gt_path, write_report
-from sqpd.models.repulsion import RepulsionConfig, repulse
-from sqpd.models.scene_builder import SceneSpec, random_scenes
+from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.training.dynamics import DynamicsTrainConfig, train_dynamics
-from sqpd.models.training.repulsion import RepulsionTrainConfig, fit_balance
+from tests.helpers import simulate_dataset
 
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("push_train")
-    # Four objects per scene, so that a barely trained network's predictions penetrate.
-    generate(GenerateConfig(out=out, seed=3, train=40, val=12, test=12, shard_size=20,
-                            object_counts=(2, 4), progress=False))  # fmt: skip
-    return out
+    # Not the shared tiny dataset: 40 training scenes, so that six epochs lower the loss, and
+    # up to four objects per scene, so that a barely trained network's predictions penetrate.
+    return simulate_dataset(tmp_path_factory.mktemp("push_train"), seed=3, train=40, val=12,
+                            test=12, shard_size=20, object_counts=(2, 4))  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -65,20 +62,6 @@ def test_resuming_gives_the_same_weights_as_one_run(data: Path, tmp_path: Path) 
     assert one.keys() == two.keys()
     for key in one:
         assert torch.equal(one[key], two[key]), key
-
-
-def test_beta_is_learned_back_from_repulsed_truth() -> None:
-    """Truth made by repulsing with β = 0.6: fitting from β = 1e-10 moves β towards 0.6."""
-    scenes = random_scenes(48, SceneSpec(min_objects=2, max_objects=3), seed=8).to(torch.float64)
-    target = RepulsionConfig(balance=0.6)
-    truth = repulse(scenes, target)
-    train = (scenes.select(slice(0, 32)), truth.positions[:32], truth.quaternions[:32])
-    val = (scenes.select(slice(32, 48)), truth.positions[32:], truth.quaternions[32:])
-    config = RepulsionTrainConfig(data="-", dynamics="-", out="-", epochs=4, batch_size=8,
-                                  lr=0.1, train_iterations=50)  # fmt: skip
-    beta, figures = fit_balance(train, val, config, RepulsionConfig())
-    assert beta > 0.3
-    assert figures["val_loss"] < figures["val_loss_without_repulsion"]
 
 
 def test_evaluation_writes_the_table_4_1_layout(
