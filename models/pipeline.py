@@ -99,16 +99,15 @@ class GTPrediction:
         return self.repulsed if self.repulsed is not None else self.predicted
 
 
-def overlapping_before(scene: SceneBatch, repulsion: RepulsionConfig | None = None) -> Tensor:
-    """(B,) bool: objects of the scene already penetrate each other deeper than repulsion's
-    tolerance (5 mm by default), measured on its voxels.
+#: Objects of a scene overlap "before the push" when some object penetrates another deeper than
+#: this, metres: true objects resting on a table never do, recognised ones do when segmentation
+#: or recognition failed (the thesis's §4.5.2 symptom).
+OVERLAP_DEPTH = 0.005
 
-    True objects resting on a table never do, so on recognised objects before a push this
-    flags a segmentation or recognition failure (the thesis's §4.5.2 symptom).
-    """
-    config = repulsion or RepulsionConfig()
-    report = PenetrationMeasure(config.voxel_size, config.distance)(scene)
-    return report.scene_max_depth() > config.tolerance
+
+def overlapping_before(scene: SceneBatch, measure: PenetrationMeasure = MEASUREMENT) -> Tensor:
+    """(B,) bool: objects of the scene penetrate each other deeper than :data:`OVERLAP_DEPTH`."""
+    return measure(scene).scene_max_depth() > OVERLAP_DEPTH
 
 
 def _scatter_rows(base: Tensor, index: Tensor, rows: Tensor) -> Tensor:
@@ -158,28 +157,34 @@ class GTPipeline:
         self.measurement = measurement
 
     def measure_before_after(
-        self, before: SceneBatch, after: SceneBatch
-    ) -> tuple[PenetrationReport, PenetrationReport]:
-        """Penetration of ``before`` and of ``after`` (the same B scenes at other poses) in one
-        measurement call: only the scenes of ``after`` whose poses differ are measured again."""
+        self, before: SceneBatch, after: SceneBatch, extra: SceneBatch | None = None
+    ) -> tuple[PenetrationReport, PenetrationReport, PenetrationReport | None]:
+        """Penetration of ``before``, of ``after`` (the same B scenes at other poses) and of
+        ``extra`` scenes in one measurement call: only the scenes of ``after`` whose poses
+        differ from ``before`` are measured again."""
         moved = ((after.positions != before.positions).any(-1)
                  | (after.quaternions != before.quaternions).any(-1)).any(-1)  # fmt: skip
         index = moved.nonzero().flatten()
-        both = self.measurement(SceneBatch.cat([before, after.select(index)]))
-        b, n = before.num_scenes, before.max_objects
-        ratio, depth = both.ratio[:b, :n], both.max_depth[:b, :n]
+        parts = [before, after.select(index)] + ([] if extra is None else [extra])
+        every = self.measurement(SceneBatch.cat(parts))
+        b, n, m = before.num_scenes, before.max_objects, len(index)
+        ratio, depth = every.ratio[:b, :n], every.max_depth[:b, :n]
         first = PenetrationReport(ratio=ratio, max_depth=depth)
         second = PenetrationReport(
-            ratio=_scatter_rows(ratio, index, both.ratio[b:, :n]),
-            max_depth=_scatter_rows(depth, index, both.max_depth[b:, :n]),
+            ratio=_scatter_rows(ratio, index, every.ratio[b : b + m, :n]),
+            max_depth=_scatter_rows(depth, index, every.max_depth[b : b + m, :n]),
         )
-        return first, second
+        third = None
+        if extra is not None:
+            k = extra.max_objects
+            third = PenetrationReport(every.ratio[b + m :, :k], every.max_depth[b + m :, :k])
+        return first, second, third
 
     def repulse(self, scene: SceneBatch) -> RepulsionStep:
         """Repulsion of B scenes, with their penetration before and after."""
         result = repulse(scene, self.repulsion)
         repulsed = scene.with_poses(result.positions, result.quaternions)
-        before, after = self.measure_before_after(scene, repulsed)
+        before, after, _ = self.measure_before_after(scene, repulsed)
         return RepulsionStep(scene, repulsed, result, before, after)
 
     def predict(
@@ -200,7 +205,8 @@ class GTPipeline:
             table_z: (B,) or one table-top height, metres.
             use_repulsion: run the repulsion module on the network's prediction: for every
                 scene, or (B,) bool per scene.
-            check_overlap: also report :func:`overlapping_before` of the input.
+            check_overlap: also report :func:`overlapping_before` of the input (measured in
+                the same call as the predicted and repulsed scenes).
         """
         if self.dynamics is None:
             raise ValueError("this GTPipeline has no dynamics model (repulsion only)")
@@ -212,21 +218,20 @@ class GTPipeline:
             )
         predicted = scene.with_poses(positions.to(dtype), quaternions.to(dtype))
         flags = torch.as_tensor(use_repulsion, dtype=torch.bool).reshape(-1).expand(b)
-        overlap = overlapping_before(scene, self.repulsion) if check_overlap else None
-        scenes = torch.arange(b)
-        if not bool(flags.any()):
-            measured = self.measurement(predicted)
-            return GTPrediction(
-                scene, predicted, None, flags, None, measured, None, overlap, scenes
-            )
-        index = flags.nonzero().flatten()
-        part = predicted.select(index) if len(index) < b else predicted
-        result = _full_result(predicted, index, repulse(part, self.repulsion))
-        repulsed = predicted.with_poses(result.positions, result.quaternions)
-        pen_predicted, pen_repulsed = self.measure_before_after(predicted, repulsed)
-        return GTPrediction(
-            scene, predicted, repulsed, flags, result, pen_predicted, pen_repulsed, overlap, scenes
+        result, repulsed = None, None
+        if bool(flags.any()):
+            index = flags.nonzero().flatten()
+            part = predicted.select(index) if len(index) < b else predicted
+            result = _full_result(predicted, index, repulse(part, self.repulsion))
+            repulsed = predicted.with_poses(result.positions, result.quaternions)
+        pen_predicted, pen_repulsed, pen_input = self.measure_before_after(
+            predicted, predicted if repulsed is None else repulsed, scene if check_overlap else None
         )
+        overlap = None if pen_input is None else pen_input.scene_max_depth() > OVERLAP_DEPTH
+        return GTPrediction(
+            scene, predicted, repulsed, flags, result, pen_predicted,
+            None if repulsed is None else pen_repulsed, overlap, torch.arange(b),
+        )  # fmt: skip
 
     def rollout(
         self,

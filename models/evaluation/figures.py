@@ -479,7 +479,7 @@ def _sweep_learned(
         )
         ious.append(matched_iou(labels, part.labels, counts))
         wrong.append(segment_counts(renumber(labels, r_path.min_points)) != counts)
-        overlap.append(overlapping_before(recognised, gt.repulsion))
+        overlap.append(overlapping_before(recognised))
     return _SegmentationSweep(torch.cat(ious), torch.cat(wrong), torch.cat(overlap))
 
 
@@ -543,7 +543,7 @@ def _draw_r_row(
     labels = renumber(segmenter(part.clouds, mask), r_path.min_points)
     recognised, _ = r_path.recognize_with_counts(part.clouds, TABLE_Z, mask, LabelSegmenter(labels))
     iou = float(matched_iou(labels, part.labels, part.before.mask.sum(-1))[0])
-    overlap = bool(overlapping_before(recognised, gt.repulsion)[0])
+    overlap = bool(overlapping_before(recognised)[0])
     step = gt.predict(recognised, part.push_start, part.push_direction, TABLE_Z)
     assert step.repulsed is not None
     flows, pens = [], []

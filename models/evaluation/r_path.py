@@ -103,7 +103,7 @@ def _scene_rows(
     common = {
         "mean_iou": matched_iou(labels, scenes.labels, counts),
         "wrong_count": 100.0 * (segment_counts(labels) != counts).double(),
-        "overlap_before": 100.0 * overlapping_before(recognised, gt.repulsion).double(),
+        "overlap_before": 100.0 * overlapping_before(recognised).double(),
     }
     step = gt.predict(recognised, scenes.push_start, scenes.push_direction, TABLE_Z)
     assert step.repulsed is not None

@@ -27,7 +27,7 @@ from sqpd.models.data import (
     load_split_arrays,
     scenes_from_arrays,
 )
-from sqpd.models.pipeline import overlapping_before
+from sqpd.models.penetration import PenetrationMeasure
 from sqpd.models.poses import yaw_from_quaternion
 from sqpd.models.repulsion import Repulsion, RepulsionConfig, repulse
 from sqpd.models.scene import SceneBatch
@@ -96,6 +96,12 @@ def predicted_scenes(
         after.positions,
         (after.quaternions),
     )
+
+
+def _penetrating(scene: SceneBatch, config: RepulsionConfig) -> Tensor:
+    """(B,) bool: the scenes repulsion moves (voxel depth beyond its tolerance)."""
+    measure = PenetrationMeasure(config.voxel_size, config.distance)
+    return measure(scene).scene_max_depth() > config.tolerance
 
 
 def fit_balance(
@@ -180,7 +186,7 @@ def train_repulsion(config: RepulsionTrainConfig, command: str | None = None) ->
         config.data, "train", config.dynamics, config.max_scenes
     )
     val_scene, val_p, val_q = predicted_scenes(config.data, "val", config.dynamics, 10**9)
-    keep, keep_val = overlapping_before(train_scene, base), overlapping_before(val_scene, base)
+    keep, keep_val = _penetrating(train_scene, base), _penetrating(val_scene, base)
     print(
         f"penetrating predictions: train {int(keep.sum())}/{len(keep)}, "
         f"val {int(keep_val.sum())}/{len(keep_val)}",
