@@ -28,7 +28,7 @@ import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, TypedDict, TypeVar, Unpack
 
 import torch
 from safetensors import SafetensorError
@@ -47,6 +47,15 @@ DYNAMICS_KIND = "dynamics"
 SEGMENTATION_KIND = "segmentation"
 RECOGNITION_KIND = "recognition"
 REPULSION_KIND = "repulsion"
+
+_Network = TypeVar("_Network", bound=nn.Module)
+
+#: The kind each network class is saved and loaded as.
+_KINDS: dict[type[nn.Module], str] = {
+    DynamicsNetwork: DYNAMICS_KIND,
+    SegmentationNetwork: SEGMENTATION_KIND,
+    RecognitionNetwork: RECOGNITION_KIND,
+}
 
 
 def checkpoint_paths(path: str | Path) -> tuple[Path, Path]:
@@ -72,6 +81,23 @@ def _atomic_write(path: Path, data: bytes) -> None:
     os.replace(tmp, path)
 
 
+class Provenance(TypedDict, total=False):
+    """Where a checkpoint comes from, as its sidecar records it (every entry optional).
+
+    Attributes:
+        data_seed, data_hash: the training data's seed and content hash.
+        command: the command line that produced the checkpoint.
+        metrics: validation metrics (JSON-serialisable).
+        extra: further provenance (JSON-serialisable).
+    """
+
+    data_seed: int | None
+    data_hash: str | None
+    command: str | None
+    metrics: Mapping[str, Any] | None
+    extra: Mapping[str, Any] | None
+
+
 def save_checkpoint(
     path: str | Path,
     state_dict: Mapping[str, Tensor],
@@ -79,11 +105,7 @@ def save_checkpoint(
     kind: str,
     architecture: Mapping[str, Any],
     frame_adapter: Mapping[str, Any] | None = None,
-    data_seed: int | None = None,
-    data_hash: str | None = None,
-    command: str | None = None,
-    metrics: Mapping[str, Any] | None = None,
-    extra: Mapping[str, Any] | None = None,
+    **provenance: Unpack[Provenance],
 ) -> tuple[Path, Path]:
     """Write ``NAME.safetensors`` and its ``NAME.json`` sidecar (both atomically).
 
@@ -93,10 +115,8 @@ def save_checkpoint(
         kind: which network (e.g. ``"dynamics"``).
         architecture: ``{"class": ..., "config": {...}}`` to rebuild the network.
         frame_adapter: see :class:`~sqpd.models.nets.dynamics_encoding.FrameAdapter`.
-        data_seed, data_hash: the training data's seed and content hash.
-        command: the command line that produced the checkpoint.
-        metrics: validation metrics (JSON-serialisable).
-        extra: further provenance (JSON-serialisable).
+        provenance: ``data_seed``, ``data_hash``, ``command``, ``metrics``, ``extra`` (see
+            :class:`Provenance`).
 
     Returns:
         The two paths written.
@@ -108,14 +128,15 @@ def save_checkpoint(
     save_file(tensors, str(tmp), metadata={"format": FORMAT, "kind": kind})
     os.chmod(tmp, 0o644)  # safetensors creates 0600 files
     os.replace(tmp, tensor_path)
+    metrics, extra = provenance.get("metrics"), provenance.get("extra")
     sidecar = {
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "kind": kind,
         "architecture": dict(architecture),
         "frame_adapter": dict(frame_adapter) if frame_adapter else None,
-        "data": {"seed": data_seed, "hash": data_hash},
-        "training": {"command": command},
+        "data": {"seed": provenance.get("data_seed"), "hash": provenance.get("data_hash")},
+        "training": {"command": provenance.get("command")},
         "metrics": dict(metrics) if metrics else {},
         "tensors": {
             "file": tensor_path.name,
@@ -230,12 +251,7 @@ def load_checkpoint(path: str | Path, model: nn.Module, verify_hash: bool = True
 def save_dynamics(
     path: str | Path,
     model: DynamicsModel,
-    *,
-    data_seed: int | None = None,
-    data_hash: str | None = None,
-    command: str | None = None,
-    metrics: Mapping[str, Any] | None = None,
-    extra: Mapping[str, Any] | None = None,
+    **provenance: Unpack[Provenance],
 ) -> tuple[Path, Path]:
     """Save a :class:`DynamicsModel` (network weights, config and frame adapter)."""
     return save_checkpoint(
@@ -244,12 +260,36 @@ def save_dynamics(
         kind=DYNAMICS_KIND,
         architecture={"class": "DynamicsNetwork", "config": model.network.config.to_dict()},
         frame_adapter=model.adapter.to_sidecar(),
-        data_seed=data_seed,
-        data_hash=data_hash,
-        command=command,
-        metrics=metrics,
-        extra=extra,
+        **provenance,
     )
+
+
+def _load_network(
+    path: str | Path,
+    network_class: type[_Network],
+    config_class: type[DynamicsConfig | SegmentationConfig | RecognitionConfig],
+    device: torch.device | str,
+    verify_hash: bool,
+) -> _Network:
+    """Rebuild the network of checkpoint ``path`` and load its tensors, in eval mode on
+    ``device``.
+
+    The sidecar's ``kind`` must be the one ``network_class`` is saved as and its architecture
+    class ``network_class``; the network is built from ``config_class.from_dict`` of the
+    architecture's config.
+    """
+    kind = _KINDS[network_class]
+    sidecar = read_sidecar(path)
+    if sidecar.get("kind") != kind:
+        raise ValueError(
+            f"{checkpoint_paths(path)[1]}: kind {sidecar.get('kind')!r} is not {kind!r}"
+        )
+    architecture = sidecar.get("architecture") or {}
+    if architecture.get("class") != network_class.__name__:
+        raise ValueError(f"unsupported {kind} architecture {architecture.get('class')!r}")
+    network = network_class(config_class.from_dict(architecture.get("config") or {}))
+    load_checkpoint(path, network, verify_hash=verify_hash)
+    return network.to(device).eval()
 
 
 def load_dynamics(
@@ -257,29 +297,15 @@ def load_dynamics(
 ) -> DynamicsModel:
     """Rebuild a :class:`DynamicsModel` from its checkpoint (network from the sidecar's config,
     frame adapter from its ``frame_adapter`` entry), in eval mode on ``device``."""
-    sidecar = read_sidecar(path)
-    if sidecar.get("kind") != DYNAMICS_KIND:
-        raise ValueError(
-            f"{checkpoint_paths(path)[1]}: kind {sidecar.get('kind')!r} is not {DYNAMICS_KIND!r}"
-        )
-    architecture = sidecar.get("architecture") or {}
-    if architecture.get("class") != "DynamicsNetwork":
-        raise ValueError(f"unsupported dynamics architecture {architecture.get('class')!r}")
-    network = DynamicsNetwork(DynamicsConfig.from_dict(architecture.get("config") or {}))
-    load_checkpoint(path, network, verify_hash=verify_hash)
-    model = DynamicsModel(network, FrameAdapter.from_sidecar(sidecar.get("frame_adapter")))
-    return model.to(device).eval()
+    network = _load_network(path, DynamicsNetwork, DynamicsConfig, device, verify_hash)
+    adapter = FrameAdapter.from_sidecar(read_sidecar(path).get("frame_adapter"))
+    return DynamicsModel(network, adapter).to(device).eval()
 
 
 def save_point_network(
     path: str | Path,
     network: SegmentationNetwork | RecognitionNetwork,
-    *,
-    data_seed: int | None = None,
-    data_hash: str | None = None,
-    command: str | None = None,
-    metrics: Mapping[str, Any] | None = None,
-    extra: Mapping[str, Any] | None = None,
+    **provenance: Unpack[Provenance],
 ) -> tuple[Path, Path]:
     """Save a segmentation or recognition network (kind ``"segmentation"``/``"recognition"``;
     the sidecar's architecture holds the class name and the nested config)."""
@@ -289,51 +315,22 @@ def save_point_network(
         network.state_dict(),
         kind=kind,
         architecture={"class": type(network).__name__, "config": network.config.to_dict()},
-        data_seed=data_seed,
-        data_hash=data_hash,
-        command=command,
-        metrics=metrics,
-        extra=extra,
+        **provenance,
     )
-
-
-def _load_point_network(
-    path: str | Path, kind: str, device: torch.device | str, verify_hash: bool
-) -> SegmentationNetwork | RecognitionNetwork:
-    sidecar = read_sidecar(path)
-    if sidecar.get("kind") != kind:
-        raise ValueError(
-            f"{checkpoint_paths(path)[1]}: kind {sidecar.get('kind')!r} is not {kind!r}"
-        )
-    architecture = sidecar.get("architecture") or {}
-    config = architecture.get("config") or {}
-    network: SegmentationNetwork | RecognitionNetwork
-    if kind == SEGMENTATION_KIND and architecture.get("class") == "SegmentationNetwork":
-        network = SegmentationNetwork(SegmentationConfig.from_dict(config))
-    elif kind == RECOGNITION_KIND and architecture.get("class") == "RecognitionNetwork":
-        network = RecognitionNetwork(RecognitionConfig.from_dict(config))
-    else:
-        raise ValueError(f"unsupported {kind} architecture {architecture.get('class')!r}")
-    load_checkpoint(path, network, verify_hash=verify_hash)
-    return network.to(device).eval()
 
 
 def load_segmentation(
     path: str | Path, device: torch.device | str = "cpu", verify_hash: bool = True
 ) -> SegmentationNetwork:
     """Rebuild a :class:`SegmentationNetwork` from its checkpoint, in eval mode on ``device``."""
-    network = _load_point_network(path, SEGMENTATION_KIND, device, verify_hash)
-    assert isinstance(network, SegmentationNetwork)
-    return network
+    return _load_network(path, SegmentationNetwork, SegmentationConfig, device, verify_hash)
 
 
 def load_recognition(
     path: str | Path, device: torch.device | str = "cpu", verify_hash: bool = True
 ) -> RecognitionNetwork:
     """Rebuild a :class:`RecognitionNetwork` from its checkpoint, in eval mode on ``device``."""
-    network = _load_point_network(path, RECOGNITION_KIND, device, verify_hash)
-    assert isinstance(network, RecognitionNetwork)
-    return network
+    return _load_network(path, RecognitionNetwork, RecognitionConfig, device, verify_hash)
 
 
 def load_repulsion_config(path: str | Path) -> RepulsionConfig:

@@ -36,11 +36,16 @@ Presets: :data:`DGCNN_DEFAULT` (the official k = 20, (64, 64, 128, 256), 1024) a
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, fields
-from typing import Any
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import torch
 from torch import Tensor, nn
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+_Config = TypeVar("_Config", bound="DataclassInstance")
 
 
 def _check_dims(name: str, dims: object) -> None:
@@ -86,18 +91,51 @@ class DgcnnConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (tuples become lists)."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> DgcnnConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise ValueError."""
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown DgcnnConfig keys {sorted(unknown)}")
-        values: dict[str, Any] = {
-            k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
-        }
-        return cls(**values)
+        return config_from_dict(cls, data)
+
+
+def config_to_dict(config: DataclassInstance) -> dict[str, Any]:
+    """JSON-ready dict of a network config dataclass, in field order: tuples become lists and a
+    nested :class:`DgcnnConfig` (a ``backbone``) its own :meth:`~DgcnnConfig.to_dict`."""
+    values: dict[str, Any] = {}
+    for f in fields(config):
+        value = getattr(config, f.name)
+        if isinstance(value, DgcnnConfig):
+            value = value.to_dict()
+        elif isinstance(value, tuple):
+            value = list(value)
+        values[f.name] = value
+    return values
+
+
+def config_from_dict(cls: type[_Config], data: Mapping[str, Any]) -> _Config:
+    """Inverse of :func:`config_to_dict`: lists become tuples and a ``backbone`` entry a
+    :class:`DgcnnConfig`; keys that are not fields of ``cls`` raise ValueError."""
+    unknown = set(data) - {f.name for f in fields(cls)}
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} keys {sorted(unknown)}")
+    values: dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+    if "backbone" in values:
+        values["backbone"] = DgcnnConfig.from_dict(values["backbone"])
+    return cls(**values)
+
+
+def check_head(backbone: object, head_dims: object, negative_slope: float) -> None:
+    """The settings every point network's config shares (raises ValueError): ``backbone`` a
+    :class:`DgcnnConfig` reading xyz (``in_dim`` 3), ``head_dims`` a non-empty tuple of positive
+    ints and the heads' LeakyReLU slope in [0, 1)."""
+    if not isinstance(backbone, DgcnnConfig):
+        raise ValueError(f"backbone must be a DgcnnConfig, got {type(backbone).__name__}")
+    if backbone.in_dim != 3:
+        raise ValueError(f"backbone.in_dim must be 3 (xyz), got {backbone.in_dim}")
+    _check_dims("head_dims", head_dims)
+    if not 0.0 <= negative_slope < 1.0:
+        raise ValueError(f"negative_slope must lie in [0, 1), got {negative_slope}")
 
 
 DGCNN_DEFAULT = DgcnnConfig()
@@ -119,14 +157,18 @@ def check_points(name: str, points: Tensor, mask: Tensor | None, dim: int = 3) -
         raise ValueError(f"{name} must be a floating-point tensor, got {points.dtype}")
     if mask is None:
         return torch.ones(points.shape[:2], dtype=torch.bool, device=points.device)
-    if mask.shape != points.shape[:2] or mask.dtype != torch.bool:
-        raise ValueError(
-            f"mask must be a bool tensor of shape {tuple(points.shape[:2])}, got "
-            f"{mask.dtype} {tuple(mask.shape)}"
-        )
+    check_mask(mask, tuple(points.shape[:2]))
     if not bool(mask.any(dim=1).all()):
         raise ValueError("mask must keep at least one point of every set")
     return mask
+
+
+def check_mask(mask: Tensor, shape: tuple[int, ...]) -> None:
+    """``mask`` must be a bool tensor of ``shape`` (raises ValueError)."""
+    if mask.shape != shape or mask.dtype != torch.bool:
+        raise ValueError(
+            f"mask must be a bool tensor of shape {shape}, got {mask.dtype} {tuple(mask.shape)}"
+        )
 
 
 def knn_indices(features: Tensor, k: int, mask: Tensor | None = None) -> Tensor:
@@ -256,3 +298,18 @@ def masked_centre_and_diagonal(points: Tensor, mask: Tensor) -> tuple[Tensor, Te
     diagonal = (upper - lower).norm(dim=-1)
     diagonal = torch.where(diagonal > 0, diagonal, torch.ones_like(diagonal))
     return centre, diagonal
+
+
+def normalise_cloud(points: Tensor, mask: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The official input normalisation of the point networks: ``(points − centre) / diagonal``.
+
+    Args:
+        points: (B, N, 3); mask: (B, N) bool (at least one valid point per set).
+
+    Returns:
+        ``(normalised, centre, diagonal)``: (B, N, 3) points of unit bounding-box diagonal
+        around their mean, and the (B, 3) centre and (B,) diagonal of
+        :func:`masked_centre_and_diagonal`.
+    """
+    centre, diagonal = masked_centre_and_diagonal(points, mask)
+    return (points - centre.unsqueeze(1)) / diagonal.view(-1, 1, 1), centre, diagonal

@@ -31,7 +31,7 @@ channel (4 inputs); ours reads the object's points only.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any
 
 import torch
@@ -42,9 +42,12 @@ from sqpd.models.nets.dgcnn import (
     DGCNN_SMALL,
     DgcnnBackbone,
     DgcnnConfig,
-    _check_dims,
+    check_head,
+    check_mask,
     check_points,
-    masked_centre_and_diagonal,
+    config_from_dict,
+    config_to_dict,
+    normalise_cloud,
 )
 from sqpd.models.nets.dynamics import Mlp
 from sqpd.models.poses import inverse_transform_points, quaternion_to_matrix
@@ -79,13 +82,7 @@ class RecognitionConfig:
     size_bounds: tuple[float, float] = (0.03, 0.53)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.backbone, DgcnnConfig):
-            raise ValueError(f"backbone must be a DgcnnConfig, got {type(self.backbone).__name__}")
-        if self.backbone.in_dim != 3:
-            raise ValueError(f"backbone.in_dim must be 3 (xyz), got {self.backbone.in_dim}")
-        _check_dims("head_dims", self.head_dims)
-        if not 0.0 <= self.negative_slope < 1.0:
-            raise ValueError(f"negative_slope must lie in [0, 1), got {self.negative_slope}")
+        check_head(self.backbone, self.head_dims, self.negative_slope)
         _check_bounds("exponent_bounds", self.exponent_bounds)
         _check_bounds("size_bounds", self.size_bounds)
 
@@ -96,26 +93,12 @@ class RecognitionConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (the backbone nested, tuples as lists)."""
-        return {
-            "backbone": self.backbone.to_dict(),
-            "head_dims": list(self.head_dims),
-            "negative_slope": self.negative_slope,
-            "exponent_bounds": list(self.exponent_bounds),
-            "size_bounds": list(self.size_bounds),
-        }
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> RecognitionConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise ValueError."""
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown RecognitionConfig keys {sorted(unknown)}")
-        values: dict[str, Any] = {
-            k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
-        }
-        if "backbone" in values:
-            values["backbone"] = DgcnnConfig.from_dict(values["backbone"])
-        return cls(**values)
+        return config_from_dict(cls, data)
 
 
 @dataclass(frozen=True)
@@ -168,8 +151,7 @@ class RecognitionNetwork(nn.Module):
         """
         cfg = self.config
         mask = check_points("points", points, mask)
-        centre, scale = masked_centre_and_diagonal(points, mask)
-        normalised = (points - centre.unsqueeze(1)) / scale.view(-1, 1, 1)
+        normalised, centre, scale = normalise_cloud(points, mask)
         _, feature = self.backbone(normalised, mask)
         e_lo, e_hi = cfg.exponent_bounds
         a_lo, a_hi = cfg.size_bounds
@@ -237,10 +219,6 @@ def recognition_loss(
     squared = distance * distance
     if mask is None:
         return squared.mean()
-    if mask.shape != surface_points.shape[:2] or mask.dtype != torch.bool:
-        raise ValueError(
-            f"mask must be a bool tensor of shape {tuple(surface_points.shape[:2])}, got "
-            f"{mask.dtype} {tuple(mask.shape)}"
-        )
+    check_mask(mask, tuple(surface_points.shape[:2]))
     weight = mask.to(squared.dtype)
     return (squared * weight).sum() / weight.sum().clamp_min(1.0)

@@ -25,7 +25,7 @@ i + 1 = object i) maps to these as ``labels_before − 1``.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -37,9 +37,11 @@ from sqpd.models.nets.dgcnn import (
     DGCNN_SMALL,
     DgcnnBackbone,
     DgcnnConfig,
-    _check_dims,
+    check_head,
     check_points,
-    masked_centre_and_diagonal,
+    config_from_dict,
+    config_to_dict,
+    normalise_cloud,
 )
 
 #: Probabilities are clamped to [EPS, 1 − EPS] before the logarithms of the loss (as official).
@@ -65,15 +67,9 @@ class SegmentationConfig:
     normalize: bool = True
 
     def __post_init__(self) -> None:
-        if not isinstance(self.backbone, DgcnnConfig):
-            raise ValueError(f"backbone must be a DgcnnConfig, got {type(self.backbone).__name__}")
-        if self.backbone.in_dim != 3:
-            raise ValueError(f"backbone.in_dim must be 3 (xyz), got {self.backbone.in_dim}")
-        _check_dims("head_dims", self.head_dims)
+        check_head(self.backbone, self.head_dims, self.negative_slope)
         if not isinstance(self.max_objects, int) or self.max_objects < 1:
             raise ValueError(f"max_objects must be a positive int, got {self.max_objects!r}")
-        if not 0.0 <= self.negative_slope < 1.0:
-            raise ValueError(f"negative_slope must lie in [0, 1), got {self.negative_slope}")
 
     @classmethod
     def small(cls, max_objects: int = 4) -> SegmentationConfig:
@@ -82,26 +78,12 @@ class SegmentationConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict (the backbone nested, tuples as lists)."""
-        return {
-            "backbone": self.backbone.to_dict(),
-            "head_dims": list(self.head_dims),
-            "max_objects": self.max_objects,
-            "negative_slope": self.negative_slope,
-            "normalize": self.normalize,
-        }
+        return config_to_dict(self)
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> SegmentationConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise ValueError."""
-        unknown = set(data) - {f.name for f in fields(cls)}
-        if unknown:
-            raise ValueError(f"unknown SegmentationConfig keys {sorted(unknown)}")
-        values: dict[str, Any] = {
-            k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
-        }
-        if "backbone" in values:
-            values["backbone"] = DgcnnConfig.from_dict(values["backbone"])
-        return cls(**values)
+        return config_from_dict(cls, data)
 
 
 class SegmentationNetwork(nn.Module):
@@ -125,8 +107,7 @@ class SegmentationNetwork(nn.Module):
         """Per-point logits (B, N, K) of (B, N, 3) points (metres) and an optional (B, N) mask."""
         mask = check_points("points", points, mask)
         if self.config.normalize:
-            centre, diagonal = masked_centre_and_diagonal(points, mask)
-            points = (points - centre.unsqueeze(1)) / diagonal.view(-1, 1, 1)
+            points = normalise_cloud(points, mask)[0]
         local, global_feature = self.backbone(points, mask)
         slope = self.config.negative_slope
         first = self.head[0]

@@ -1,4 +1,5 @@
-"""Shared training plumbing: seeds, resumable training state, curves, argument checks.
+"""Shared training plumbing: seeds, resumable training state, curves, argument checks, the
+point-network trainers' settings and the epoch loop of every network trainer (:func:`fit`).
 
 The resumable state is written like checkpoints, as safetensors + JSON (nothing is pickled):
 the model's tensors, the optimiser's per-parameter tensors, and a JSON file with the epoch, the
@@ -10,16 +11,20 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping
-from dataclasses import dataclass
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import Field, asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar, Protocol
 
 import torch
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
+from tqdm import tqdm
 
 from sqpd.client.sim import dataset_format as fmt
+from sqpd.models.checkpoints import Provenance
+from sqpd.models.data import dataset_hash, dataset_seed
 
 STATE_VERSION = 1
 
@@ -125,38 +130,73 @@ def check_dataset(data: str) -> None:
         raise ValueError(f"data: no dataset at {data} (run `sqpd data generate`)")
 
 
-PRESETS = ("small", "default")
-
-
-def check_common(
-    *,
-    data: str,
-    epochs: int,
-    batch_size: int,
-    lr: float,
-    points: int,
-    preset: str,
-    device: str,
-    stop_after: int | None,
-    max_train: int | None,
-    max_val: int | None,
-) -> None:
-    """Validate the settings shared by the point-network trainers (raises ValueError)."""
+def check_schedule(epochs: int, batch_size: int, lr: float) -> None:
+    """``epochs`` and ``batch_size`` must be >= 1 and ``lr`` positive (raises ValueError)."""
     if epochs < 1:
         raise ValueError(f"epochs must be >= 1, got {epochs}")
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     if not lr > 0:
         raise ValueError(f"lr must be positive, got {lr}")
-    if points < 16:
-        raise ValueError(f"points must be >= 16, got {points}")
-    if preset not in PRESETS:
-        raise ValueError(f"preset must be one of {PRESETS}, got {preset!r}")
-    check_device(device)
-    for name, value in (("stop_after", stop_after), ("max_train", max_train), ("max_val", max_val)):
-        if value is not None and value < 1:
-            raise ValueError(f"{name} must be >= 1 or None, got {value}")
-    check_dataset(data)
+
+
+def check_positive(name: str, value: float) -> None:
+    """``value`` must be positive (raises ValueError naming it)."""
+    if not value > 0:
+        raise ValueError(f"{name} must be positive, got {value}")
+
+
+PRESETS = ("small", "default")
+
+
+@dataclass(frozen=True)
+class PointTrainConfig:
+    """Settings shared by the segmentation and recognition trainers (their configs add theirs).
+
+    Attributes:
+        data: dataset folder (``sqpd data generate``).
+        out: run folder (``best.*`` checkpoint, ``last.*`` resumable state, ``curves.jsonl``).
+        epochs: total epochs (a resumed run continues up to this number).
+        batch_size: clouds (segmentation) or objects (recognition) per step.
+        lr: Adam learning rate; cosine-decayed to ``lr / 20`` over ``epochs``.
+        points: points per cloud fed to the network (a seeded random subset).
+        preset: ``"small"`` (the network config's ``small()``, CPU) or ``"default"`` (official).
+        seed: seed of initialisation, shuffling and point subsets.
+        device: "cpu" or "cuda".
+        stop_after: end this invocation after so many epochs (the run resumes later, with the
+            same schedule, up to ``epochs``); None runs to the end.
+        max_train: use at most this many training scenes (None: all).
+        max_val: validate on at most this many scenes (None: all).
+
+    The defaults of ``batch_size`` and ``points`` are the segmentation trainer's;
+    ``RecognitionTrainConfig`` sets its own.
+    """
+
+    data: str
+    out: str
+    epochs: int = 30
+    batch_size: int = 16
+    lr: float = 5e-4
+    points: int = 1024
+    preset: str = "small"
+    seed: int = 0
+    device: str = "cpu"
+    stop_after: int | None = None
+    max_train: int | None = None
+    max_val: int | None = None
+
+    def __post_init__(self) -> None:
+        check_schedule(self.epochs, self.batch_size, self.lr)
+        if self.points < 16:
+            raise ValueError(f"points must be >= 16, got {self.points}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"preset must be one of {PRESETS}, got {self.preset!r}")
+        check_device(self.device)
+        for name in ("stop_after", "max_train", "max_val"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name} must be >= 1 or None, got {value}")
+        check_dataset(self.data)
 
 
 def cosine_lr(base: float, epoch: int, epochs: int) -> float:
@@ -169,3 +209,133 @@ def epoch_range(epoch: int, epochs: int, stop_after: int | None) -> range:
     ``stop_after`` more."""
     last = epochs if stop_after is None else min(epochs, epoch + stop_after)
     return range(epoch, last)
+
+
+def data_provenance(data: str, command: str | None) -> Provenance:
+    """What a checkpoint trained on dataset ``data`` by ``command`` records of its origin."""
+    return {"data_seed": dataset_seed(data), "data_hash": dataset_hash(data), "command": command}
+
+
+class RunConfig(Protocol):
+    """The settings :func:`fit` reads; every trainer's config (a dataclass) has them."""
+
+    __dataclass_fields__: ClassVar[dict[str, Field[Any]]]
+
+    @property
+    def data(self) -> str: ...
+    @property
+    def out(self) -> str: ...
+    @property
+    def epochs(self) -> int: ...
+    @property
+    def batch_size(self) -> int: ...
+    @property
+    def lr(self) -> float: ...
+    @property
+    def device(self) -> str: ...
+    @property
+    def stop_after(self) -> int | None: ...
+
+
+@dataclass(frozen=True)
+class Monitor:
+    """How a trainer picks its ``best`` checkpoint and reports its epochs (see :func:`fit`).
+
+    Attributes:
+        metric: the validation figure that selects ``best``.
+        maximise: True when a higher ``metric`` is better (the first epoch is always kept);
+            False when a lower one is.
+        rate_column: the throughput's column (samples per second) in ``curves.jsonl``.
+        best_format: the best figure in the resume line, a :meth:`str.format` template of it.
+        epoch_format: the epoch line after ``epoch E:``, a :meth:`str.format` template of the
+            epoch's ``curves.jsonl`` row (``train_loss``, ``val_<figure>``, ``rate_column``)
+            and ``mark`` (``" *"`` when the epoch is the new best, else ``""``).
+    """
+
+    metric: str
+    maximise: bool
+    rate_column: str
+    best_format: str
+    epoch_format: str
+
+    def improves(self, value: float, state: TrainingState) -> bool:
+        """Whether ``value`` of the monitored figure beats the best of ``state`` so far."""
+        if self.maximise:
+            return state.best_epoch < 0 or value > state.best_metric
+        return value < state.best_metric
+
+
+def fit(
+    config: RunConfig,
+    network: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    generator: torch.Generator,
+    *,
+    command: str | None,
+    samples: int,
+    batch_loss: Callable[[Tensor], Tensor],
+    validate: Callable[[], dict[str, float]],
+    save_best: Callable[[Path, Provenance], object],
+    monitor: Monitor,
+    grad_clip: float | None = None,
+) -> Path:
+    """Run (or resume) the epochs of a training run; return the best checkpoint's path
+    (``out/best``, no suffix).
+
+    The run resumes from ``out/last.*`` when it is there. Each epoch of
+    :func:`epoch_range` sets the :func:`cosine_lr` learning rate, steps once per batch of a
+    shuffled pass over the ``samples`` training samples (``batch_loss`` of the batch's sample
+    indices; the gradient norm clipped to ``grad_clip`` when given), then calls ``validate``.
+    When the monitored figure improves, ``save_best(out / "best", provenance)`` writes the
+    checkpoint, with the network on the CPU and the provenance of :func:`data_provenance` with
+    ``metrics = {"val": figures, "epoch": E, "train": asdict(config)}``. Every epoch then saves
+    the resumable state, appends a row to ``curves.jsonl`` and prints a line (`` *`` marks a
+    new best).
+    """
+    out = Path(config.out)
+    state = load_training_state(out, network, optimizer, generator) or TrainingState()
+    if state.epoch:
+        print(
+            f"resuming after epoch {state.epoch} "
+            f"(best {monitor.best_format.format(state.best_metric)} at epoch {state.best_epoch})",
+            flush=True,
+        )
+    origin, settings = data_provenance(config.data, command), asdict(config)
+    steps = math.ceil(samples / config.batch_size)
+    for epoch in epoch_range(state.epoch, config.epochs, config.stop_after):
+        lr = cosine_lr(config.lr, epoch, config.epochs)
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+        network.train()
+        order = torch.randperm(samples, generator=generator)
+        start, total = time.perf_counter(), 0.0
+        for k in tqdm(range(steps), desc=f"epoch {epoch + 1}/{config.epochs}", leave=False):
+            loss = batch_loss(order[k * config.batch_size : (k + 1) * config.batch_size])
+            optimizer.zero_grad(set_to_none=True)
+            torch.autograd.backward(loss)
+            if grad_clip is not None:
+                nn.utils.clip_grad_norm_(network.parameters(), grad_clip)
+            optimizer.step()
+            total += float(loss.detach())
+        rate = samples / (time.perf_counter() - start)
+        figures = validate()
+        state.epoch = epoch + 1
+        improved = monitor.improves(figures[monitor.metric], state)
+        if improved:
+            state.best_metric, state.best_epoch = figures[monitor.metric], epoch + 1
+            network.cpu()
+            metrics = {"val": figures, "epoch": epoch + 1, "train": settings}
+            save_best(out / "best", {**origin, "metrics": metrics})
+            network.to(config.device)
+        save_training_state(out, network, optimizer, state, generator)
+        row: dict[str, Any] = {
+            "epoch": epoch + 1,
+            "lr": lr,
+            "train_loss": total / steps,
+            monitor.rate_column: rate,
+            **{f"val_{k}": v for k, v in figures.items()},
+        }
+        append_curve(out, row)
+        mark = " *" if improved else ""
+        print(f"epoch {epoch + 1}: {monitor.epoch_format.format(**row, mark=mark)}", flush=True)
+    return out / "best"

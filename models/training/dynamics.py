@@ -9,26 +9,16 @@ lowest validation position error is kept as ``best``; ``last`` holds the resumab
 
 from __future__ import annotations
 
-import math
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from torch import Tensor
-from tqdm import tqdm
 
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
 from sqpd.models.checkpoints import save_dynamics
-from sqpd.models.data import (
-    SCENE_FIELDS,
-    dataset_hash,
-    dataset_seed,
-    load_split_arrays,
-    scenes_from_arrays,
-)
+from sqpd.models.data import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
 from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
 from sqpd.models.nets.dynamics_encoding import (
     DynamicsInputs,
@@ -39,14 +29,11 @@ from sqpd.models.nets.dynamics_encoding import (
 )
 from sqpd.models.scene import SceneBatch
 from sqpd.models.training.common import (
-    TrainingState,
-    append_curve,
+    Monitor,
     check_dataset,
     check_device,
-    cosine_lr,
-    epoch_range,
-    load_training_state,
-    save_training_state,
+    check_schedule,
+    fit,
     set_seed,
 )
 
@@ -55,24 +42,20 @@ from sqpd.models.training.common import (
 class DynamicsTrainConfig:
     """Settings of a dynamics training run.
 
+    ``data``, ``out``, ``epochs``, ``device``, ``max_train`` and ``stop_after`` are as for the
+    point networks (:class:`~sqpd.models.training.common.PointTrainConfig`).
+
     Attributes:
-        data: dataset folder (``sqpd data generate``).
-        out: run folder (``best.*`` checkpoint, ``last.*`` resumable state, ``curves.jsonl``).
-        epochs: total epochs (a resumed run continues up to this number).
         batch_size: egos per step.
-        lr: Adam learning rate; cosine-decayed to ``lr / 20`` over ``epochs``.
+        lr: AdamW learning rate; cosine-decayed to ``lr / 20`` over ``epochs``.
         weight_decay: AdamW weight decay.
         seed: seed of initialisation and shuffling.
-        device: "cpu" or "cuda".
-        max_train: use at most this many training scenes (None: all).
         length_scale: the network's input length scale (see ``DynamicsConfig``).
         orientation_loss: ``"squared_cosine"`` is eq. 2.5.9 as written, α (1 − cos Δθ)², whose
             gradient vanishes like Δθ³ so that yaw errors of a few degrees are barely trained;
             ``"cosine"`` uses α (1 − cos Δθ), which near zero is α Δθ² / 2.
         orientation_weight: α. With ``"cosine"``, α = 2 r² with r = 5 cm weighs a yaw error
             like the displacement it causes 5 cm from the centre: 0.005.
-        stop_after: end this invocation after so many epochs (the run resumes later, with the
-            same schedule, up to ``epochs``); None runs to the end.
     """
 
     data: str
@@ -90,12 +73,7 @@ class DynamicsTrainConfig:
     orientation_weight: float = 0.005
 
     def __post_init__(self) -> None:
-        if self.epochs < 1:
-            raise ValueError(f"epochs must be >= 1, got {self.epochs}")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
-        if not self.lr > 0:
-            raise ValueError(f"lr must be positive, got {self.lr}")
+        check_schedule(self.epochs, self.batch_size, self.lr)
         check_device(self.device)
         if self.orientation_loss not in ("squared_cosine", "cosine"):
             raise ValueError(
@@ -168,9 +146,22 @@ def training_loss(prediction: Tensor, target: Tensor, config: DynamicsTrainConfi
     return (position + config.orientation_weight * orientation).mean()
 
 
+#: The best checkpoint has the lowest validation position error.
+MONITOR = Monitor(
+    metric="position_error_cm",
+    maximise=False,
+    rate_column="samples_per_s",
+    best_format="{:.4f} cm",
+    epoch_format=(
+        "train loss {train_loss:.3e}, val loss {val_loss:.3e}, "
+        "position {val_position_error_cm:.3f} cm, yaw {val_orientation_error_deg:.2f} deg{mark} "
+        "({samples_per_s:.0f} egos/s)"
+    ),
+)
+
+
 def train_dynamics(config: DynamicsTrainConfig, command: str | None = None) -> Path:
     """Train (or resume) a dynamics network; return the path of the best checkpoint (no suffix)."""
-    out = Path(config.out)
     generator = set_seed(config.seed)
     print(f"encoding {config.data} ...", flush=True)
     train = encode_split(config.data, "train", config.max_train)
@@ -187,61 +178,22 @@ def train_dynamics(config: DynamicsTrainConfig, command: str | None = None) -> P
     optimizer = torch.optim.AdamW(
         network.parameters(), lr=config.lr, weight_decay=config.weight_decay
     )
-    state = load_training_state(out, network, optimizer, generator) or TrainingState()
-    if state.epoch:
-        print(
-            f"resuming after epoch {state.epoch} (best {state.best_metric:.4f} cm "
-            f"at epoch {state.best_epoch})",
-            flush=True,
-        )
-    provenance = {
-        "data_seed": dataset_seed(config.data),
-        "data_hash": dataset_hash(config.data),
-        "command": command,
-    }
-    steps = math.ceil(len(x_all) / config.batch_size)
-    for epoch in epoch_range(state.epoch, config.epochs, config.stop_after):
-        lr = cosine_lr(config.lr, epoch, config.epochs)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        network.train()
-        order = torch.randperm(len(x_all), generator=generator)
-        start, total = time.perf_counter(), 0.0
-        for k in tqdm(range(steps), desc=f"epoch {epoch + 1}/{config.epochs}", leave=False):
-            idx = order[k * config.batch_size : (k + 1) * config.batch_size]
-            x, a = x_all[idx].to(config.device), a_all[idx].to(config.device)
-            loss = training_loss(network(x, a), y_all[idx].to(config.device), config)
-            optimizer.zero_grad(set_to_none=True)
-            torch.autograd.backward(loss)
-            optimizer.step()
-            total += float(loss.detach())
-        seconds = time.perf_counter() - start
-        figures = evaluate(network, val, config.device)
-        state.epoch = epoch + 1
-        improved = figures["position_error_cm"] < state.best_metric
-        if improved:
-            state.best_metric, state.best_epoch = figures["position_error_cm"], epoch + 1
-            save_dynamics(
-                out / "best",
-                DynamicsModel(network.cpu()),
-                metrics={"val": figures, "epoch": epoch + 1, "train": asdict(config)},
-                **provenance,  # type: ignore[arg-type]
-            )
-            network.to(config.device)
-        save_training_state(out, network, optimizer, state, generator)
-        row: dict[str, Any] = {
-            "epoch": epoch + 1,
-            "lr": lr,
-            "train_loss": total / steps,
-            "samples_per_s": len(x_all) / seconds,
-            **{f"val_{k}": v for k, v in figures.items()},
-        }
-        append_curve(out, row)
-        print(
-            f"epoch {epoch + 1}: train loss {total / steps:.3e}, val loss "
-            f"{figures['loss']:.3e}, position {figures['position_error_cm']:.3f} cm, "
-            f"yaw {figures['orientation_error_deg']:.2f} deg{' *' if improved else ''} "
-            f"({len(x_all) / seconds:.0f} egos/s)",
-            flush=True,
-        )
-    return out / "best"
+
+    def batch_loss(idx: Tensor) -> Tensor:
+        x, a = x_all[idx].to(config.device), a_all[idx].to(config.device)
+        return training_loss(network(x, a), y_all[idx].to(config.device), config)
+
+    return fit(
+        config,
+        network,
+        optimizer,
+        generator,
+        command=command,
+        samples=len(x_all),
+        batch_loss=batch_loss,
+        validate=lambda: evaluate(network, val, config.device),
+        save_best=lambda path, provenance: save_dynamics(
+            path, DynamicsModel(network), **provenance
+        ),
+        monitor=MONITOR,
+    )

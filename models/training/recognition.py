@@ -16,77 +16,41 @@ mean position error of the predicted centre against ``positions_before`` (cm, 3-
 
 from __future__ import annotations
 
-import math
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
-from torch import Tensor, nn
-from tqdm import tqdm
+from torch import Tensor
 
 from sqpd.models.checkpoints import save_point_network
-from sqpd.models.data import dataset_hash, dataset_seed, load_split_arrays
+from sqpd.models.data import load_split_arrays
 from sqpd.models.nets.recognition import RecognitionConfig, RecognitionNetwork, recognition_loss
-from sqpd.models.training.common import (
-    TrainingState,
-    append_curve,
-    check_common,
-    cosine_lr,
-    epoch_range,
-    load_training_state,
-    save_training_state,
-    set_seed,
-)
+from sqpd.models.training.common import Monitor, PointTrainConfig, check_positive, fit, set_seed
 
 
 @dataclass(frozen=True)
-class RecognitionTrainConfig:
+class RecognitionTrainConfig(PointTrainConfig):
     """Settings of a recognition training run.
 
+    The shared settings are :class:`PointTrainConfig`'s, with other defaults: ``batch_size``
+    32 objects per step and ``points`` 512 per object cloud; ``preset`` "small" is
+    :meth:`RecognitionConfig.small`.
+
     Attributes:
-        data: dataset folder (``sqpd data generate``).
-        out: run folder (``best.*`` checkpoint, ``last.*`` resumable state, ``curves.jsonl``).
-        epochs: total epochs (a resumed run continues up to this number).
-        batch_size: objects per step.
-        lr: Adam learning rate; cosine-decayed to ``lr / 20`` over ``epochs``.
-        points: points per object cloud fed to the network.
-        preset: ``"small"`` (:meth:`RecognitionConfig.small`, CPU) or ``"default"`` (official).
-        seed: seed of initialisation, shuffling and resampling.
-        device: "cpu" or "cuda".
-        stop_after: end this invocation after so many epochs; None runs to the end.
-        max_train: use at most this many training scenes (None: all).
-        max_val: validate on at most this many scenes (None: all).
         min_points: skip objects with fewer ground-truth points in ``cloud_before``.
         grad_clip: gradient-norm clip.
     """
 
-    data: str
-    out: str
-    epochs: int = 30
     batch_size: int = 32
-    lr: float = 5e-4
     points: int = 512
-    preset: str = "small"
-    seed: int = 0
-    device: str = "cpu"
-    stop_after: int | None = None
-    max_train: int | None = None
-    max_val: int | None = None
     min_points: int = 100
     grad_clip: float = 1.0
 
     def __post_init__(self) -> None:
-        check_common(
-            data=self.data, epochs=self.epochs, batch_size=self.batch_size, lr=self.lr,
-            points=self.points, preset=self.preset, device=self.device,
-            stop_after=self.stop_after, max_train=self.max_train, max_val=self.max_val,
-        )  # fmt: skip
+        super().__post_init__()
         if self.min_points < 1:
             raise ValueError(f"min_points must be >= 1, got {self.min_points}")
-        if not self.grad_clip > 0:
-            raise ValueError(f"grad_clip must be positive, got {self.grad_clip}")
+        check_positive("grad_clip", self.grad_clip)
 
     def network_config(self) -> RecognitionConfig:
         """The network's dimensions for :attr:`preset`."""
@@ -193,10 +157,22 @@ def evaluate_recognition(
     }
 
 
+#: The best checkpoint has the lowest validation loss in m².
+MONITOR = Monitor(
+    metric="loss_m2",
+    maximise=False,
+    rate_column="objects_per_s",
+    best_format="{:.3e} m²",
+    epoch_format=(
+        "train loss {train_loss:.4e}, val loss {val_loss_m2:.3e} m², "
+        "position {val_position_error_cm:.2f} cm{mark} ({objects_per_s:.1f} objects/s)"
+    ),
+)
+
+
 def train_recognition(config: RecognitionTrainConfig, command: str | None = None) -> Path:
     """Train (or resume) a recognition network; return the path of the best checkpoint
     (no suffix)."""
-    out = Path(config.out)
     generator = set_seed(config.seed)
     print(f"loading {config.data} ...", flush=True)
     train = load_object_samples(config.data, "train", config.max_train, config.min_points)
@@ -211,70 +187,28 @@ def train_recognition(config: RecognitionTrainConfig, command: str | None = None
     print(f"train: {len(train)} objects; val: {len(val)} objects", flush=True)
     network = RecognitionNetwork(config.network_config()).to(config.device)
     optimizer = torch.optim.Adam(network.parameters(), lr=config.lr)
-    state = load_training_state(out, network, optimizer, generator) or TrainingState()
-    if state.epoch:
-        print(
-            f"resuming after epoch {state.epoch} (best {state.best_metric:.3e} m² "
-            f"at epoch {state.best_epoch})",
-            flush=True,
+
+    def batch_loss(idx: Tensor) -> Tensor:
+        result = network(resample(train, idx, config.points, generator).to(config.device))
+        return recognition_loss(
+            result.size,
+            result.exponents,
+            result.position,
+            result.quaternion,
+            train.surface[idx].to(config.device),
+            length_unit=result.scale,
         )
-    provenance: dict[str, Any] = {
-        "data_seed": dataset_seed(config.data),
-        "data_hash": dataset_hash(config.data),
-        "command": command,
-    }
-    n = len(train)
-    steps = math.ceil(n / config.batch_size)
-    for epoch in epoch_range(state.epoch, config.epochs, config.stop_after):
-        lr = cosine_lr(config.lr, epoch, config.epochs)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        network.train()
-        order = torch.randperm(n, generator=generator)
-        start, total = time.perf_counter(), 0.0
-        for k in tqdm(range(steps), desc=f"epoch {epoch + 1}/{config.epochs}", leave=False):
-            idx = order[k * config.batch_size : (k + 1) * config.batch_size]
-            clouds = resample(train, idx, config.points, generator).to(config.device)
-            result = network(clouds)
-            loss = recognition_loss(
-                result.size,
-                result.exponents,
-                result.position,
-                result.quaternion,
-                train.surface[idx].to(config.device),
-                length_unit=result.scale,
-            )
-            optimizer.zero_grad(set_to_none=True)
-            torch.autograd.backward(loss)
-            nn.utils.clip_grad_norm_(network.parameters(), config.grad_clip)
-            optimizer.step()
-            total += float(loss.detach())
-        seconds = time.perf_counter() - start
-        figures = evaluate_recognition(network, val_clouds, val, config.device)
-        state.epoch = epoch + 1
-        improved = figures["loss_m2"] < state.best_metric
-        if improved:
-            state.best_metric, state.best_epoch = figures["loss_m2"], epoch + 1
-            save_point_network(
-                out / "best",
-                network.cpu(),
-                metrics={"val": figures, "epoch": epoch + 1, "train": asdict(config)},
-                **provenance,
-            )
-            network.to(config.device)
-        save_training_state(out, network, optimizer, state, generator)
-        row: dict[str, Any] = {
-            "epoch": epoch + 1,
-            "lr": lr,
-            "train_loss": total / steps,
-            "objects_per_s": n / seconds,
-            **{f"val_{k}": v for k, v in figures.items()},
-        }
-        append_curve(out, row)
-        print(
-            f"epoch {epoch + 1}: train loss {total / steps:.4e}, val loss "
-            f"{figures['loss_m2']:.3e} m², position {figures['position_error_cm']:.2f} cm"
-            f"{' *' if improved else ''} ({n / seconds:.1f} objects/s)",
-            flush=True,
-        )
-    return out / "best"
+
+    return fit(
+        config,
+        network,
+        optimizer,
+        generator,
+        command=command,
+        samples=len(train),
+        batch_loss=batch_loss,
+        validate=lambda: evaluate_recognition(network, val_clouds, val, config.device),
+        save_best=lambda path, provenance: save_point_network(path, network, **provenance),
+        monitor=MONITOR,
+        grad_clip=config.grad_clip,
+    )

@@ -16,79 +16,39 @@ with the highest validation mean IoU is kept as ``best``; ``last`` holds the res
 
 from __future__ import annotations
 
-import math
-import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
-from torch import Tensor, nn
-from tqdm import tqdm
+from torch import Tensor
 
 from sqpd.models.checkpoints import save_point_network
-from sqpd.models.data import dataset_hash, dataset_seed, load_split_arrays
+from sqpd.models.data import load_split_arrays
 from sqpd.models.nets.segmentation import (
     SegmentationConfig,
     SegmentationNetwork,
     hungarian_segmentation_loss,
     match_labels,
 )
-from sqpd.models.training.common import (
-    TrainingState,
-    append_curve,
-    check_common,
-    cosine_lr,
-    epoch_range,
-    load_training_state,
-    save_training_state,
-    set_seed,
-)
+from sqpd.models.training.common import Monitor, PointTrainConfig, check_positive, fit, set_seed
 
 
 @dataclass(frozen=True)
-class SegmentationTrainConfig:
+class SegmentationTrainConfig(PointTrainConfig):
     """Settings of a segmentation training run.
 
+    The shared settings are :class:`PointTrainConfig`'s (by default 16 clouds per step and
+    1024 points per cloud; ``preset`` "small" is :meth:`SegmentationConfig.small`).
+
     Attributes:
-        data: dataset folder (``sqpd data generate``).
-        out: run folder (``best.*`` checkpoint, ``last.*`` resumable state, ``curves.jsonl``).
-        epochs: total epochs (a resumed run continues up to this number).
-        batch_size: clouds per step.
-        lr: Adam learning rate; cosine-decayed to ``lr / 20`` over ``epochs``.
-        points: points per cloud fed to the network (a seeded random subset of the P points).
-        preset: ``"small"`` (:meth:`SegmentationConfig.small`, CPU) or ``"default"`` (official).
-        seed: seed of initialisation, shuffling and point subsets.
-        device: "cpu" or "cuda".
-        stop_after: end this invocation after so many epochs (the run resumes later, with the
-            same schedule, up to ``epochs``); None runs to the end.
-        max_train: use at most this many training scenes (None: all).
-        max_val: validate on at most this many scenes (None: all).
         grad_clip: gradient-norm clip.
     """
 
-    data: str
-    out: str
-    epochs: int = 30
-    batch_size: int = 16
-    lr: float = 5e-4
-    points: int = 1024
-    preset: str = "small"
-    seed: int = 0
-    device: str = "cpu"
-    stop_after: int | None = None
-    max_train: int | None = None
-    max_val: int | None = None
     grad_clip: float = 1.0
 
     def __post_init__(self) -> None:
-        check_common(
-            data=self.data, epochs=self.epochs, batch_size=self.batch_size, lr=self.lr,
-            points=self.points, preset=self.preset, device=self.device,
-            stop_after=self.stop_after, max_train=self.max_train, max_val=self.max_val,
-        )  # fmt: skip
-        if not self.grad_clip > 0:
-            raise ValueError(f"grad_clip must be positive, got {self.grad_clip}")
+        super().__post_init__()
+        check_positive("grad_clip", self.grad_clip)
 
     def network_config(self) -> SegmentationConfig:
         """The network's dimensions for :attr:`preset`."""
@@ -161,10 +121,22 @@ def evaluate_segmentation(
     }
 
 
+#: The best checkpoint has the highest validation mean IoU.
+MONITOR = Monitor(
+    metric="mean_iou",
+    maximise=True,
+    rate_column="scenes_per_s",
+    best_format="mean IoU {:.4f}",
+    epoch_format=(
+        "train loss {train_loss:.4f}, val loss {val_loss:.4f}, "
+        "mean IoU {val_mean_iou:.4f}{mark} ({scenes_per_s:.1f} scenes/s)"
+    ),
+)
+
+
 def train_segmentation(config: SegmentationTrainConfig, command: str | None = None) -> Path:
     """Train (or resume) a segmentation network; return the path of the best checkpoint
     (no suffix)."""
-    out = Path(config.out)
     generator = set_seed(config.seed)
     network_config = config.network_config()
     print(f"loading {config.data} ...", flush=True)
@@ -184,67 +156,26 @@ def train_segmentation(config: SegmentationTrainConfig, command: str | None = No
     print(f"train: {len(train.clouds)} scenes; val: {len(val.clouds)} scenes", flush=True)
     network = SegmentationNetwork(network_config).to(config.device)
     optimizer = torch.optim.Adam(network.parameters(), lr=config.lr)
-    state = load_training_state(out, network, optimizer, generator) or TrainingState()
-    if state.epoch:
-        print(
-            f"resuming after epoch {state.epoch} (best mean IoU {state.best_metric:.4f} "
-            f"at epoch {state.best_epoch})",
-            flush=True,
+
+    def batch_loss(idx: Tensor) -> Tensor:
+        index = subsample_indices(len(idx), train.clouds.shape[1], config.points, generator)
+        clouds, labels = _take(train.clouds[idx], train.labels[idx], index)
+        return hungarian_segmentation_loss(
+            network(clouds.to(config.device)),
+            labels.to(config.device),
+            train.counts[idx].to(config.device),
         )
-    provenance: dict[str, Any] = {
-        "data_seed": dataset_seed(config.data),
-        "data_hash": dataset_hash(config.data),
-        "command": command,
-    }
-    n = len(train.clouds)
-    steps = math.ceil(n / config.batch_size)
-    for epoch in epoch_range(state.epoch, config.epochs, config.stop_after):
-        lr = cosine_lr(config.lr, epoch, config.epochs)
-        for group in optimizer.param_groups:
-            group["lr"] = lr
-        network.train()
-        order = torch.randperm(n, generator=generator)
-        start, total = time.perf_counter(), 0.0
-        for k in tqdm(range(steps), desc=f"epoch {epoch + 1}/{config.epochs}", leave=False):
-            idx = order[k * config.batch_size : (k + 1) * config.batch_size]
-            index = subsample_indices(len(idx), train.clouds.shape[1], config.points, generator)
-            clouds, labels = _take(train.clouds[idx], train.labels[idx], index)
-            loss = hungarian_segmentation_loss(
-                network(clouds.to(config.device)),
-                labels.to(config.device),
-                train.counts[idx].to(config.device),
-            )
-            optimizer.zero_grad(set_to_none=True)
-            torch.autograd.backward(loss)
-            nn.utils.clip_grad_norm_(network.parameters(), config.grad_clip)
-            optimizer.step()
-            total += float(loss.detach())
-        seconds = time.perf_counter() - start
-        figures = evaluate_segmentation(network, val, config.device)
-        state.epoch = epoch + 1
-        improved = state.best_epoch < 0 or figures["mean_iou"] > state.best_metric
-        if improved:
-            state.best_metric, state.best_epoch = figures["mean_iou"], epoch + 1
-            save_point_network(
-                out / "best",
-                network.cpu(),
-                metrics={"val": figures, "epoch": epoch + 1, "train": asdict(config)},
-                **provenance,
-            )
-            network.to(config.device)
-        save_training_state(out, network, optimizer, state, generator)
-        row: dict[str, Any] = {
-            "epoch": epoch + 1,
-            "lr": lr,
-            "train_loss": total / steps,
-            "scenes_per_s": n / seconds,
-            **{f"val_{k}": v for k, v in figures.items()},
-        }
-        append_curve(out, row)
-        print(
-            f"epoch {epoch + 1}: train loss {total / steps:.4f}, val loss {figures['loss']:.4f}, "
-            f"mean IoU {figures['mean_iou']:.4f}{' *' if improved else ''} "
-            f"({n / seconds:.1f} scenes/s)",
-            flush=True,
-        )
-    return out / "best"
+
+    return fit(
+        config,
+        network,
+        optimizer,
+        generator,
+        command=command,
+        samples=len(train.clouds),
+        batch_loss=batch_loss,
+        validate=lambda: evaluate_segmentation(network, val, config.device),
+        save_best=lambda path, provenance: save_point_network(path, network, **provenance),
+        monitor=MONITOR,
+        grad_clip=config.grad_clip,
+    )
