@@ -46,6 +46,7 @@ class SyncOperations:
         table_z: float | None = None,
         repulsion: bool | None = None,
         segmentation: SegmenterName | None = None,
+        tolerance: float | None = None,
     ) -> PredictResponse:
         """Poses after one push (``POST /v1/predict``).
 
@@ -59,10 +60,12 @@ class SyncOperations:
             repulsion: repulse the prediction (the service's default, on, when None).
             segmentation: R path: "euclidean", "learned" or "refined" (the service's
                 default when None).
+            tolerance: deepest penetration repulsion may leave, metres, in [0.0002, 0.01]
+                (the service's setting when None).
         """
         fields = {"objects": objects, "point_cloud": point_cloud, "push": push,
                   "table_z": table_z, "repulsion": repulsion,
-                  "segmentation": segmentation}  # fmt: skip
+                  "segmentation": segmentation, "tolerance": tolerance}  # fmt: skip
         return self._op("predict", request, fields, PredictResponse)
 
     def repulse(
@@ -70,9 +73,13 @@ class SyncOperations:
         request: RepulseRequest | Mapping[str, Any] | None = None,
         *,
         objects: Objects | None = None,
+        tolerance: float | None = None,
     ) -> RepulseResponse:
-        """Push penetrating objects apart (``POST /v1/repulse``); poses in metres, (x, y, z, w)."""
-        return self._op("repulse", request, {"objects": objects}, RepulseResponse)
+        """Push penetrating objects apart (``POST /v1/repulse``); poses in metres, (x, y, z, w);
+        ``tolerance`` as in :meth:`predict`."""
+        return self._op(
+            "repulse", request, {"objects": objects, "tolerance": tolerance}, RepulseResponse
+        )
 
     def recognize(
         self,
@@ -96,10 +103,11 @@ class SyncOperations:
         table_z: float | None = None,
         repulsion: bool | None = None,
         segmentation: SegmenterName | None = None,
+        tolerance: float | None = None,
     ) -> RolloutResponse:
         """Chained predictions, one step per push (``POST /v1/rollout``); fields as
         :meth:`predict`, ``pushes`` a list of pushes in order."""
         fields = {"objects": objects, "point_cloud": point_cloud, "pushes": pushes,
                   "table_z": table_z, "repulsion": repulsion,
-                  "segmentation": segmentation}  # fmt: skip
+                  "segmentation": segmentation, "tolerance": tolerance}  # fmt: skip
         return self._op("rollout", request, fields, RolloutResponse)

@@ -283,11 +283,12 @@ class AsyncSqpdClient(_Base):
         table_z: float | None = None,
         repulsion: bool | None = None,
         segmentation: SegmenterName | None = None,
+        tolerance: float | None = None,
     ) -> PredictResponse:
         """See :meth:`SqpdClient.predict`."""
         fields = {"objects": objects, "point_cloud": point_cloud, "push": push,
                   "table_z": table_z, "repulsion": repulsion,
-                  "segmentation": segmentation}  # fmt: skip
+                  "segmentation": segmentation, "tolerance": tolerance}  # fmt: skip
         return await self._op("predict", request, fields, PredictResponse)
 
     async def repulse(
@@ -295,9 +296,12 @@ class AsyncSqpdClient(_Base):
         request: RepulseRequest | Mapping[str, Any] | None = None,
         *,
         objects: Objects | None = None,
+        tolerance: float | None = None,
     ) -> RepulseResponse:
         """See :meth:`SqpdClient.repulse`."""
-        return await self._op("repulse", request, {"objects": objects}, RepulseResponse)
+        return await self._op(
+            "repulse", request, {"objects": objects, "tolerance": tolerance}, RepulseResponse
+        )
 
     async def recognize(
         self,
@@ -321,11 +325,12 @@ class AsyncSqpdClient(_Base):
         table_z: float | None = None,
         repulsion: bool | None = None,
         segmentation: SegmenterName | None = None,
+        tolerance: float | None = None,
     ) -> RolloutResponse:
         """See :meth:`SqpdClient.rollout`."""
         fields = {"objects": objects, "point_cloud": point_cloud, "pushes": pushes,
                   "table_z": table_z, "repulsion": repulsion,
-                  "segmentation": segmentation}  # fmt: skip
+                  "segmentation": segmentation, "tolerance": tolerance}  # fmt: skip
         return await self._op("rollout", request, fields, RolloutResponse)
 
     async def models(self) -> ModelsResponse:

@@ -298,6 +298,23 @@ Segmentation = Annotated[
 ]
 
 
+#: Bounds of a request's repulsion tolerance, metres.
+TOLERANCE_MIN, TOLERANCE_MAX = 0.0002, 0.01
+Tolerance = Annotated[
+    float | None,
+    Field(
+        default=None,
+        ge=TOLERANCE_MIN,
+        le=TOLERANCE_MAX,
+        allow_inf_nan=False,
+        description=f"deepest penetration the repulsion may leave, metres, in [{TOLERANCE_MIN}, "
+        f"{TOLERANCE_MAX}]: measured on the objects' surface samples (the service's default "
+        "stopping rule) or on voxel centres (SQPD_REPULSION__STOPPING=voxel). Null: the "
+        "service's setting SQPD_REPULSION__TOLERANCE (default 0.001).",
+    ),
+]
+
+
 class _SceneInput(WireModel):
     """Either ``objects`` (GT path) or ``point_cloud`` (R path), exactly one."""
 
@@ -338,6 +355,7 @@ class PredictRequest(_SceneInput):
     repulsion: bool = Field(
         default=True, description="run the repulsion module on the network's prediction"
     )
+    tolerance: Tolerance
 
 
 class RepulseRequest(WireModel):
@@ -347,6 +365,7 @@ class RepulseRequest(WireModel):
     """
 
     objects: Objects = Field(description=f"the scene's objects, 1 to {MAX_OBJECTS}")
+    tolerance: Tolerance
 
     @field_validator("objects")
     @classmethod
@@ -369,6 +388,7 @@ class RolloutRequest(_SceneInput):
 
     pushes: list[Push] = Field(min_length=1, max_length=MAX_PUSHES, description="pushes in order")
     repulsion: bool = Field(default=True, description="repulse after every step")
+    tolerance: Tolerance
 
     @field_validator("pushes")
     @classmethod

@@ -333,14 +333,18 @@ def load_recognition(
     return _load_network(path, RecognitionNetwork, RecognitionConfig, device, verify_hash)
 
 
-def load_repulsion_config(path: str | Path) -> RepulsionConfig:
-    """The :class:`RepulsionConfig` (with the learned β) stored in a repulsion checkpoint."""
+def load_repulsion_config(path: str | Path, base: RepulsionConfig | None = None) -> RepulsionConfig:
+    """``base`` (default ``RepulsionConfig()``) with the learned β of a repulsion checkpoint.
+
+    β is the checkpoint's only learned value; the sidecar also records the settings it was
+    trained with (``architecture.config``), but the other settings come from ``base``, so that
+    the service and ``sqpd eval`` run the current defaults (or the operator's settings).
+    """
     sidecar = read_sidecar(path)
     if sidecar.get("kind") != REPULSION_KIND:
         raise ValueError(f"{path}: kind {sidecar.get('kind')!r} is not {REPULSION_KIND!r}")
-    config = RepulsionConfig(**sidecar["architecture"]["config"])
     balance = float(read_tensors(path)["balance"])
-    return dataclasses.replace(config, balance=balance)
+    return dataclasses.replace(base or RepulsionConfig(), balance=balance)
 
 
 def copy_checkpoint(

@@ -180,9 +180,10 @@ class GTPipeline:
             third = PenetrationReport(every.ratio[b + m :, :k], every.max_depth[b + m :, :k])
         return first, second, third
 
-    def repulse(self, scene: SceneBatch) -> RepulsionStep:
-        """Repulsion of B scenes, with their penetration before and after."""
-        result = repulse(scene, self.repulsion)
+    def repulse(self, scene: SceneBatch, tolerance: Tensor | None = None) -> RepulsionStep:
+        """Repulsion of B scenes, with their penetration before and after; ``tolerance`` (B,)
+        metres per scene, or None for the repulsion's setting."""
+        result = repulse(scene, self.repulsion, tolerance=tolerance)
         repulsed = scene.with_poses(result.positions, result.quaternions)
         before, after, _ = self.measure_before_after(scene, repulsed)
         return RepulsionStep(scene, repulsed, result, before, after)
@@ -195,6 +196,7 @@ class GTPipeline:
         table_z: Tensor | float,
         use_repulsion: bool | Tensor = True,
         check_overlap: bool = False,
+        tolerance: Tensor | None = None,
     ) -> GTPrediction:
         """One push for each of B scenes.
 
@@ -207,6 +209,7 @@ class GTPipeline:
                 scene, or (B,) bool per scene.
             check_overlap: also report :func:`overlapping_before` of the input (measured in
                 the same call as the predicted and repulsed scenes).
+            tolerance: (B,) the repulsion's tolerance per scene, metres (None: its setting).
         """
         if self.dynamics is None:
             raise ValueError("this GTPipeline has no dynamics model (repulsion only)")
@@ -222,7 +225,8 @@ class GTPipeline:
         if bool(flags.any()):
             index = flags.nonzero().flatten()
             part = predicted.select(index) if len(index) < b else predicted
-            result = _full_result(predicted, index, repulse(part, self.repulsion))
+            wanted = None if tolerance is None else tolerance[index]
+            result = _full_result(predicted, index, repulse(part, self.repulsion, tolerance=wanted))
             repulsed = predicted.with_poses(result.positions, result.quaternions)
         pen_predicted, pen_repulsed, pen_input = self.measure_before_after(
             predicted, predicted if repulsed is None else repulsed, scene if check_overlap else None
@@ -242,6 +246,7 @@ class GTPipeline:
         use_repulsion: bool | Tensor = True,
         push_counts: Tensor | None = None,
         check_overlap: bool = False,
+        tolerance: Tensor | None = None,
     ) -> list[GTPrediction]:
         """K pushes in a row, each prediction fed into the next (thesis §5.2.2).
 
@@ -252,6 +257,7 @@ class GTPipeline:
             push_counts: (B,) long, how many of the K pushes each scene takes (default: all).
                 Step k holds only the scenes with more than k pushes; its ``scenes`` says which.
             check_overlap: report :func:`overlapping_before` of the input in step 0.
+            tolerance: (B,) the repulsion's tolerance per scene, metres (None: its setting).
         """
         if len(push_starts) != len(push_directions):
             raise ValueError(
@@ -276,6 +282,7 @@ class GTPipeline:
             step = self.predict(
                 current, start[active], direction[active], table[active], flags[active],
                 check_overlap=check_overlap and k == 0,
+                tolerance=None if tolerance is None else tolerance[active],
             )  # fmt: skip
             steps.append(replace(step, scenes=active))
             current = step.final

@@ -209,7 +209,8 @@ def scene_pairs(scene_of: Tensor, positions: Tensor, radius: Tensor, active: Ten
     close = (positions[:, None] - positions[None, :]).norm(dim=-1) < radius[:, None] + radius
     ok = same & close & active[scene_of][:, None]
     ok.fill_diagonal_(False)
-    return ok.nonzero()
+    pairs: Tensor = ok.nonzero()
+    return pairs
 
 
 @dataclass(frozen=True)

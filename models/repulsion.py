@@ -2,8 +2,14 @@
 
 Each object's planar pose (x, y, yaw) descends the penetration potential V of eq. 3.1.2:
 ``t_xy ← t_xy − (1 + β) ε ∇_t V`` and ``θ ← θ − (1 − β) ε ∇_θ V``, until the deepest voxel
-penetration is at most ``tolerance`` or ``max_iterations`` steps have been taken. Yaw turns an
+penetration is at most a tolerance or ``max_iterations`` steps have been taken. Yaw turns an
 object about the world z-axis through its own centre; height and tilt are kept.
+
+The thesis stops there (``stopping="voxel"``, 5 mm). A voxel centre sees an overlap only where
+one lies inside the other object, so that rule leaves real overlap (up to ~1 cm between the
+superquadrics at 5 mm voxels). By default (``stopping="surface"``) the voxel loop runs to
+``coarse_tolerance`` and :func:`sqpd.models.refinement.separate` then moves the objects on their
+surface samples until none lies deeper than ``tolerance`` (1 mm) inside another.
 
 Work per iteration is limited to what can change the answer: scenes that have converged drop
 out, pairs whose bounding spheres are apart are skipped, and only voxels found inside another
@@ -17,6 +23,7 @@ step, with second derivatives of V), so β can be learned against the pose loss 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
@@ -32,7 +39,12 @@ from sqpd.models.columns import (
 )
 from sqpd.models.penetration import Distance, FlatObjects, PairEntries, entry_depths, inside_entries
 from sqpd.models.poses import quaternion_to_matrix, yaw_matrix
+from sqpd.models.refinement import SURFACE_SPACING, separate
 from sqpd.models.scene import SceneBatch
+
+Stopping = Literal["surface", "voxel"]
+"""When a scene counts as separated: on the surface samples (default) or on the voxel centres
+(the thesis)."""
 
 
 @dataclass(frozen=True)
@@ -44,8 +56,9 @@ class RepulsionConfig:
         step_weight: ε, the gradient step weight, in 1/m² for translation (V is in m⁴, its
             gradient in m³, a step in m).
         balance: initial β in (−1, 1); (1 + β) scales translation steps, (1 − β) yaw steps.
-        tolerance: δ_p,eps, the deepest voxel penetration at which a scene counts as separated,
-            metres (0.5 cm in the thesis).
+        tolerance: the deepest penetration left when a scene counts as separated, metres:
+            measured on the surface samples (``stopping="surface"``) or on the voxel centres
+            (``stopping="voxel"``, δ_p,eps of the thesis, 0.5 cm there).
         max_iterations: cap on gradient steps per scene.
         max_translation_step: largest translation of one object in one step, metres, or None.
             Contacts with large areas have large gradients; the cap keeps a fixed ε from
@@ -54,16 +67,26 @@ class RepulsionConfig:
         distance: the depth measure of δ_p: ``"radial"`` is the thesis's eq. 2.1.3;
             ``"normalized"`` corrects it by the angle between ray and surface normal, which
             makes it close to the Euclidean depth (see ``geometry.normalized_distance``).
+        stopping: ``"surface"``: the voxel loop, then the separation on the surfaces to
+            ``tolerance``; ``"voxel"``: the thesis's rule, the voxel loop to ``tolerance``.
+        coarse_tolerance: with ``stopping="surface"``, the deepest voxel penetration at which
+            the voxel loop hands over to the surface stage, metres.
+        surface_spacing: distance between surface samples, metres.
+        refine_iterations: cap on the surface stage's steps per scene.
     """
 
     voxel_size: float = 0.005
     step_weight: float = 200.0
     balance: float = 1e-10
-    tolerance: float = 0.005
+    tolerance: float = 0.001
     max_iterations: int = 50
     max_translation_step: float | None = 0.005
     max_rotation_step: float | None = 0.2
     distance: Distance = "normalized"
+    stopping: Stopping = "surface"
+    coarse_tolerance: float = 0.005
+    surface_spacing: float = SURFACE_SPACING
+    refine_iterations: int = 30
 
     def __post_init__(self) -> None:
         if not self.voxel_size > 0:
@@ -72,10 +95,16 @@ class RepulsionConfig:
             raise ValueError(f"step_weight must be positive, got {self.step_weight}")
         if not -1.0 < self.balance < 1.0:
             raise ValueError(f"balance must lie in (-1, 1), got {self.balance}")
-        if not self.tolerance >= 0:
-            raise ValueError(f"tolerance must be non-negative, got {self.tolerance}")
-        if self.max_iterations < 0:
-            raise ValueError(f"max_iterations must be >= 0, got {self.max_iterations}")
+        for name in ("tolerance", "coarse_tolerance"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
+        if not self.surface_spacing > 0:
+            raise ValueError(f"surface_spacing must be positive, got {self.surface_spacing}")
+        for name in ("max_iterations", "refine_iterations"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.stopping not in ("surface", "voxel"):
+            raise ValueError(f"stopping must be 'surface' or 'voxel', got {self.stopping!r}")
         if self.distance not in ("radial", "normalized"):
             raise ValueError(f"distance must be 'radial' or 'normalized', got {self.distance!r}")
         for name in ("max_translation_step", "max_rotation_step"):
@@ -92,10 +121,11 @@ class RepulsionResult:
         positions: (B, N, 3) adjusted positions, metres, world frame.
         quaternions: (B, N, 4) adjusted orientations (x, y, z, w), world frame.
         displacement: (B, N, 3) each object's (Δx, Δy, Δyaw) in metres and radians.
-        iterations: (B,) gradient steps taken.
+        iterations: (B,) steps taken (voxel loop and surface stage together).
         converged: (B,) True where the deepest penetration reached ``tolerance``; False where
             the iteration cap stopped the scene first.
-        max_depth: (B,) deepest voxel penetration after repulsion, metres.
+        max_depth: (B,) deepest penetration after repulsion, metres, as the stopping rule
+            measures it (surface samples, or voxel centres).
         initial_max_depth: (B,) deepest voxel penetration before, metres.
     """
 
@@ -130,6 +160,7 @@ def repulse(
     config: RepulsionConfig | None = None,
     balance: Tensor | None = None,
     differentiable: bool = False,
+    tolerance: Tensor | None = None,
 ) -> RepulsionResult:
     """Adjust the planar poses of every scene's objects until they no longer penetrate.
 
@@ -139,9 +170,11 @@ def repulse(
         balance: β as a 0-dim tensor (for instance a trainable parameter); ``config.balance``
             when None. It is clamped to [−0.999, 0.999].
         differentiable: keep the graph of every step so that the result is differentiable in
-            ``balance`` (and in the input poses). Costs second derivatives; for training.
+            ``balance`` (and in the input poses). Costs second derivatives; for training. Runs
+            the voxel loop only (to ``coarse_tolerance`` when ``stopping="surface"``).
             Otherwise ∇V comes in closed form (:func:`~sqpd.models.columns.planar_gradient`)
             from voxels culled column by column, with the same result up to float rounding.
+        tolerance: (B,) each scene's tolerance, metres, instead of ``config.tolerance``.
 
     Returns:
         The adjusted poses, per-object displacements, iterations, convergence flags and the
@@ -153,10 +186,44 @@ def repulse(
     if beta.ndim != 0 or not bool(torch.isfinite(beta)):
         raise ValueError(f"balance must be a finite scalar, got {beta}")
     beta = beta.clamp(-0.999, 0.999)
+    b = scene.num_scenes
+    wanted = torch.full((b,), cfg.tolerance, dtype=dtype) if tolerance is None else tolerance
+    if wanted.shape != (b,) or not bool((wanted >= 0).all()):
+        raise ValueError(f"tolerance must be ({b},) non-negative values, metres")
+    wanted = wanted.to(dtype)
+    coarse = wanted if cfg.stopping == "voxel" else wanted.clamp_min(cfg.coarse_tolerance)
     if differentiable:
-        return _repulse_autograd(scene, cfg, beta)
+        return _repulse_autograd(scene, cfg, beta, coarse)
     with torch.no_grad():
-        return _repulse_analytic(scene, cfg, beta.detach())
+        voxel_stage = _repulse_analytic(scene, cfg, beta.detach(), coarse)
+        if cfg.stopping == "voxel":
+            return voxel_stage
+        return _refine(scene, voxel_stage, cfg, float(beta), wanted)
+
+
+def _refine(
+    scene: SceneBatch, coarse: RepulsionResult, cfg: RepulsionConfig, beta: float, tolerance: Tensor
+) -> RepulsionResult:
+    """The voxel loop's result, then separated on the surfaces to ``tolerance`` (B,)."""
+    separation = separate(
+        scene.with_poses(coarse.positions, coarse.quaternions), tolerance,
+        distance=cfg.distance, spacing=cfg.surface_spacing, iterations=cfg.refine_iterations,
+        balance=beta, max_translation_step=cfg.max_translation_step,
+        max_rotation_step=cfg.max_rotation_step,
+    )  # fmt: skip
+    s, k, _ = scene.packed_index()
+    displacement = coarse.displacement.clone()
+    displacement[s, k] += torch.cat((separation.xy, separation.yaw[:, None]), -1)
+    positions, quaternions = _displaced(scene, displacement)
+    return RepulsionResult(
+        positions=positions,
+        quaternions=quaternions,
+        displacement=displacement,
+        iterations=coarse.iterations + separation.iterations,
+        converged=separation.separated,
+        max_depth=separation.depth,
+        initial_max_depth=coarse.initial_max_depth,
+    )
 
 
 @dataclass
@@ -173,13 +240,14 @@ class _LoopState:
     converged: Tensor
     depth_now: Tensor
     initial_depth: Tensor
+    tolerance: Tensor
 
     @staticmethod
     def start(
-        scene: SceneBatch, objects: FlatObjects | ColumnObjects
+        scene: SceneBatch, objects: FlatObjects | ColumnObjects, tolerance: Tensor
     ) -> tuple[Tensor, Tensor, _LoopState]:
         """The (M, 3, 3) rotations and (M, 3) positions of the M packed objects as given, and
-        the state of zero offsets."""
+        the state of zero offsets; ``tolerance`` (B,) is each scene's voxel rule, metres."""
         rotation = quaternion_to_matrix(scene.quaternions[objects.scene, objects.slot])
         position = scene.positions[objects.scene, objects.slot]
         m, b = position.shape[0], scene.num_scenes
@@ -191,6 +259,7 @@ class _LoopState:
             converged=torch.zeros(b, dtype=torch.bool),
             depth_now=position.new_zeros(b),
             initial_depth=position.new_zeros(b),
+            tolerance=tolerance,
         )
         return rotation, position, state
 
@@ -199,7 +268,7 @@ class _LoopState:
         self.depth_now = torch.where(self.active, deepest, self.depth_now)
         if step == 0:
             self.initial_depth = self.depth_now.clone()
-        done = self.active & (self.depth_now <= cfg.tolerance)
+        done = self.active & (self.depth_now <= self.tolerance)
         self.converged |= done
         self.active &= ~done
         return step == cfg.max_iterations or not bool(self.active.any())
@@ -217,11 +286,13 @@ class _LoopState:
         self.iterations += self.active.long()
 
 
-def _repulse_analytic(scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor) -> RepulsionResult:
+def _repulse_analytic(
+    scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor, tolerance: Tensor
+) -> RepulsionResult:
     """:func:`repulse` without a graph: column-culled voxels, closed-form ∇V (no autograd)."""
     objects = ColumnObjects.from_scene(scene, cfg.voxel_size)
     m, b = objects.sizes.shape[0], scene.num_scenes
-    base_rotation, base_position, state = _LoopState.start(scene, objects)
+    base_rotation, base_position, state = _LoopState.start(scene, objects, tolerance)
     upright = upright_objects(base_rotation)
     volume_element = cfg.voxel_size**3
 
@@ -247,11 +318,13 @@ def _repulse_analytic(scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor) -> 
     return _result(scene, objects, state)
 
 
-def _repulse_autograd(scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor) -> RepulsionResult:
+def _repulse_autograd(
+    scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor, tolerance: Tensor
+) -> RepulsionResult:
     """:func:`repulse` with the graph of every step kept (∇V by autograd, create_graph)."""
     objects = FlatObjects.from_scene(scene, cfg.voxel_size)
     b = scene.num_scenes
-    base_rotation, base_position, state = _LoopState.start(scene, objects)
+    base_rotation, base_position, state = _LoopState.start(scene, objects, tolerance)
     state.xy, state.yaw = state.xy.requires_grad_(), state.yaw.requires_grad_()
     volume_element = cfg.voxel_size**3
 
@@ -279,20 +352,26 @@ def _repulse_autograd(scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor) -> 
     return _result(scene, objects, state)
 
 
+def _displaced(scene: SceneBatch, displacement: Tensor) -> tuple[Tensor, Tensor]:
+    """The poses of ``scene`` moved by (B, N, 3) (Δx, Δy, Δyaw); bit-identical where zero."""
+    moved = (displacement != 0).any(-1)
+    shifted = scene.positions + torch.nn.functional.pad(displacement[..., :2], (0, 1))
+    turned = _yaw_quaternion_product(displacement[..., 2], scene.quaternions)
+    return (torch.where(moved[..., None], shifted, scene.positions),
+            torch.where(moved[..., None], turned, scene.quaternions))  # fmt: skip
+
+
 def _result(
     scene: SceneBatch, objects: FlatObjects | ColumnObjects, state: _LoopState
 ) -> RepulsionResult:
     """The result of the loop: offsets applied to the input poses (bit-identical if none)."""
     s, k = objects.scene, objects.slot
-    xy, yaw = state.xy, state.yaw
     displacement = scene.positions.new_zeros((*scene.mask.shape, 3))
-    displacement = displacement.index_put((s, k), torch.cat((xy, yaw[:, None]), dim=-1))
-    moved = (displacement != 0).any(-1)
-    shifted = scene.positions + torch.nn.functional.pad(displacement[..., :2], (0, 1))
-    turned = _yaw_quaternion_product(displacement[..., 2], scene.quaternions)
+    displacement = displacement.index_put((s, k), torch.cat((state.xy, state.yaw[:, None]), -1))
+    positions, quaternions = _displaced(scene, displacement)
     return RepulsionResult(
-        positions=torch.where(moved[..., None], shifted, scene.positions),
-        quaternions=torch.where(moved[..., None], turned, scene.quaternions),
+        positions=positions,
+        quaternions=quaternions,
         displacement=displacement,
         iterations=state.iterations,
         converged=state.converged,

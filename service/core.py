@@ -345,7 +345,7 @@ class ModelCore:
     def repulse(self, requests: Sequence[RepulseRequest]) -> list[RepulseResponse]:
         """Repulsion of every request's scene in one pipeline call (one padded SceneBatch)."""
         scene = wire_scene([r.objects for r in requests])
-        step = self.gt.repulse(scene)
+        step = self.gt.repulse(scene, self._tolerance(requests))
         counts = [len(r.objects) for r in requests]
         poses = _wire_poses(step.repulsed.positions, step.repulsed.quaternions, counts)
         before = _wire_stats(step.penetration_before, counts)
@@ -371,6 +371,14 @@ class ModelCore:
         ]
 
     # ------------------------------------------------------------- predict, recognize
+
+    def _tolerance(
+        self, requests: Sequence[PredictRequest | RolloutRequest | RepulseRequest]
+    ) -> Tensor:
+        """(B,) each request's repulsion tolerance, metres (the setting where it names none)."""
+        default = self.repulsion_config.tolerance
+        values = [default if r.tolerance is None else r.tolerance for r in requests]
+        return torch.tensor(values, dtype=DTYPE)
 
     def _table(self, request: PredictRequest | RolloutRequest | RecognizeRequest) -> float:
         return self.table_z if request.table_z is None else request.table_z
@@ -460,6 +468,7 @@ class ModelCore:
             scene, start, direction,
             torch.tensor([self._table(requests[i]) for i in ok], dtype=DTYPE),
             torch.tensor([requests[i].repulsion for i in ok]), check_overlap=True,
+            tolerance=self._tolerance([requests[i] for i in ok]),
         )  # fmt: skip
         answers, infos = _predicted_objects(step, echo)
         assert step.overlapping_before is not None
@@ -491,7 +500,7 @@ class ModelCore:
             torch.tensor([self._table(requests[i]) for i in ok], dtype=DTYPE),
             torch.tensor([requests[i].repulsion for i in ok]),
             push_counts=torch.tensor([len(requests[i].pushes) for i in ok]),
-            check_overlap=True,
+            check_overlap=True, tolerance=self._tolerance([requests[i] for i in ok]),
         )  # fmt: skip
         answers: dict[int, list[RolloutStep]] = {i: [] for i in ok}
         current = dict(zip(ok, echo, strict=True))

@@ -8,7 +8,7 @@ R path). Without a folder, the bundled models in ``sqpd/models/weights`` are use
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from sqpd.client.schema import ModelInfo
@@ -113,8 +113,7 @@ def find_models(models_dir: Path | None, repulsion: RepulsionConfig) -> LoadedMo
     else:
         loaded.missing["dynamics"] = f"no dynamics.json/.safetensors in {folder}"
     if (folder / "repulsion.json").exists():
-        learned = load_repulsion_config(folder / "repulsion")
-        loaded.repulsion = replace(repulsion, balance=learned.balance)
+        loaded.repulsion = load_repulsion_config(folder / "repulsion", repulsion)
     if (folder / "segmentation.json").exists() and (folder / "recognition.json").exists():
         loaded.segmentation = load_segmentation(folder / "segmentation")
         loaded.recognition = load_recognition(folder / "recognition")

@@ -24,7 +24,7 @@ def test_loop_transcription_matches_repulse(objects: int, index: int) -> None:
         4, SceneSpec(min_objects=objects, max_objects=objects), seed=7, dtype=torch.float64
     )
     scene = batch.select(slice(index, index + 1))
-    config = RepulsionConfig(voxel_size=0.01)
+    config = RepulsionConfig(voxel_size=0.01, stopping="voxel", tolerance=0.005)
     ours = repulse(scene, config)
     loop = algorithm1_loop(scene, config)
     assert int(ours.iterations[0]) == loop.iterations
@@ -37,7 +37,7 @@ def test_loop_transcription_matches_repulse(objects: int, index: int) -> None:
 def test_loop_transcription_matches_repulse_float32_with_steps() -> None:
     batch = random_scenes(7, SceneSpec(min_objects=3, max_objects=3), seed=3)
     scene = batch.select(slice(6, 7))
-    config = RepulsionConfig(voxel_size=0.01, tolerance=0.002)
+    config = RepulsionConfig(voxel_size=0.01, stopping="voxel", tolerance=0.002)
     ours = repulse(scene, config)
     loop = algorithm1_loop(scene, config)
     assert loop.iterations >= 3  # a scene that takes several steps

@@ -10,6 +10,7 @@ import torch
 from sqpd.models.columns import potential_and_planar_gradient
 from sqpd.models.penetration import Distance, measure_penetration, penetration_potential
 from sqpd.models.poses import quaternion_to_matrix, yaw_from_quaternion
+from sqpd.models.refinement import surface_depth
 from sqpd.models.repulsion import Repulsion, RepulsionConfig, _yaw_quaternion_product, repulse
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
@@ -24,8 +25,11 @@ def penetrating() -> SceneBatch:
     return random_scenes(200, SceneSpec(min_objects=2, max_objects=8), seed=11)
 
 
-def test_random_penetrating_scenes_separate_within_the_cap(penetrating: SceneBatch) -> None:
-    config = RepulsionConfig()
+def test_the_voxel_rule_separates_random_penetrating_scenes_within_the_cap(
+    penetrating: SceneBatch,
+) -> None:
+    """The thesis's rule: the deepest voxel centre within 5 mm."""
+    config = RepulsionConfig(stopping="voxel", tolerance=0.005)
     before = measure_penetration(penetrating, config.voxel_size)
     assert (before.scene_max_depth() > config.tolerance).float().mean() > 0.9
     result = repulse(penetrating, config)
@@ -43,6 +47,23 @@ def test_random_penetrating_scenes_separate_within_the_cap(penetrating: SceneBat
     assert ratio_after < 0.25 * ratio_before
     # Height and tilt are kept: only x, y and yaw change.
     assert torch.equal(result.positions[..., 2], penetrating.positions[..., 2])
+
+
+def test_the_surface_rule_leaves_no_overlap_deeper_than_the_tolerance(
+    penetrating: SceneBatch,
+) -> None:
+    """The default: the voxel loop, then separation on the surfaces to 1 mm."""
+    config = RepulsionConfig()
+    scenes = penetrating.select(slice(0, 8))
+    result = repulse(scenes, config)
+    assert bool(result.converged.all())
+    assert (result.iterations <= config.max_iterations + config.refine_iterations).all()
+    after = scenes.with_poses(result.positions, result.quaternions)
+    assert torch.allclose(surface_depth(after), result.max_depth, atol=1e-6)
+    assert float(result.max_depth.max()) <= config.tolerance
+    # Checked independently of the samples, on 1 mm voxels.
+    assert float(measure_penetration(after, 0.001).scene_max_depth().max()) <= 0.001 + 1e-6
+    assert torch.equal(result.positions[..., 2], scenes.positions[..., 2])
 
 
 def test_non_penetrating_scenes_are_returned_bit_identical() -> None:
@@ -72,17 +93,18 @@ def test_objects_that_penetrate_nothing_stay_exactly_where_they_were() -> None:
 
 
 def test_permuting_objects_permutes_the_result(penetrating: SceneBatch) -> None:
-    scenes = penetrating.select(slice(0, 40))
+    # float64: object order changes summation order, which float32 rounding would amplify.
+    scenes = penetrating.select(slice(0, 40)).to(torch.float64)
     permutation = torch.tensor([5, 2, 7, 0, 1, 6, 3, 4])
     direct = repulse(scenes)
     permuted = repulse(scenes.permute_objects(permutation))
     mask = scenes.mask[:, permutation]
     assert torch.equal(direct.iterations, permuted.iterations)
     assert torch.allclose(
-        direct.positions[:, permutation][mask], permuted.positions[mask], atol=1e-6
+        direct.positions[:, permutation][mask], permuted.positions[mask], atol=1e-9
     )
     assert torch.allclose(
-        direct.quaternions[:, permutation][mask], permuted.quaternions[mask], atol=1e-6
+        direct.quaternions[:, permutation][mask], permuted.quaternions[mask], atol=1e-9
     )
 
 
@@ -142,7 +164,7 @@ def test_iteration_cap_is_reported_as_not_converged() -> None:
     scene = random_scenes(
         8, SceneSpec(min_objects=4, max_objects=4, penetration=(0.02, 0.03)), seed=4
     )
-    result = repulse(scene, RepulsionConfig(max_iterations=1))
+    result = repulse(scene, RepulsionConfig(max_iterations=1, stopping="voxel", tolerance=0.005))
     assert (result.iterations <= 1).all()
     assert not result.converged.all()
     assert (result.max_depth[~result.converged] > 0.005).all()
@@ -156,6 +178,7 @@ def test_result_is_differentiable_in_balance() -> None:
     ])  # fmt: skip
     config = RepulsionConfig(
         voxel_size=0.01,
+        stopping="voxel",
         tolerance=0.0,
         max_iterations=3,
         max_translation_step=None,
@@ -254,7 +277,7 @@ def test_fast_path_matches_the_autograd_path(tilt: float) -> None:
     scene = random_scenes(10, SceneSpec(min_objects=2, max_objects=5), seed=8, dtype=F64)
     if tilt:
         scene = _tilted(scene, tilt, seed=2)
-    config = RepulsionConfig(voxel_size=0.01)
+    config = RepulsionConfig(voxel_size=0.01, stopping="voxel")
     fast = repulse(scene, config)
     slow = repulse(scene, config, differentiable=True)
     assert torch.equal(fast.iterations, slow.iterations)
