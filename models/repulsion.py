@@ -172,8 +172,9 @@ def repulse(
         differentiable: keep the graph of every step so that the result is differentiable in
             ``balance`` (and in the input poses). Costs second derivatives; for training. Runs
             the voxel loop only (to ``coarse_tolerance`` when ``stopping="surface"``).
-            Otherwise ∇V comes in closed form (:func:`~sqpd.models.columns.planar_gradient`)
-            from voxels culled column by column, with the same result up to float rounding.
+            Otherwise ∇V comes in closed form from voxels culled column by column, with the
+            same result up to float rounding: compiled (:mod:`sqpd.models.repulsion_kernel`)
+            when every object is upright, else in torch (:mod:`sqpd.models.columns`).
         tolerance: (B,) each scene's tolerance, metres, instead of ``config.tolerance``.
 
     Returns:
@@ -195,7 +196,12 @@ def repulse(
     if differentiable:
         return _repulse_autograd(scene, cfg, beta, coarse)
     with torch.no_grad():
-        voxel_stage = _repulse_analytic(scene, cfg, beta.detach(), coarse)
+        from sqpd.models.repulsion_kernel import repulse_upright  # imports this module
+
+        # The compiled loop where every object is upright (the tabletop case), else torch's.
+        voxel_stage = repulse_upright(scene, cfg, float(beta), coarse)
+        if voxel_stage is None:
+            voxel_stage = _repulse_analytic(scene, cfg, beta.detach(), coarse)
         if cfg.stopping == "voxel":
             return voxel_stage
         return _refine(scene, voxel_stage, cfg, float(beta), wanted)

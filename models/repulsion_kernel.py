@@ -1,0 +1,716 @@
+"""The repulsion loop of :func:`~sqpd.models.repulsion.repulse` as compiled scalar code (numba).
+
+The analytic torch path (``repulsion._repulse_analytic``) spends its time dispatching some 1 500
+small tensor operations per scene, not computing. For scenes whose objects are all upright
+(z-axis ±e_z, :func:`~sqpd.models.columns.upright_objects`) this module runs the same loop as
+float64 scalar loops compiled by numba: the same culls, voxels, depths, gradients and steps in the
+same order, so the result is the torch path's up to float rounding (~1e-16 m in float64).
+
+The maths (thesis §3.2, Algorithm 1). Object i (half-lengths a, exponents e1, e2) has the voxel
+columns of :func:`~sqpd.models.geometry.voxel_columns`: column (ix, iy) of its 2h_x × 2h_y grid is
+centred at ``x = (ix − h_x + 1/2) d``, ``y = (iy − h_y + 1/2) d`` and holds the 2n voxels
+``z = (k − n + 1/2) d``, 0 ≤ k < 2n, with ``n = ⌊a3 (1 − g^(e2/e1))^(e1/2) / d + 1/2⌋``,
+``g = |x/a1|^(2/e2) + |y/a2|^(2/e2)``. Seen from j, a voxel x of i is
+``q = R_jᵀ (R_i x + t_i − t_j)`` and contributes ``δ_p(q) d³`` to the potential
+``V = Σ_i Σ_{j≠i} Σ_k δ_p(q_ik) d³``: inside j (``log f(q) < 0``) δ_p is the normalised depth
+``min(max(0, −δ_s cos φ), min_k (a_k − |q_k|))`` or the radial depth ``max(0, −δ_s)``
+(``RepulsionConfig.distance``), outside it is 0. A step moves every object of a scene that is not
+yet separated by ``t_xy ← t_xy − clip((1 + β) ε ∇_t V)``, ``θ ← θ − clip((1 − β) ε ∇_θ V)``
+(``clip``: scale down to the step cap), with ∂δ_p/∂q of
+:func:`~sqpd.models.columns.voxel_depth_gradient` turned into ∂/∂(x, y, θ) as
+:func:`~sqpd.models.columns.planar_gradient` does, until the scene's deepest voxel depth is at
+most its tolerance or ``max_iterations`` steps were taken. (This is the voxel stage of
+:func:`~sqpd.models.repulsion.repulse`; a surface stage may follow it there.)
+
+The loop of one scene (scenes are independent, so a batch runs in parallel over scenes)::
+
+    lay out the columns (n of every column) of the scene's objects
+    for step in 0 … max_iterations:
+        R_m = R_z(θ_m) R0_m, t_m = t0_m + (x_m, y_m, 0) for every object m
+        for every ordered pair (i, j), i ≠ j, with ‖t_i − t_j‖ < ‖a_i‖ + ‖a_j‖:
+            for every column of i centred in the bounding rectangle (in i's frame) of j's
+                    inflated footprint (the cull of columns.upright_candidates):
+                cut the column to the z-interval inside j's inflated shape at its (x, y)
+                for every voxel q of the cut: δ_p(q), and where δ_p > 0, g = ∂δ_p/∂q
+            Σ (g, q × g) over the pair's voxels → the pair's ∂/∂(x, y, θ) of i and of j
+        deepest = max δ_p; stop if deepest ≤ tolerance_b (converged) or step = max_iterations
+        take every object's capped step; iterations += 1
+
+The arithmetic mirrors the torch code it replaces (``columns.upright_candidates``,
+``candidate_points``, ``voxel_depths``, ``voxel_depth_gradient``, ``planar_gradient``,
+``geometry._column_layout``, ``repulsion._LoopState``) operation by operation, so the two differ
+only where libm and torch round a transcendental differently. The per-column terms of δ_p that
+depend on q_x, q_y alone are computed once per column, not per voxel.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar, cast
+
+import numba
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor
+
+# A module import, not `from … import`: repulsion.py may import this module while it is itself
+# being imported; the names are looked up only when a function runs.
+import sqpd.models.repulsion as _repulsion
+from sqpd.models.columns import (
+    _A,
+    _CULL_SLACK,
+    _HALF_E1,
+    _LOG_A,
+    _RATIO,
+    _TWO_E1,
+    _TWO_E2,
+    ColumnObjects,
+)
+from sqpd.models.geometry import _COORD_EPS, ColumnGrid
+from sqpd.models.penetration import Distance
+from sqpd.models.scene import SceneBatch
+
+if TYPE_CHECKING:
+    from sqpd.models.repulsion import RepulsionConfig, RepulsionResult
+
+F64 = NDArray[np.float64]
+I64 = NDArray[np.int64]
+Flags = NDArray[np.bool_]
+
+#: From this many scenes on (and with more than one numba thread) a batch runs in parallel over
+#: scenes; smaller ones take the serial variant, which has no thread launch to pay.
+PARALLEL_MIN_SCENES = 16
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _jit(parallel: bool = False) -> Callable[[_F], _F]:
+    """``numba.njit(cache=True)``, typed so that mypy keeps the decorated function's signature."""
+    # A numba Dispatcher is called like the function it compiles.
+    return cast(Callable[[_F], _F], numba.njit(cache=True, parallel=parallel))
+
+
+class _Objects(NamedTuple):
+    """The M real objects of B scenes of N slots, packed in slot order, with C columns in all.
+
+    Attributes:
+        object_of: (B, N) packed object of each slot, −1 for padding.
+        sizes: (M, 3) half-lengths a, metres. exponents: (M, 2) e1, e2.
+        frame0: (M, 3, 3) input rotations. origin0: (M, 3) input positions, metres.
+        radius: (M,) bounding-sphere radii ‖a‖, metres.
+        shape: (M, 10) a, log a, 2/e1, 2/e2, e2/e1, e1/2 (``columns._shape_table``).
+        reach: (M, 3) half-lengths inflated by the cull slack, metres.
+        half: (M, 2) (h_x, h_y) of the column grid. first: (M,) first column of each object.
+        layers: (C,) n of every column (0: the column misses the shape); the kernel fills it.
+    """
+
+    object_of: I64
+    sizes: F64
+    exponents: F64
+    frame0: F64
+    origin0: F64
+    radius: F64
+    shape: F64
+    reach: F64
+    half: I64
+    first: I64
+    layers: I64
+
+
+class _Settings(NamedTuple):
+    """The loop's settings: d (metres), the depth measure, each scene's tolerance (B,) (metres),
+    d³, the step rates (1 ± β) ε, the translation and yaw caps (≤ 0 for none) and the iteration
+    cap."""
+
+    voxel_size: float
+    normalized: bool
+    tolerance: F64
+    volume: float
+    rate_xy: float
+    rate_yaw: float
+    cap_xy: float
+    cap_yaw: float
+    max_iterations: int
+
+
+class _Loop(NamedTuple):
+    """What the loop writes. Scratch: frame (M, 3, 3), origin (M, 3) the current poses and
+    gradient (M, 3) Σ ∂δ_p/∂(x, y, θ). Results: xy (M, 2) and yaw (M,) offsets (metres,
+    radians), and per scene (B,) iterations, converged, depth and initial_depth (metres)."""
+
+    frame: F64
+    origin: F64
+    gradient: F64
+    xy: F64
+    yaw: F64
+    iterations: I64
+    converged: Flags
+    depth: F64
+    initial_depth: F64
+
+
+@_jit()
+def _logaddexp(a: float, b: float) -> float:
+    """log(eᵃ + eᵇ), as torch.logaddexp computes it."""
+    if math.isinf(a) and a == b:
+        return a
+    return max(a, b) + math.log1p(math.exp(-abs(a - b)))
+
+
+@_jit()
+def _sign(x: float) -> float:
+    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
+
+
+@_jit()
+def _pack_objects(
+    sizes: F64,
+    exponents: F64,
+    quaternions: F64,
+    voxel_size: float,
+    frame0: F64,
+    radius: F64,
+    shape: F64,
+    reach: F64,
+    half: I64,
+) -> bool:
+    """Fill the per-object constants of :class:`_Objects` from (M, 3) sizes, (M, 2) exponents
+    and (M, 4) quaternions (x, y, z, w); True when every object is upright
+    (``columns.upright_objects``: R[0:2, 2] = R[2, 0:2] = 0 exactly)."""
+    upright = True
+    for m in range(sizes.shape[0]):
+        q = quaternions[m]
+        norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        x, y, z, w = q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm
+        xx, yy, zz = x * x, y * y, z * z
+        xy, xz, yz, xw, yw, zw = x * y, x * z, y * z, x * w, y * w, z * w
+        r = frame0[m]  # poses.quaternion_to_matrix
+        r[0, 0], r[0, 1], r[0, 2] = 1 - 2 * (yy + zz), 2 * (xy - zw), 2 * (xz + yw)
+        r[1, 0], r[1, 1], r[1, 2] = 2 * (xy + zw), 1 - 2 * (xx + zz), 2 * (yz - xw)
+        r[2, 0], r[2, 1], r[2, 2] = 2 * (xz - yw), 2 * (yz + xw), 1 - 2 * (xx + yy)
+        upright = upright and r[0, 2] == 0 and r[1, 2] == 0 and r[2, 0] == 0 and r[2, 1] == 0
+        a, e1, e2 = sizes[m], exponents[m, 0], exponents[m, 1]
+        radius[m] = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        for k in range(3):
+            shape[m, _A + k] = a[k]
+            shape[m, _LOG_A + k] = math.log(a[k])
+            reach[m, k] = a[k] * (1 + 2 * _CULL_SLACK) + _CULL_SLACK * voxel_size
+        shape[m, _TWO_E1], shape[m, _TWO_E2] = 2.0 / e1, 2.0 / e2
+        shape[m, _RATIO], shape[m, _HALF_E1] = e2 / e1, 0.5 * e1
+        for k in range(2):
+            half[m, k] = max(int(np.ceil(a[k] / voxel_size)), 1)
+    return upright
+
+
+@_jit()
+def _lay_out(m: int, objects: _Objects, d: float) -> None:
+    """The layers n of object m's columns, as ``geometry._column_layout`` computes them.
+
+    A shape too thin to hold a voxel centre (every n = 0) keeps one layer in the columns inside
+    it, or in its innermost column if none is, so that every object has voxels.
+    """
+    hx, hy = objects.half[m, 0], objects.half[m, 1]
+    shape = objects.shape[m]
+    two_e2, ratio, half_e1 = shape[_TWO_E2], shape[_RATIO], shape[_HALF_E1]
+    # log|x/a1|^(2/e2) of each row and log|y/a2|^(2/e2) of each column of the grid.
+    scaled_x = np.empty(2 * hx)
+    scaled_y = np.empty(2 * hy)
+    for ix in range(2 * hx):
+        scaled_x[ix] = two_e2 * (math.log(abs((ix - hx + 0.5) * d)) - shape[_LOG_A])
+    for iy in range(2 * hy):
+        scaled_y[iy] = two_e2 * (math.log(abs((iy - hy + 0.5) * d)) - shape[_LOG_A + 1])
+    layers = objects.layers
+    c = objects.first[m]
+    total = 0
+    innermost = math.inf
+    for ix in range(2 * hx):
+        for iy in range(2 * hy):
+            radial = math.exp(ratio * _logaddexp(scaled_x[ix], scaled_y[iy]))
+            z_max = shape[_A + 2] * max(1 - radial, 0.0) ** half_e1
+            layers[c] = int(np.floor(z_max / d + 0.5))
+            total += layers[c]
+            innermost = min(innermost, radial)
+            c += 1
+    if total > 0:
+        return
+    c = objects.first[m]
+    for ix in range(2 * hx):
+        for iy in range(2 * hy):
+            radial = math.exp(ratio * _logaddexp(scaled_x[ix], scaled_y[iy]))
+            if radial < 1 or radial <= innermost:
+                layers[c] = 1
+            c += 1
+
+
+@_jit()
+def _pair(
+    i: int,
+    j: int,
+    frame: F64,
+    origin: F64,
+    objects: _Objects,
+    d: float,
+    normalized: bool,
+    sums: F64,
+) -> float:
+    """The voxels of i inside j: returns their deepest δ_p (metres) and writes Σ (g, q × g),
+    g = ∂δ_p/∂q, over them into ``sums`` (6,) (q in j's frame, metres).
+
+    Culls and arithmetic of ``columns.upright_candidates``, ``candidate_points``,
+    ``voxel_depths`` and ``voxel_depth_gradient``, in their order.
+    """
+    for k in range(6):
+        sums[k] = 0.0
+    deepest = 0.0
+    ri, rj = frame[i], frame[j]
+    shape = objects.shape[j]
+    a0, a1, a2 = shape[_A], shape[_A + 1], shape[_A + 2]
+    two_e1, two_e2 = shape[_TWO_E1], shape[_TWO_E2]
+    ratio, half_e1 = shape[_RATIO], shape[_HALF_E1]
+    reach = objects.reach[j]
+
+    # The bounding rectangle, in i's frame, of j's inflated footprint: columns ix ∈ [fx, lx] …
+    vx, vy = origin[j, 0] - origin[i, 0], origin[j, 1] - origin[i, 1]
+    centre_x = ri[0, 0] * vx + ri[1, 0] * vy
+    centre_y = ri[0, 1] * vx + ri[1, 1] * vy
+    width_x = (
+        abs(ri[0, 0] * rj[0, 0] + ri[1, 0] * rj[1, 0]) * reach[0]
+        + abs(ri[0, 0] * rj[0, 1] + ri[1, 0] * rj[1, 1]) * reach[1]
+    )
+    width_y = (
+        abs(ri[0, 1] * rj[0, 0] + ri[1, 1] * rj[1, 0]) * reach[0]
+        + abs(ri[0, 1] * rj[0, 1] + ri[1, 1] * rj[1, 1]) * reach[1]
+    )
+    hx, hy = objects.half[i, 0], objects.half[i, 1]
+    off_x, off_y = hx - 0.5, hy - 0.5
+    fx = max(np.ceil((centre_x - width_x) / d + off_x), 0.0)
+    lx = min(np.floor((centre_x + width_x) / d + off_x), 2.0 * hx - 1)
+    fy = max(np.ceil((centre_y - width_y) / d + off_y), 0.0)
+    ly = min(np.floor((centre_y + width_y) / d + off_y), 2.0 * hy - 1)
+
+    for ix in range(int(fx), int(lx) + 1):
+        for iy in range(int(fy), int(ly) + 1):
+            n = objects.layers[objects.first[i] + ix * 2 * hy + iy]
+            if n == 0:
+                continue  # the column misses i (the torch path gets an empty cut)
+            x, y = (ix - off_x) * d, (iy - off_y) * d
+            # The column's base T_j⁻¹ T_i (x, y, 0), as penetration._column_segments has it.
+            w0 = ri[0, 0] * x + ri[0, 1] * y + origin[i, 0] - origin[j, 0]
+            w1 = ri[1, 0] * x + ri[1, 1] * y + origin[i, 1] - origin[j, 1]
+            w2 = ri[2, 0] * x + ri[2, 1] * y + origin[i, 2] - origin[j, 2]
+            qx = rj[0, 0] * w0 + rj[1, 0] * w1 + rj[2, 0] * w2
+            qy = rj[0, 1] * w0 + rj[1, 1] * w1 + rj[2, 1] * w2
+            base_z = rj[0, 2] * w0 + rj[1, 2] * w1 + rj[2, 2] * w2
+            # … each cut to |z| < a3 (1 + slack − g^(e2/e1))^(e1/2) at its (x, y) in j's frame.
+            cx, cy = max(abs(qx), _COORD_EPS), max(abs(qy), _COORD_EPS)
+            sx = two_e2 * (math.log(cx) - shape[_LOG_A])
+            sy = two_e2 * (math.log(cy) - shape[_LOG_A + 1])
+            radial_xy = math.exp(ratio * _logaddexp(sx, sy))
+            height = a2 * max(1 + _CULL_SLACK - radial_xy, 0.0) ** half_e1
+            nf = float(n)
+            kf = max(np.ceil((-height - base_z) / d + (nf - 0.5)), 0.0)
+            kl = min(np.floor((height - base_z) / d + (nf - 0.5)), 2 * nf - 1)
+            if kl < kf:
+                continue
+            start = kf - nf + 0.5
+
+            # The terms of δ_p that depend on q_x, q_y only.
+            top = max(sx, sy)
+            ex, ey = math.exp(sx - top), math.exp(sy - top)
+            term_xy = ratio * (math.log(ex + ey) + top)
+            soft_x, soft_y = ex / (ex + ey), ey / (ex + ey)
+            square_xy = cx * cx + cy * cy
+            box_xy = min(a0 - abs(qx), a1 - abs(qy))
+            t0 = _sign(qx) if cx > _COORD_EPS else 0.0  # d|q|/dq where the clamp passes it
+            t1 = _sign(qy) if cy > _COORD_EPS else 0.0
+
+            for r in range(int(kl - kf) + 1):
+                qz = base_z + (start + r) * d
+                cz = max(abs(qz), _COORD_EPS)
+                term_z = two_e1 * (math.log(cz) - shape[_LOG_A + 2])
+                log_f = _logaddexp(term_xy, term_z)
+                if not log_f < 0:
+                    continue  # outside j: δ_p = 0, no gradient
+                square = square_xy + cz * cz
+                norm = math.sqrt(square)
+                surface = math.exp(0.5 * math.log(square) - half_e1 * log_f)
+                radial = norm - surface
+                weight = 1.0 / (1.0 + math.exp(-(term_xy - term_z)))
+                # ĝ = ∇_c log F, c = max(|q|, ε).
+                g0, g1, g2 = weight * soft_x / cx, weight * soft_y / cy, (1.0 - weight) / cz
+                box = max(min(box_xy, a2 - abs(qz)), 0.0)
+                cosine = 1.0 / (norm * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2))
+                depth = min(max(-(radial * cosine), 0.0), box) if normalized else max(-radial, 0.0)
+                if not depth > 0:
+                    continue
+                deepest = max(deepest, depth)
+
+                t2 = _sign(qz) if cz > _COORD_EPS else 0.0
+                # ∂δ_s/∂c = c/N (1 − 1/F) + (N/F) ĝ; surface = N/F.
+                ratio_s = 1 - surface / norm
+                dr0 = cx / norm * ratio_s + surface * g0
+                dr1 = cy / norm * ratio_s + surface * g1
+                dr2 = cz / norm * ratio_s + surface * g2
+                if normalized:
+                    # ∂(δ_s cos φ)/∂c, cos φ = 1/(N ‖ĝ‖); h = ∂(‖ĝ‖²/2)/∂ log c.
+                    gg0, gg1, gg2 = g0 * g0, g1 * g1, g2 * g2
+                    k1 = two_e1 * ((1 - weight) * (gg0 + gg1) - weight * gg2)
+                    k2 = two_e2 * (gg0 * soft_y - gg1 * soft_x)
+                    h0, h1, h2 = k1 * soft_x + k2 - gg0, k1 * soft_y + -k2 - gg1, -k1 - gg2
+                    gsum, nn = gg0 + gg1 + gg2, norm * norm
+                    gx = -t0 * (cosine * (dr0 - radial * (cx / nn + h0 / (gsum * cx))))
+                    gy = -t1 * (cosine * (dr1 - radial * (cy / nn + h1 / (gsum * cy))))
+                    gz = -t2 * (cosine * (dr2 - radial * (cz / nn + h2 / (gsum * cz))))
+                    estimate = radial * cosine
+                    if estimate <= -box:
+                        # The box cap is the depth: −sign(q_k) on its minimal axes, ties split
+                        # as autograd splits them (evenly; half to the estimate on a tie).
+                        share = 0.5 if estimate == -box else 0.0
+                        l0, l1, l2 = a0 - abs(qx), a1 - abs(qy), a2 - abs(qz)
+                        low = min(l0, l1, l2)
+                        e0 = 1.0 if l0 == low else 0.0
+                        e1 = 1.0 if l1 == low else 0.0
+                        e2 = 1.0 if l2 == low else 0.0
+                        ties = e0 + e1 + e2
+                        gx = share * gx + (1 - share) * (-_sign(qx) * e0 / ties)
+                        gy = share * gy + (1 - share) * (-_sign(qy) * e1 / ties)
+                        gz = share * gz + (1 - share) * (-_sign(qz) * e2 / ties)
+                else:
+                    gx, gy, gz = -t0 * dr0, -t1 * dr1, -t2 * dr2
+                sums[0] += gx
+                sums[1] += gy
+                sums[2] += gz
+                sums[3] += qy * gz - qz * gy
+                sums[4] += qz * gx - qx * gz
+                sums[5] += qx * gy - qy * gx
+    return deepest
+
+
+@_jit()
+def _evaluate_scene(
+    b: int, objects: _Objects, frame: F64, origin: F64, d: float, normalized: bool, gradient: F64
+) -> float:
+    """Scene b at the poses ``frame`` (M, 3, 3), ``origin`` (M, 3): returns its deepest δ_p and
+    writes Σ ∂δ_p/∂(x, y, θ) (no d³; ``planar_gradient``) into its objects' rows of
+    ``gradient`` (M, 3)."""
+    n = objects.object_of.shape[1]
+    sums = np.empty(6)
+    # Per pair: (i, j) and (∂x, ∂y, ∂θ of i, ∂θ of j), so that the objects' sums are added in
+    # planar_gradient's order: the i-parts of all pairs, then the j-parts.
+    ends = np.empty((n * n, 2), dtype=np.int64)
+    terms = np.empty((n * n, 4))
+    count = 0
+    deepest = 0.0
+    for si in range(n):
+        i = objects.object_of[b, si]
+        if i < 0:
+            continue
+        for sj in range(n):
+            j = objects.object_of[b, sj]
+            if j < 0 or sj == si:
+                continue
+            dx = origin[i, 0] - origin[j, 0]
+            dy = origin[i, 1] - origin[j, 1]
+            dz = origin[i, 2] - origin[j, 2]
+            if not math.sqrt(dx * dx + dy * dy + dz * dz) < objects.radius[i] + objects.radius[j]:
+                continue
+            deepest = max(deepest, _pair(i, j, frame, origin, objects, d, normalized, sums))
+            rj = frame[j]
+            world_x = rj[0, 0] * sums[0] + rj[0, 1] * sums[1] + rj[0, 2] * sums[2]
+            world_y = rj[1, 0] * sums[0] + rj[1, 1] * sums[1] + rj[1, 2] * sums[2]
+            turn = rj[2, 0] * sums[3] + rj[2, 1] * sums[4] + rj[2, 2] * sums[5]
+            lever_x, lever_y = origin[j, 0] - origin[i, 0], origin[j, 1] - origin[i, 1]
+            ends[count, 0], ends[count, 1] = i, j
+            terms[count, 0], terms[count, 1] = world_x, world_y
+            terms[count, 2] = turn + (lever_x * world_y - lever_y * world_x)
+            terms[count, 3] = -turn
+            count += 1
+    for s in range(n):
+        m = objects.object_of[b, s]
+        if m >= 0:
+            gradient[m, 0] = gradient[m, 1] = gradient[m, 2] = 0.0
+    for p in range(count):
+        i = ends[p, 0]
+        gradient[i, 0] += terms[p, 0]
+        gradient[i, 1] += terms[p, 1]
+        gradient[i, 2] += terms[p, 2]
+    for p in range(count):
+        j = ends[p, 1]
+        gradient[j, 0] += -terms[p, 0]
+        gradient[j, 1] += -terms[p, 1]
+        gradient[j, 2] += terms[p, 3]
+    return deepest
+
+
+@_jit()
+def _pose(m: int, objects: _Objects, xy: F64, yaw: F64, frame: F64, origin: F64) -> None:
+    """Object m's current pose: R = R_z(θ) R0 (``yaw_matrix(yaw) @ R0``), t = t0 + (x, y, 0)."""
+    c, s = math.cos(yaw[m]), math.sin(yaw[m])
+    r0 = objects.frame0[m]
+    for col in range(3):
+        frame[m, 0, col] = c * r0[0, col] + -s * r0[1, col]
+        frame[m, 1, col] = s * r0[0, col] + c * r0[1, col]
+        frame[m, 2, col] = r0[2, col]
+    origin[m, 0] = objects.origin0[m, 0] + xy[m, 0]
+    origin[m, 1] = objects.origin0[m, 1] + xy[m, 1]
+    origin[m, 2] = objects.origin0[m, 2]
+
+
+@_jit()
+def _repulse_scene(b: int, objects: _Objects, settings: _Settings, loop: _Loop) -> None:
+    """Lay out scene b's objects and run its loop (``_LoopState.check`` and ``descend``)."""
+    d = settings.voxel_size
+    slots = objects.object_of[b]
+    for m in slots:
+        if m >= 0:
+            _lay_out(m, objects, d)
+    for step in range(settings.max_iterations + 1):
+        for m in slots:
+            if m >= 0:
+                _pose(m, objects, loop.xy, loop.yaw, loop.frame, loop.origin)
+        deepest = _evaluate_scene(
+            b, objects, loop.frame, loop.origin, d, settings.normalized, loop.gradient
+        )
+        loop.depth[b] = deepest
+        if step == 0:
+            loop.initial_depth[b] = deepest
+        if deepest <= settings.tolerance[b]:
+            loop.converged[b] = True
+            return
+        if step == settings.max_iterations:
+            return
+        for m in slots:
+            if m < 0:
+                continue
+            # _clip_norm: step · cap / max(‖step‖, cap).
+            step_x = settings.rate_xy * (loop.gradient[m, 0] * settings.volume)
+            step_y = settings.rate_xy * (loop.gradient[m, 1] * settings.volume)
+            step_yaw = settings.rate_yaw * (loop.gradient[m, 2] * settings.volume)
+            if settings.cap_xy > 0:
+                cap = settings.cap_xy
+                scale = cap / max(math.sqrt(step_x * step_x + step_y * step_y), cap)
+                step_x, step_y = step_x * scale, step_y * scale
+            if settings.cap_yaw > 0:
+                step_yaw = step_yaw * (settings.cap_yaw / max(abs(step_yaw), settings.cap_yaw))
+            loop.xy[m, 0] = loop.xy[m, 0] - step_x
+            loop.xy[m, 1] = loop.xy[m, 1] - step_y
+            loop.yaw[m] = loop.yaw[m] - step_yaw
+        loop.iterations[b] += 1
+
+
+@_jit()
+def _repulse_serial(objects: _Objects, settings: _Settings, loop: _Loop) -> None:
+    """:func:`_repulse_scene` of every scene, one after the other."""
+    for b in range(objects.object_of.shape[0]):
+        _repulse_scene(b, objects, settings, loop)
+
+
+@_jit(parallel=True)
+def _repulse_parallel(objects: _Objects, settings: _Settings, loop: _Loop) -> None:
+    """:func:`_repulse_scene` of every scene, in parallel: scenes touch disjoint rows."""
+    for b in numba.prange(objects.object_of.shape[0]):
+        _repulse_scene(b, objects, settings, loop)
+
+
+@_jit()
+def _evaluate(objects: _Objects, d: float, normalized: bool, loop: _Loop) -> None:
+    """Lay out every scene and evaluate it (:func:`_evaluate_scene`) at the input poses: writes
+    ``loop.depth`` (B,) and ``loop.gradient`` (M, 3)."""
+    for b in range(objects.object_of.shape[0]):
+        for m in objects.object_of[b]:
+            if m >= 0:
+                _lay_out(m, objects, d)
+                _pose(m, objects, loop.xy, loop.yaw, loop.frame, loop.origin)
+        loop.depth[b] = _evaluate_scene(
+            b, objects, loop.frame, loop.origin, d, normalized, loop.gradient
+        )
+
+
+class _Packed(NamedTuple):
+    """A batch in the kernel's form: the objects, and each one's (M,) scene and slot."""
+
+    objects: _Objects
+    scene: I64
+    slot: I64
+
+
+def _pack(scene: SceneBatch, voxel_size: float) -> _Packed | None:
+    """The objects of a batch with at least one object, in float64; None when one is tilted."""
+    mask = scene.mask.numpy()
+    scene_of, slot_of = np.nonzero(mask)
+    m = scene_of.shape[0]
+    object_of = np.full(mask.shape, -1, dtype=np.int64)
+    object_of[scene_of, slot_of] = np.arange(m)
+
+    def packed(t: Tensor) -> F64:
+        return np.ascontiguousarray(t.detach().to(torch.float64).numpy()[scene_of, slot_of])
+
+    sizes, exponents = packed(scene.sizes), packed(scene.exponents)
+    frame0, radius = np.empty((m, 3, 3)), np.empty(m)
+    shape, reach, half = np.empty((m, 10)), np.empty((m, 3)), np.empty((m, 2), dtype=np.int64)
+    quaternions = packed(scene.quaternions)
+    if not _pack_objects(
+        sizes, exponents, quaternions, voxel_size, frame0, radius, shape, reach, half
+    ):
+        return None
+    columns = 4 * half[:, 0] * half[:, 1]
+    first = np.cumsum(columns) - columns
+    layers = np.zeros(int(columns.sum()), dtype=np.int64)
+    objects = _Objects(
+        object_of, sizes, exponents, frame0, packed(scene.positions), radius, shape, reach, half,
+        first, layers,
+    )  # fmt: skip
+    return _Packed(objects, scene_of.astype(np.int64), slot_of.astype(np.int64))
+
+
+def _new_loop(m: int, b: int) -> _Loop:
+    return _Loop(
+        frame=np.empty((m, 3, 3)),
+        origin=np.empty((m, 3)),
+        gradient=np.zeros((m, 3)),
+        xy=np.zeros((m, 2)),
+        yaw=np.zeros(m),
+        iterations=np.zeros(b, dtype=np.int64),
+        converged=np.zeros(b, dtype=np.bool_),
+        depth=np.zeros(b),
+        initial_depth=np.zeros(b),
+    )
+
+
+def _column_objects(packed: _Packed, voxel_size: float) -> ColumnObjects:
+    """The packed objects as :class:`~sqpd.models.columns.ColumnObjects` (tensors sharing the
+    kernel's arrays; ``layers`` is complete once the kernel has run on every scene)."""
+    o = packed.objects
+    t = torch.from_numpy
+    half = t(o.half)
+    valid = o.object_of >= 0
+    radius = o.radius[np.maximum(o.object_of, 0)]
+    n = o.object_of.shape[1]
+    return ColumnObjects(
+        scene=t(packed.scene),
+        slot=t(packed.slot),
+        index=t(o.object_of),
+        sizes=t(o.sizes),
+        exponents=t(o.exponents),
+        columns=ColumnGrid(half, t(o.first), t(o.layers), voxel_size),
+        shape=t(o.shape),
+        reach=t(o.reach),
+        offset=half.to(torch.float64) - 0.5,
+        top=2 * half.to(torch.float64) - 1,
+        pair_ok=t(valid[:, :, None] & valid[:, None, :] & ~np.eye(n, dtype=np.bool_)),
+        radius_sum=t(radius[:, :, None] + radius[:, None, :]),
+    )
+
+
+def repulse_upright(
+    scene: SceneBatch, config: RepulsionConfig, beta: float, tolerance: Tensor
+) -> RepulsionResult | None:
+    """The voxel loop of :func:`~sqpd.models.repulsion.repulse` without a graph
+    (``repulsion._repulse_analytic``), compiled, for upright scenes.
+
+    Args:
+        scene: B scenes of up to N objects, world frame (metres; quaternions x, y, z, w), of
+            any float dtype: the loop runs in float64, its offsets are applied to the input
+            poses in the scene's dtype.
+        config: the repulsion settings.
+        beta: β; clamped to [−0.999, 0.999] as :func:`~sqpd.models.repulsion.repulse` does.
+        tolerance: (B,) each scene's voxel rule, metres: the loop stops a scene once its
+            deepest voxel depth is at most this (``_repulse_analytic``'s ``tolerance``).
+
+    Returns:
+        What ``_repulse_analytic`` returns, up to float rounding (in float32 scenes the
+        torch path rounds to float32 at every step, this loop does not), or None when an
+        object is tilted (its z-axis is not ±e_z): the caller then takes the torch path.
+    """
+    if tuple(tolerance.shape) != (scene.num_scenes,):
+        raise ValueError(f"tolerance must have shape ({scene.num_scenes},), got {tolerance.shape}")
+    if not bool(scene.mask.any()):
+        return _nothing_to_do(scene)
+    packed = _pack(scene, config.voxel_size)
+    if packed is None:
+        return None
+    beta = min(max(float(beta), -0.999), 0.999)
+    settings = _Settings(
+        voxel_size=float(config.voxel_size),
+        normalized=config.distance == "normalized",
+        tolerance=np.ascontiguousarray(tolerance.detach().to(torch.float64).numpy()),
+        volume=float(config.voxel_size) ** 3,
+        rate_xy=(1 + beta) * config.step_weight,
+        rate_yaw=(1 - beta) * config.step_weight,
+        cap_xy=float(config.max_translation_step or -1.0),
+        cap_yaw=float(config.max_rotation_step or -1.0),
+        max_iterations=int(config.max_iterations),
+    )
+    b = scene.num_scenes
+    loop = _new_loop(packed.scene.shape[0], b)
+    if b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1:
+        _repulse_parallel(packed.objects, settings, loop)
+    else:
+        _repulse_serial(packed.objects, settings, loop)
+
+    def out(values: F64) -> Tensor:
+        return torch.from_numpy(values).to(scene.dtype)
+
+    state = _repulsion._LoopState(
+        xy=out(loop.xy),
+        yaw=out(loop.yaw),
+        active=torch.zeros(b, dtype=torch.bool),
+        iterations=torch.from_numpy(loop.iterations),
+        converged=torch.from_numpy(loop.converged),
+        depth_now=out(loop.depth),
+        initial_depth=out(loop.initial_depth),
+        tolerance=tolerance,
+    )
+    # The offsets are applied to the input poses in the scene's dtype, as the torch path does.
+    return _repulsion._result(scene, _column_objects(packed, config.voxel_size), state)
+
+
+def _nothing_to_do(scene: SceneBatch) -> RepulsionResult:
+    """The result for a batch without any object (which ``ColumnObjects`` cannot pack)."""
+    b = scene.num_scenes
+    return _repulsion.RepulsionResult(
+        positions=scene.positions,
+        quaternions=scene.quaternions,
+        displacement=scene.positions.new_zeros((*scene.mask.shape, 3)),
+        iterations=torch.zeros(b, dtype=torch.long),
+        converged=torch.ones(b, dtype=torch.bool),
+        max_depth=scene.positions.new_zeros(b),
+        initial_max_depth=scene.positions.new_zeros(b),
+    )
+
+
+class UprightEvaluation(NamedTuple):
+    """One evaluation of upright scenes by the kernel, float64.
+
+    Attributes:
+        deepest: (B,) deepest voxel depth δ_p, metres.
+        gradient: (B, N, 3) ∂V/∂(x, y, yaw) of every object (m³; m⁴ per radian), 0 for padding.
+        objects: the packed objects with the kernel's column layout.
+    """
+
+    deepest: Tensor
+    gradient: Tensor
+    objects: ColumnObjects
+
+
+def evaluate_upright(
+    scene: SceneBatch, voxel_size: float, distance: Distance = "normalized"
+) -> UprightEvaluation:
+    """The kernel's deepest depth and ∇V at the given poses, without stepping (a test hook,
+    to compare against the torch column path).
+
+    Raises:
+        ValueError: an object is tilted, or the batch holds no object.
+    """
+    packed = _pack(scene, voxel_size) if bool(scene.mask.any()) else None
+    if packed is None:
+        raise ValueError("evaluate_upright needs at least one object, and all of them upright")
+    loop = _new_loop(packed.scene.shape[0], scene.num_scenes)
+    _evaluate(packed.objects, float(voxel_size), distance == "normalized", loop)
+    out = torch.zeros((*scene.mask.shape, 3), dtype=torch.float64)
+    out[torch.from_numpy(packed.scene), torch.from_numpy(packed.slot)] = (
+        torch.from_numpy(loop.gradient) * voxel_size**3
+    )
+    return UprightEvaluation(torch.from_numpy(loop.depth), out, _column_objects(packed, voxel_size))
