@@ -37,6 +37,11 @@ COPY service ./service
 # hadolint ignore=DL3013
 RUN pip install --no-cache-dir ".[service]"
 
+# The numba kernels (repulsion, measurement) compile once, here: warming the bundled models
+# fills the cache, which the runtime user reads (it cannot write site-packages).
+ENV NUMBA_CACHE_DIR=/opt/venv/numba-cache
+RUN python -c "from sqpd.service.core import ModelCore; ModelCore.load(None).warm_up()"
+
 # -------------------------------------------------------------------------- runtime stage
 FROM ${PYTHON_IMAGE} AS runtime
 
@@ -48,6 +53,7 @@ ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     SQPD_TORCH_THREADS=1 \
+    NUMBA_CACHE_DIR=/opt/venv/numba-cache \
     MPLCONFIGDIR=/tmp/matplotlib
 
 RUN groupadd --system --gid 10001 sqpd \
