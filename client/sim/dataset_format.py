@@ -47,7 +47,7 @@ RECORD_FIELDS: dict[str, tuple[str, str, str]] = {
     "step": ("int16", "()", "index of the push within the scene's sequence"),
     "status": ("int8", "()", "push outcome, see STATUS_NAMES; only 0 (ok) is clean data"),
     "moved": ("bool", "()", "some object moved > 1 mm or turned > 1 deg"),
-    "n_objects": ("int8", "()", "objects in the scene (1..4)"),
+    "n_objects": ("int8", "()", "objects in the scene (1..O)"),
     "object_kind": ("int8", "(O,)", "0 none, 1 box, 2 cylinder"),
     "object_dims": ("float64", "(O, 3)", "box full extents / cylinder (r, r, h), m"),
     "sq_size": ("float64", "(O, 3)", "ground-truth superquadric a1..a3, m"),

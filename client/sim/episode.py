@@ -1,6 +1,7 @@
 """One scene from its seed: objects, placement, settling, clouds and a sequence of pushes.
 
-Every record (one push) holds fixed-shape arrays, objects padded to ``MAX_OBJECTS``; the keys
+Every record (one push) holds fixed-shape arrays, objects padded to the scene's ``slots`` (O:
+4, or up to 6 for scenes of more objects); the keys
 and shapes are listed in ``sqpd.client.sim.dataset_format.RECORD_FIELDS``. World frame = robot
 base frame, metres, quaternions scalar-last (x, y, z, w).
 """
@@ -35,7 +36,11 @@ from sqpd.client.sim.task import (
 )
 from sqpd.client.sim.world import Physics, PhysicsParams
 
-MAX_OBJECTS = 4
+#: The most objects a scene may have.
+MAX_OBJECTS = 6
+#: Object slots of a record unless the scene has more objects: format version 1 pads to 4, and
+#: datasets of up to 4 objects keep those bytes.
+DEFAULT_SLOTS = 4
 Record = dict[str, NDArray[np.generic]]
 
 
@@ -44,7 +49,8 @@ class SceneConfig:
     """Everything that, with a seed, determines a scene (stored in the dataset manifest).
 
     Attributes:
-        n_objects: 1..4.
+        n_objects: 1..6.
+        slots: object slots of a record (≥ n_objects); every array is padded to it.
         size_set: "known" (official training sizes) or "unknown" (validation/test sizes).
         pushes: consecutive pushes on the scene (a sequence; 1 = single-step data).
         push_distance: m; push_speed: m/s.
@@ -54,6 +60,7 @@ class SceneConfig:
     """
 
     n_objects: int
+    slots: int = DEFAULT_SLOTS
     size_set: SizeSet = "known"
     pushes: int = 1
     push_distance: float = 0.10
@@ -69,6 +76,8 @@ class SceneConfig:
     def __post_init__(self) -> None:
         if not 1 <= self.n_objects <= MAX_OBJECTS:
             raise ValueError(f"objects per scene must be in 1..{MAX_OBJECTS}, got {self.n_objects}")
+        if not self.n_objects <= self.slots <= MAX_OBJECTS:
+            raise ValueError(f"slots must be in {self.n_objects}..{MAX_OBJECTS}, got {self.slots}")
         if self.pushes < 1:
             raise ValueError(f"pushes per scene must be at least 1, got {self.pushes}")
 
@@ -106,11 +115,11 @@ def scene_rng(seed: int, split_code: int, scene_index: int) -> np.random.Generat
 
 
 class _Scan:
-    """A raw scan and the number of points seen of each object (MAX_OBJECTS,)."""
+    """A raw scan and the number of points seen of each object (slots,)."""
 
-    def __init__(self, points: NDArray[np.float64], labels: NDArray[np.int16]) -> None:
+    def __init__(self, points: NDArray[np.float64], labels: NDArray[np.int16], slots: int) -> None:
         self.points, self.labels = points, labels
-        self.visible = np.bincount(labels, minlength=MAX_OBJECTS + 1)[1 : MAX_OBJECTS + 1]
+        self.visible = np.bincount(labels, minlength=slots + 1)[1 : slots + 1]
 
 
 def _place(
@@ -131,32 +140,32 @@ def _place(
             ):
                 continue
             with cost.measure("camera"):
-                scan = _Scan(*camera.scan(physics, rng))
+                scan = _Scan(*camera.scan(physics, rng), cfg.slots)
             if np.all(scan.visible[: cfg.n_objects] >= cfg.min_visible_points):
                 return physics, scan
     raise RuntimeError("no acceptable placement found in 200 draws")
 
 
-def _pad(values: NDArray[np.float64], fill: tuple[float, ...]) -> NDArray[np.float64]:
-    out = np.tile(np.array(fill, dtype=np.float64), (MAX_OBJECTS, 1))
+def _pad(values: NDArray[np.float64], fill: tuple[float, ...], slots: int) -> NDArray[np.float64]:
+    out = np.tile(np.array(fill, dtype=np.float64), (slots, 1))
     out[: len(values)] = values.reshape(len(values), -1)
     return out
 
 
-def _object_fields(objects: list[ObjectSpec]) -> Record:
+def _object_fields(objects: list[ObjectSpec], slots: int) -> Record:
     n = len(objects)
-    kinds = np.zeros(MAX_OBJECTS, dtype=np.int8)
+    kinds = np.zeros(slots, dtype=np.int8)
     kinds[:n] = [KIND_CODES[o.kind] for o in objects]
 
     def scalar(values: list[float]) -> NDArray[np.float64]:
-        return _pad(np.array(values), (0.0,))[:, 0]
+        return _pad(np.array(values), (0.0,), slots)[:, 0]
 
     return {
         "n_objects": np.array(n, dtype=np.int8),
         "object_kind": kinds,
-        "object_dims": _pad(np.array([o.dims for o in objects]), (0.0, 0.0, 0.0)),
-        "sq_size": _pad(np.array([o.sq_size for o in objects]), (0.0, 0.0, 0.0)),
-        "sq_exponents": _pad(np.array([o.sq_exponents for o in objects]), (0.0, 0.0)),
+        "object_dims": _pad(np.array([o.dims for o in objects]), (0.0, 0.0, 0.0), slots),
+        "sq_size": _pad(np.array([o.sq_size for o in objects]), (0.0, 0.0, 0.0), slots),
+        "sq_exponents": _pad(np.array([o.sq_exponents for o in objects]), (0.0, 0.0), slots),
         "friction": scalar([o.friction for o in objects]),
         "density": scalar([o.density for o in objects]),
         "mass": scalar([o.mass for o in objects]),
@@ -178,9 +187,10 @@ def _surface(
     quat: NDArray[np.float64],
     count: int,
     rng: np.random.Generator,
+    slots: int,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    pts = np.zeros((MAX_OBJECTS, count, 3), dtype=np.float32)
-    nrm = np.zeros((MAX_OBJECTS, count, 3), dtype=np.float32)
+    pts = np.zeros((slots, count, 3), dtype=np.float32)
+    nrm = np.zeros((slots, count, 3), dtype=np.float32)
     for i, spec in enumerate(objects):
         p, n = sample_surface(spec, count, rng)
         rot = _quat_matrix(quat[i])
@@ -218,7 +228,7 @@ def simulate_scene(
     camera = _ray_camera(cfg.cameras, cfg.cloud)
     physics, scan = _place(cfg, rng, cost, camera)
     objects = physics.objects
-    common = _object_fields(objects)
+    common = _object_fields(objects, cfg.slots)
     common["scene_index"] = np.array(scene_index, dtype=np.int64)
     common["camera_intrinsics"] = np.stack([c.intrinsics.matrix() for c in cfg.cameras])
     common["camera_extrinsics"] = np.stack([c.extrinsics.matrix() for c in cfg.cameras])
@@ -226,7 +236,7 @@ def simulate_scene(
     for step in range(cfg.pushes):
         pos0, quat0 = physics.poses()
         with cost.measure("camera"):
-            surf, nrm = _surface(objects, pos0, quat0, cfg.surface_points, rng)
+            surf, nrm = _surface(objects, pos0, quat0, cfg.surface_points, rng, cfg.slots)
             before = _cloud(scan, cfg.cloud.n_points, rng, "before")
         with cost.measure("physics"):
             action = sample_push(physics, rng, cfg.push_distance, cfg.push_speed)
@@ -238,7 +248,7 @@ def simulate_scene(
         else:
             status, moved = classify(pos0, quat0, pos1, quat1)
             with cost.measure("camera"):
-                scan_after = _Scan(*camera.scan(physics, rng))
+                scan_after = _Scan(*camera.scan(physics, rng), cfg.slots)
         with cost.measure("camera"):
             after = _cloud(scan_after, cfg.cloud.n_points, rng, "after")
         rec = dict(common)
@@ -248,10 +258,10 @@ def simulate_scene(
             step=np.array(step, dtype=np.int16),
             status=np.array(int(status), dtype=np.int8),
             moved=np.array(moved),
-            positions_before=_pad(pos0, (0.0, 0.0, 0.0)),
-            quaternions_before=_pad(quat0, (0.0, 0.0, 0.0, 1.0)),
-            positions_after=_pad(pos1, (0.0, 0.0, 0.0)),
-            quaternions_after=_pad(quat1, (0.0, 0.0, 0.0, 1.0)),
+            positions_before=_pad(pos0, (0.0, 0.0, 0.0), cfg.slots),
+            quaternions_before=_pad(quat0, (0.0, 0.0, 0.0, 1.0), cfg.slots),
+            positions_after=_pad(pos1, (0.0, 0.0, 0.0), cfg.slots),
+            quaternions_after=_pad(quat1, (0.0, 0.0, 0.0, 1.0), cfg.slots),
             surface_points=surf,
             surface_normals=nrm,
         )

@@ -23,7 +23,13 @@ from tqdm import tqdm
 
 from sqpd import __version__
 from sqpd.client.sim import dataset_format as fmt
-from sqpd.client.sim.episode import MAX_OBJECTS, CostSplit, SceneConfig, simulate_scene
+from sqpd.client.sim.episode import (
+    DEFAULT_SLOTS,
+    MAX_OBJECTS,
+    CostSplit,
+    SceneConfig,
+    simulate_scene,
+)
 from sqpd.client.sim.objects import SizeSet
 
 
@@ -149,8 +155,9 @@ def make_shard(task: ShardTask) -> ShardResult:
     for i in range(task.first, task.first + task.count):
         n = task.object_counts[i % len(task.object_counts)]
         cfg = dataclasses.replace(
-            task.scene, n_objects=n, size_set=task.split.size_set, pushes=task.split.pushes
-        )
+            task.scene, n_objects=n, size_set=task.split.size_set, pushes=task.split.pushes,
+            slots=max(DEFAULT_SLOTS, *task.object_counts),
+        )  # fmt: skip
         records.extend(simulate_scene(cfg, task.seed, task.split.code, i, cost))
     with cost.measure("writing"):
         sha = fmt.write_shard(task.path, fmt.stack_records(records))

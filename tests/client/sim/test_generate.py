@@ -232,8 +232,8 @@ def test_resume_refuses_other_settings(run: Path, tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--objects", "0"], "object counts must be in 1..4"),
-        (["--objects", "2,5"], "object counts must be in 1..4"),
+        (["--objects", "0"], "object counts must be in 1..6"),
+        (["--objects", "2,7"], "object counts must be in 1..6"),
         (["--train", "-1"], "--train must be >= 0"),
         (["--test", "-5"], "--test must be >= 0"),
         (["--workers", "0"], "workers must be >= 1"),
@@ -276,3 +276,16 @@ def test_inspect_of_a_missing_dataset_fails_clearly(
 ) -> None:
     assert main(["data", "inspect", str(tmp_path)]) == 2
     assert "manifest.json not found" in capsys.readouterr().err
+
+
+def test_scenes_of_more_than_four_objects_pad_to_their_count(tmp_path: Path) -> None:
+    """Splits of up to 4 objects keep format 1's 4 slots (same bytes); 5 and 6 pad to 6."""
+
+    generate(GenerateConfig(out=tmp_path, train=0, val=0, test=2, object_counts=(5, 6),
+                            seed=3, progress=False))  # fmt: skip
+    manifest = fmt.read_manifest(tmp_path)
+    shard = fmt.read_shard(tmp_path / manifest["splits"]["test"]["shards"][0]["file"])
+    assert np.asarray(shard["sq_size"]).shape[1:] == (6, 3)
+    assert sorted(np.asarray(shard["n_objects"]).tolist()) == [5, 6]
+    labels = np.asarray(shard["labels_before"])
+    assert set(np.unique(labels[labels > 0]).tolist()) <= set(range(1, 7))
