@@ -17,7 +17,7 @@ if TYPE_CHECKING:
 #: The models bundled with the package (``models/weights``), found without importing torch.
 
 #: The sections of ``sqpd eval``, in the order they run.
-EVAL_SECTIONS = ("gt", "r", "steps", "figures")
+EVAL_SECTIONS = ("gt", "many", "r", "steps", "figures")
 
 
 def _run_eval(args: argparse.Namespace) -> int:
@@ -48,6 +48,12 @@ def _run_eval(args: argparse.Namespace) -> int:
 
         result = evaluate_gt_path(args.data, dynamics, repulsion, args.official, args.limit)
         write_report(result, out, command)
+        print(result["markdown"])
+    if "many" in sections:
+        from sqpd.models.evaluation.gt_path import evaluate_gt_path
+
+        result = evaluate_gt_path(args.many_data, dynamics, repulsion, args.official, args.limit)
+        write_report(result, out, command, key="gt_many")
         print(result["markdown"])
     if {"r", "steps", "figures"} & set(sections):
         _run_eval_models(args, sections, models, dynamics, repulsion, command, out)
@@ -122,6 +128,11 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     """Add ``eval`` to the ``sqpd`` sub-commands."""
     ev = sub.add_parser("eval", help="evaluate the models on the test split (thesis tables)")
     ev.add_argument("--data", default="data/push", help="dataset folder")
+    ev.add_argument(
+        "--many-data", default="data/many",
+        help="dataset of 5- and 6-object scenes for the 'many' section (sqpd data generate "
+        "data/many --train 0 --val 0 --test 400 --objects 5,6 --seed 0)",
+    )  # fmt: skip
     ev.add_argument("--models", default=str(BUNDLED_WEIGHTS), help="models folder")
     ev.add_argument("--dynamics", default=None, help="dynamics checkpoint (default: in --models)")
     ev.add_argument("--repulsion", default=None, help="repulsion checkpoint with the learned beta")
@@ -130,7 +141,8 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     ev.add_argument("--official", default=None, help="imported official dynamics checkpoint")
     ev.add_argument(
         "--sections", default=",".join(EVAL_SECTIONS),
-        help="comma list of gt, r (R path), steps (multi-step), figures (Figures 4.6 and 4.7)",
+        help="comma list of gt, many (5 and 6 objects), r (R path), steps (multi-step), "
+        "figures (Figures 4.6 and 4.7)",
     )  # fmt: skip
     ev.add_argument(
         "--figures", default=None, metavar="DIR",

@@ -178,12 +178,14 @@ def evaluate_gt_path(
                 min_translation_rows(predicted), test.after
             )
             timings["min_translation"] = time.perf_counter() - start
-    tables = [aggregate_by_object_count(v, counts) for v in rows.values()]
+    present = tuple(sorted(set(counts.tolist())))
+    tables = [aggregate_by_object_count(v, counts, present) for v in rows.values()]
     methods = list(rows)
     return {
         "markdown": to_markdown(tables, methods, bold_best=False),
         "json": json.loads(to_json(tables, methods)),
         "scenes": int(test.before.num_scenes),
+        "object_counts": present,
         "data_hash": dataset_hash(data),
         "dynamics": str(dynamics),
         "official": None if official is None else str(official),
@@ -194,14 +196,13 @@ def evaluate_gt_path(
     }
 
 
-def write_report(result: dict[str, Any], out_markdown: Path, command: str) -> None:
-    """Write (or replace) the GT-path section of the report (see :mod:`.report`)."""
+def write_report(result: dict[str, Any], out_markdown: Path, command: str, key: str = "gt") -> None:
+    """Write (or replace) a GT-path section (``key``) of the report (see :mod:`.report`)."""
     from sqpd.models.evaluation.report import section, write_sections
 
+    counts = result["object_counts"]
     notes = (
-        f"Test split: {result['scenes']} clean pushes with 2–4 objects, data hash "
-        f"`{result['data_hash'][:16]}`. Repulsion: `{result['repulsion']}`."
+        f"Test split: {result['scenes']} clean pushes with {counts[0]}–{counts[-1]} objects, "
+        f"data hash `{result['data_hash'][:16]}`. Repulsion: `{result['repulsion']}`."
     )
-    write_sections(
-        out_markdown, [section("gt", command, result["markdown"], result["json"], notes)]
-    )
+    write_sections(out_markdown, [section(key, command, result["markdown"], result["json"], notes)])

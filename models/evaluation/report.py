@@ -19,6 +19,7 @@ import torch
 #: Section key → heading, in report order.
 SECTIONS = {
     "gt": "GT path (Table 4.1 layout)",
+    "gt_many": "GT path on scenes of 5 and 6 objects (Table 4.1 layout)",
     "r_path": "R path by segmenter (Tables 4.2 and 4.3 layout)",
     "multistep": "Multi-step prediction (thesis §5.2.2)",
     "figures": "Figures (Figures 4.6 and 4.7 layout)",
