@@ -8,10 +8,12 @@ Run: ``python bench/repulsion.py [--quick]``. Prints Markdown tables:
 (b) throughput (scenes/s) of 4-object scenes in batches of 1, 64 and 1024 at 1 and 2 threads,
     beside the loop baseline's (it handles one scene at a time);
 (c) quality: total planar translation per scene of each method against the python-fcl lower
-    bounds, fraction separated, and the deepest exact penetration left (fcl, on the true box and
-    cylinder primitives, not voxels);
-(d) the targets (p50 ≤ 2 ms for one 4-object scene on one thread; ≥ 2000 scenes/s batched),
-    with measured / target.
+    bounds, fraction separated, and the deepest penetration left between the superquadrics
+    (1 mm voxels) and between the true boxes and cylinders (fcl), for ours (default: surface
+    stopping at 1 mm), ours with the thesis's voxel rule, the loop and MuJoCo;
+(d) the targets (p50 ≤ 2 ms for one 4-object scene on one thread; ≥ 2000 scenes/s batched;
+    superquadric depth left ≤ 1 mm at p99; Σ motion ≤ 1.3× the fcl matching bound; ≥ 3× faster
+    than MuJoCo depenetration), with measured / target.
 
 Scenes come from :func:`sqpd.models.scene_builder.random_scenes` with fixed seeds and exactly n
 objects each (penetration 2–20 mm as placed). Ours is :func:`sqpd.models.repulsion.repulse` with
@@ -48,6 +50,7 @@ from bench.baselines import (
     mujoco_depenetrate,
     planar_translation,
 )
+from sqpd.models.penetration import measure_penetration
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
@@ -57,8 +60,15 @@ VOXEL_SIZES = (0.005, 0.010)
 THREADS = (1, 2)
 TARGET_LATENCY_S = 0.002
 TARGET_THROUGHPUT = 2000.0
-#: The tolerance of the extra 'ours, tol 0.5 mm' quality rows, metres (MuJoCo's threshold).
-STRICT_TOLERANCE = 0.0005
+#: The thesis's stopping rule (deepest voxel centre within 5 mm), for the 'thesis rule' rows.
+THESIS_RULE = RepulsionConfig(stopping="voxel", tolerance=0.005)
+#: Resolution of the check of the superquadrics' remaining overlap, metres (voxel centres of
+#: every object inside every other; independent of the surface samples repulsion stops on).
+CHECK_VOXEL = 0.001
+#: The remaining-depth target, metres (p99 over scenes of 2–8 objects).
+TARGET_DEPTH = 0.001
+#: The planar-motion target: Σ‖Δxy‖ at most this multiple of the fcl matching bound.
+TARGET_MOTION = 1.3
 
 
 @dataclass(frozen=True)
@@ -164,7 +174,22 @@ class MethodRecord:
     converged: list[bool] = field(default_factory=list)
     steps: list[int] = field(default_factory=list)
     depth: list[float] = field(default_factory=list)
+    sq_depth: list[float] = field(default_factory=list)
     build: list[float] = field(default_factory=list)
+
+    def record_poses(self, scene: SceneBatch, positions: torch.Tensor, quats: torch.Tensor) -> None:
+        """The remaining overlap of ``scene`` at these (1, N, ·) poses: fcl on the true boxes
+        and cylinders, and between the superquadrics at CHECK_VOXEL."""
+        moved = scene.with_poses(positions, quats)
+        self.depth.append(fcl_max_penetration(moved))
+        self.sq_depth.append(superquadric_depth(moved))
+
+
+def superquadric_depth(scene_one: SceneBatch) -> float:
+    """Deepest penetration between the superquadrics of one scene, metres, on CHECK_VOXEL
+    voxels (float64)."""
+    report = measure_penetration(scene_one.to(torch.float64), CHECK_VOXEL)
+    return float(report.scene_max_depth()[0])
 
 
 def one_scene(batch: SceneBatch, b: int) -> SceneBatch:
@@ -187,7 +212,7 @@ def run_ours(scenes: list[SceneBatch], cfg: RepulsionConfig, repeats: int) -> Me
         record.yaw.append(float(result.displacement[0, :, 2].abs().sum()))
         record.converged.append(bool(result.converged[0]))
         record.steps.append(int(result.iterations[0]))
-        record.depth.append(fcl_max_penetration(s.with_poses(result.positions, result.quaternions)))
+        record.record_poses(s, result.positions, result.quaternions)
     return record
 
 
@@ -202,9 +227,7 @@ def run_loop(scenes: list[SceneBatch], cfg: RepulsionConfig) -> MethodRecord:
         record.yaw.append(float(result.displacement[:, 2].abs().sum()))
         record.converged.append(result.converged)
         record.steps.append(result.iterations)
-        record.depth.append(
-            fcl_max_penetration(s.with_poses(result.positions[None], result.quaternions[None]))
-        )
+        record.record_poses(s, result.positions[None], result.quaternions[None])
     return record
 
 
@@ -219,9 +242,7 @@ def run_mujoco(scenes: list[SceneBatch]) -> MethodRecord:
         record.yaw.append(float("nan"))
         record.converged.append(result.separated)
         record.steps.append(result.steps)
-        record.depth.append(
-            fcl_max_penetration(s.with_poses(result.positions[None], result.quaternions[None]))
-        )
+        record.record_poses(s, result.positions[None], result.quaternions[None])
     return record
 
 
@@ -233,11 +254,13 @@ def median_ratio(baseline: Sequence[float], ours: Sequence[float]) -> float:
 
 @dataclass
 class Bound:
-    """fcl bounds of a scene set (metres per scene): pair sum, matching bound, initial depth."""
+    """fcl bounds of a scene set (metres per scene): pair sum, matching bound, initial depth
+    (fcl and between the superquadrics)."""
 
     pair_sum: list[float]
     matching: list[float]
     initial_depth: list[float]
+    initial_sq_depth: list[float]
 
 
 def bounds(scenes: list[SceneBatch]) -> Bound:
@@ -245,6 +268,7 @@ def bounds(scenes: list[SceneBatch]) -> Bound:
         [minimum_separating_translation(s) for s in scenes],
         [matching_separation_bound(s) for s in scenes],
         [fcl_max_penetration(s) for s in scenes],
+        [superquadric_depth(s) for s in scenes],
     )
 
 
@@ -296,8 +320,8 @@ def latency_section(
                 )
                 print(f"  done: {n} objects, {1e3 * voxel:.0f} mm, {threads} thread(s)", flush=True)
         torch.set_num_threads(1)
-        strict = run_ours(scenes, RepulsionConfig(tolerance=STRICT_TOLERANCE), 1)
-        extra[n] = (mj, loop_5mm_1t, strict, bounds(scenes))
+        thesis = run_ours(scenes, THESIS_RULE, 1)
+        extra[n] = (mj, loop_5mm_1t, thesis, bounds(scenes))
     header = [
         "objects",
         "voxel mm",
@@ -396,8 +420,10 @@ def quality_rows(
         f"{np.degrees(np.mean(yaw)):.1f}" if yaw else "-",
         f"{np.mean(record.converged[:k]):.2f}",
         f"{statistics.median(record.steps[:k]):.0f}",
+        f"{1e3 * quantile(record.sq_depth[:k], 0.5):.2f}",
+        f"{1e3 * quantile(record.sq_depth[:k], 0.99):.2f}",
+        f"{1e3 * max(record.sq_depth[:k]):.2f}",
         f"{1e3 * quantile(record.depth[:k], 0.5):.2f}",
-        f"{1e3 * quantile(record.depth[:k], 0.99):.2f}",
         f"{1e3 * max(record.depth[:k]):.2f}",
     ]
 
@@ -426,22 +452,28 @@ def main() -> None:
 
     print("Running quality ...", flush=True)
     quality: list[list[str]] = []
-    strict_p50: dict[int, float] = {}
+    thesis_p50: dict[int, float] = {}
+    all_sq_depth: list[float] = []
+    motion_ratio: list[float] = []
+    speedup: dict[int, float] = {}
     for n in OBJECT_COUNTS:
-        mj, loop, strict, bound = extra[n]
+        mj, loop, thesis, bound = extra[n]
+        ours = ours_records[(n, 0.005, 1)]
+        count = len(bound.pair_sum)
         initial = MethodRecord(
-            translation=[0.0] * len(bound.pair_sum),
-            yaw=[0.0] * len(bound.pair_sum),
-            converged=[d == 0 for d in bound.initial_depth],
-            steps=[0] * len(bound.pair_sum),
-            depth=bound.initial_depth,
-        )
+            translation=[0.0] * count, yaw=[0.0] * count,
+            converged=[d == 0 for d in bound.initial_sq_depth], steps=[0] * count,
+            depth=bound.initial_depth, sq_depth=bound.initial_sq_depth,
+        )  # fmt: skip
         quality.append(quality_rows(f"{n} obj: before (input)", initial, bound))
-        quality.append(quality_rows(f"{n} obj: ours", ours_records[(n, 0.005, 1)], bound))
-        quality.append(quality_rows(f"{n} obj: loop", loop, bound))
+        quality.append(quality_rows(f"{n} obj: ours", ours, bound))
+        quality.append(quality_rows(f"{n} obj: ours, thesis rule", thesis, bound))
+        quality.append(quality_rows(f"{n} obj: loop (thesis rule)", loop, bound))
         quality.append(quality_rows(f"{n} obj: MuJoCo", mj, bound))
-        quality.append(quality_rows(f"{n} obj: ours, tol 0.5 mm", strict, bound))
-        strict_p50[n] = quantile(strict.seconds, 0.5)
+        thesis_p50[n] = quantile(thesis.seconds, 0.5)
+        all_sq_depth += ours.sq_depth
+        motion_ratio.append(float(np.mean(ours.translation)) / float(np.mean(bound.matching)))
+        speedup[n] = median_ratio(mj.seconds, ours.seconds)
     result = last
     if result is not None:
         size = max(sizes.batches)
@@ -454,19 +486,13 @@ def main() -> None:
             big.yaw.append(float(result.displacement[b, :, 2].abs().sum()))
             big.converged.append(bool(result.converged[b]))
             big.steps.append(int(result.iterations[b]))
-            big.depth.append(
-                fcl_max_penetration(
-                    s.with_poses(result.positions[b : b + 1], result.quaternions[b : b + 1])
-                )
-            )
+            big.record_poses(s, result.positions[b : b + 1], result.quaternions[b : b + 1])
         big_bound = bounds(scenes)
         initial = MethodRecord(
-            translation=[0.0] * size,
-            yaw=[0.0] * size,
-            converged=[d == 0 for d in big_bound.initial_depth],
-            steps=[0] * size,
-            depth=big_bound.initial_depth,
-        )
+            translation=[0.0] * size, yaw=[0.0] * size,
+            converged=[d == 0 for d in big_bound.initial_sq_depth], steps=[0] * size,
+            depth=big_bound.initial_depth, sq_depth=big_bound.initial_sq_depth,
+        )  # fmt: skip
         quality.append(quality_rows(f"4 obj ×{size}: before", initial, big_bound))
         quality.append(quality_rows(f"4 obj ×{size}: ours (batched)", big, big_bound))
 
@@ -491,7 +517,7 @@ def main() -> None:
         f"\n*Loop scenes/s estimated from the {len(loop_4.seconds)} 4-object latency scenes "
         f"at 5 mm, 1 thread (it handles one scene at a time: count / total time)."
     )
-    print("\n## (c) Quality (voxel 5 mm, tolerance 5 mm, 1 thread)\n")
+    print("\n## (c) Quality (voxel 5 mm, 1 thread)\n")
     print(
         table(
             [
@@ -504,8 +530,10 @@ def main() -> None:
                 "Σ|Δyaw| deg",
                 "separated",
                 "steps p50",
-                "fcl depth left p50 mm",
+                "SQ depth left p50 mm",
                 "p99",
+                "max",
+                "fcl depth left p50 mm",
                 "max",
             ],
             quality,
@@ -513,21 +541,27 @@ def main() -> None:
     )
     print(
         "\nΣ‖Δxy‖: mean over scenes of the total planar distance the object centres moved. "
-        "fcl Σpair depth: the issue's lower bound, Σ over penetrating pairs of the exact "
-        "(python-fcl, true box/cylinder) penetration depth; it is a lower bound per pair but "
-        "can exceed the true minimum when pairs share an object. fcl matching bound: the strict "
-        "lower bound (maximum-weight matching of pair depths). Both bound pure translations; "
-        "ours and the loop also turn objects (Σ|Δyaw|). 'separated': ours/loop converged "
-        "(deepest voxel depth ≤ 5 mm); MuJoCo: no object contact deeper than 0.5 mm; "
-        "'before': no fcl penetration. 'fcl depth left': deepest exact pairwise penetration "
-        "depth after the method (MuJoCo poses include its small tilts and sinking); p99 of "
-        f"{sizes.scenes} scenes is close to the max. 'ours, tol 0.5 mm': "
-        f"RepulsionConfig(tolerance=0.0005), MuJoCo's threshold, to compare like with like; "
-        f"its p50 latency (1 thread, one run per scene) is "
-        + ", ".join(f"{ms(v)} ms at {n} objects" for n, v in strict_p50.items())
+        "fcl Σpair depth: Σ over penetrating pairs of the exact (python-fcl, true box/cylinder) "
+        "penetration depth; fcl matching bound: the strict lower bound (maximum-weight matching "
+        "of pair depths). Both bound pure translations; ours and the loop also turn objects "
+        "(Σ|Δyaw|). 'separated': ours, converged by its stopping rule (default: no surface "
+        "sample deeper than 1 mm; thesis rule: deepest voxel centre ≤ 5 mm); MuJoCo: no "
+        "contact deeper than 0.5 mm. 'SQ depth left': the deepest penetration between the "
+        f"superquadrics after the method, on {1e3 * CHECK_VOXEL:.0f} mm voxels of every object "
+        "(independent of the surface samples ours stops on); 'fcl depth left': between the true "
+        "boxes and cylinders, whose edges the superquadrics (exponent 0.2) round off by a few mm, "
+        "so it stays above the SQ depth. Thesis-rule p50 latency (1 thread): "
+        + ", ".join(f"{ms(v)} ms at {n} objects" for n, v in thesis_p50.items())
         + "."
     )
     best_label = f"best of batch {', '.join(str(b) for b in sizes.batches if b > 1)}"
+    p99_depth = quantile(all_sq_depth, 0.99)
+    worst_motion = max(motion_ratio)
+    slowest = min(speedup.values())
+
+    def met(ok: bool) -> str:
+        return "yes" if ok else "no"
+
     print("\n## (d) Targets\n")
     print(
         table(
@@ -537,22 +571,39 @@ def main() -> None:
                     "p50 latency, one 4-object scene, 1 thread, 5 mm",
                     f"{1e3 * p50_single:.2f} ms",
                     "≤ 2 ms",
-                    f"{p50_single / TARGET_LATENCY_S:.1f}×",
-                    "yes" if p50_single <= TARGET_LATENCY_S else "no",
+                    f"{p50_single / TARGET_LATENCY_S:.2f}×",
+                    met(p50_single <= TARGET_LATENCY_S),
                 ],
                 [
                     f"throughput, 4-object scenes, {best_label}, 1–2 threads",
                     f"{best_batched:.0f} scenes/s",
                     "≥ 2000 scenes/s",
-                    f"{best_batched / TARGET_THROUGHPUT:.3f}×",
-                    "yes" if best_batched >= TARGET_THROUGHPUT else "no",
+                    f"{best_batched / TARGET_THROUGHPUT:.2f}×",
+                    met(best_batched >= TARGET_THROUGHPUT),
+                ],
+                [
+                    f"SQ depth left, p99 over {len(all_sq_depth)} scenes of 2–8 objects",
+                    f"{1e3 * p99_depth:.2f} mm",
+                    "≤ 1 mm",
+                    f"{p99_depth / TARGET_DEPTH:.2f}×",
+                    met(p99_depth <= TARGET_DEPTH),
+                ],
+                [
+                    "Σ‖Δxy‖ / fcl matching bound, worst object count",
+                    f"{worst_motion:.2f}",
+                    f"≤ {TARGET_MOTION}",
+                    f"{worst_motion / TARGET_MOTION:.2f}×",
+                    met(worst_motion <= TARGET_MOTION),
+                ],
+                [
+                    "MuJoCo time / ours, slowest object count (ours leaves less depth)",
+                    f"{slowest:.1f}×",
+                    "≥ 3×",
+                    f"{slowest / 3:.2f}×",
+                    met(slowest >= 3),
                 ],
             ],
         )
-    )
-    print(
-        f"\nLatency is {p50_single / TARGET_LATENCY_S:.1f}× the target; throughput is "
-        f"{TARGET_THROUGHPUT / max(best_batched, 1e-9):.1f}× short of it."
     )
     print(f"\nLoad average at end: {os.getloadavg()}; total {time.perf_counter() - started:.0f} s")
 
