@@ -55,6 +55,7 @@ from numpy.typing import NDArray
 from sqpd.client import codec
 from sqpd.client.sim.dataset_format import MANIFEST, TABLE_Z
 from sqpd.models.data import load_split_arrays
+from sqpd.models.repulsion import repulse
 from sqpd.service.loading import BUNDLED
 from sqpd.service.settings import Settings
 from tests.service.helpers import ServiceProcess, free_port, scene_objects, zenoh_session
@@ -432,6 +433,56 @@ def targets(cells: list[Cell], gt_label: str, r_missing: str | None = None) -> s
 # ------------------------------------------------------------------------------ main
 
 
+def breakdown(repeats: int = 200) -> str:
+    """Where one GT predict request's time goes inside the service, in-process on the bundled
+    models (p50 over ``repeats`` runs of each stage, one torch thread): the stages the model
+    core runs in order, and their sum."""
+    from sqpd.client.schema import PredictRequest
+    from sqpd.service.core import ModelCore, _predicted_objects, wire_scene
+
+    core = ModelCore.load(None)
+    core.warm_up()
+    request = PredictRequest.model_validate(bodies("predict")[0])
+    data = codec.encode(bodies("predict")[0], codec.MSGPACK)
+    objects = request.objects
+    assert objects is not None
+    scene = wire_scene([objects])
+    start = torch.tensor([request.push.start])
+    direction = torch.tensor([request.push.direction])
+    table0 = torch.zeros(1)
+    dynamics = core.gt.dynamics
+    assert dynamics is not None
+    step = core.gt.predict(scene, start, direction, table0, check_overlap=True)
+    predicted = step.predicted
+    repulsed = step.final
+    stages: list[tuple[str, Callable[[], object]]] = [
+        ("decode + validate (msgpack → PredictRequest)",
+         lambda: PredictRequest.model_validate(codec.decode(data, codec.MSGPACK))),
+        ("wire → SceneBatch", lambda: wire_scene([objects])),
+        ("dynamics network", lambda: dynamics.predict(scene, start, direction, table0)),
+        ("repulsion", lambda: repulse(predicted, core.repulsion_config)),
+        ("measurement (input, predicted, repulsed: one call)",
+         lambda: core.gt.measure_before_after(predicted, repulsed, scene)),
+        ("SceneBatch → wire objects", lambda: _predicted_objects(step, [objects])),
+        ("core.predict (all of the above but decoding)", lambda: core.predict([request])),
+    ]  # fmt: skip
+    rows = []
+    total = 0.0
+    for name, run in stages:
+        run()
+        times = []
+        for _ in range(repeats):
+            begin = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - begin)
+        p50 = 1e3 * statistics.median(times)
+        if not name.startswith("core.predict"):
+            total += p50
+        rows.append(f"| {name} | {fmt(p50, 3)} |")
+    rows.insert(-1, f"| sum of the stages | {fmt(total, 3)} |")
+    return "\n".join(["| stage | p50 ms |", "|---|---|", *rows])
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="short cells (under a minute)")
@@ -577,6 +628,14 @@ def main(argv: list[str] | None = None) -> int:
         )
     print("\n## Targets\n")
     print(targets(cells, gt_label, r_missing))
+    if has_model:
+        print("\n## Where a GT predict request's time goes (in-process, 1 thread)\n")
+        print(breakdown(50 if args.quick else 200))
+        print(
+            "\nThe rest of the end-to-end latency above is the transport (HTTP: uvicorn, "
+            "FastAPI, the body read; Zenoh: the session and its worker hand-off), the "
+            "micro-batcher's queue and the client."
+        )
     finished = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     print(f"\n(finished {finished}, {time.perf_counter() - began:.0f} s)")
     return 0
