@@ -402,10 +402,9 @@ class RolloutRequest(_SceneInput):
 
 
 class PenetrationStats(WireModel):
-    """How much one object penetrates the others, measured on its object-centric voxels: 5 mm
+    """How much one object penetrates the others, measured on its object-centric voxels: 2 mm
     voxels with the normalized depth by default (setting SQPD_MEASUREMENT__*), the same
-    measurement as the tables of models/EVALUATION.md. At 5 mm the ratio is a coarse count,
-    exact to about a voxel layer; set 0.002 for a finer figure at about ten times the cost."""
+    measurement as the tables of models/EVALUATION.md (within a few % of the exact ratio)."""
 
     ratio: Percent = Field(
         description="share of the object's volume inside other objects, percent (0 to 100)"

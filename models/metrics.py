@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from sqpd.models.geometry import log_implicit_function, normalized_distance
-from sqpd.models.penetration import MEASUREMENT, PenetrationMeasure
+from sqpd.models.measurement import MEASUREMENT, PenetrationMeasure
 from sqpd.models.poses import planar_split, quaternion_to_matrix
 from sqpd.models.scene import SceneBatch
 
@@ -226,7 +226,7 @@ def penetration_ratio(scene: SceneBatch, measure: PenetrationMeasure = MEASUREME
 
     For each object, the share of its object-centric voxels whose centre lies inside any other
     object of the scene; averaged over the scene's objects. The voxel-count error of the ratio
-    scales with the voxel size (see :class:`~sqpd.models.penetration.PenetrationMeasure`).
+    scales with the voxel size (see :class:`~sqpd.models.measurement.PenetrationMeasure`).
 
     Args:
         scene: the scenes (world frame, metres).

@@ -313,38 +313,6 @@ class PenetrationReport:
         return self.max_depth.amax(-1)
 
 
-@dataclass(frozen=True)
-class PenetrationMeasure:
-    """How every reported penetration figure is measured: the service's answers and the tables of
-    ``sqpd eval`` use the same one (:data:`MEASUREMENT`), so a ratio means the same everywhere.
-
-    Attributes:
-        voxel_size: voxel edge of the object-centric voxels, metres. The ratio's error grows with
-            it: within 1e-4 of the exact ratio at 1 mm, up to a third high for a 5 mm-deep
-            contact at 2 mm, more at 5 mm (a coarse, unbiased count); 5 mm is what a request can
-            afford (about 5 ms for four objects on one thread, against 57 ms at 2 mm).
-        distance: the depth measure of ``max_depth``, fixed here rather than taken from the
-            repulsion's own setting, so the figure does not change with the algorithm's choice.
-    """
-
-    voxel_size: float = 0.005
-    distance: Distance = "normalized"
-
-    def __post_init__(self) -> None:
-        if not self.voxel_size > 0:
-            raise ValueError(f"voxel_size must be positive, got {self.voxel_size}")
-        if self.distance not in ("radial", "normalized"):
-            raise ValueError(f"distance must be 'radial' or 'normalized', got {self.distance!r}")
-
-    def __call__(self, scene: SceneBatch) -> PenetrationReport:
-        """The per-object report of ``scene`` (:func:`measure_penetration`)."""
-        return measure_penetration(scene, self.voxel_size, self.distance)
-
-
-#: The measurement of every reported penetration ratio and depth (service and evaluation).
-MEASUREMENT = PenetrationMeasure()
-
-
 def measure_penetration(
     scene: SceneBatch, voxel_size: float, distance: Distance = "normalized"
 ) -> PenetrationReport:

@@ -6,7 +6,7 @@ Frames: world (robot base) frame, metres, quaternions (x, y, z, w); ``table_z`` 
 top's height.
 
 - :class:`GTPipeline`: given objects → (dynamics network →) repulsion where asked → the
-  penetration figures (:data:`~sqpd.models.penetration.MEASUREMENT`), for one push
+  penetration figures (:data:`~sqpd.models.measurement.MEASUREMENT`), for one push
   (:meth:`~GTPipeline.predict`), for chained pushes with ragged counts
   (:meth:`~GTPipeline.rollout`) and for repulsion alone (:meth:`~GTPipeline.repulse`).
 - :class:`RPipeline`: scene clouds → segmentation → recognition → the recognised objects, then
@@ -23,9 +23,10 @@ import torch
 from torch import Tensor, nn
 
 from sqpd.client.schema import EXPONENT_MAX, EXPONENT_MIN
+from sqpd.models.measurement import MEASUREMENT, PenetrationMeasure
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
-from sqpd.models.penetration import MEASUREMENT, PenetrationMeasure, PenetrationReport
+from sqpd.models.penetration import PenetrationReport
 from sqpd.models.poses import yaw_from_quaternion
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.scene import SceneBatch, SceneObjects

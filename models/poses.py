@@ -180,3 +180,22 @@ def transform_points(rotation: Tensor, position: Tensor, points: Tensor) -> Tens
 def inverse_transform_points(rotation: Tensor, position: Tensor, points: Tensor) -> Tensor:
     """Map world points into an object frame: ``Rᵀ (x − p)``. Shapes as :func:`transform_points`."""
     return (points - position.unsqueeze(-2)) @ rotation
+
+
+def clip_norm(step: Tensor, limit: float | None) -> Tensor:
+    """``step`` (..., k) scaled so that its norm is at most ``limit`` (unchanged when None)."""
+    if limit is None:
+        return step
+    norm = step.norm(dim=-1, keepdim=True)
+    clipped: Tensor = step * (limit / norm.clamp_min(limit))
+    return clipped
+
+
+def yaw_quaternion_product(yaw: Tensor, q: Tensor) -> Tensor:
+    """q_z(yaw) ⊗ q for (...) yaw (radians) and (..., 4) quaternions (x, y, z, w): the rotation
+    about world z applied after q."""
+    half = 0.5 * yaw
+    c, s = torch.cos(half), torch.sin(half)
+    x, y, z, w = q.unbind(-1)
+    # Hamilton product with (0, 0, s, c).
+    return torch.stack((c * x - s * y, c * y + s * x, c * z + s * w, c * w - s * z), dim=-1)

@@ -36,7 +36,7 @@ from torch import Tensor
 from sqpd.models.columns import _expand, _shape_table, voxel_depth_gradient, voxel_depths
 from sqpd.models.geometry import log_implicit_function
 from sqpd.models.penetration import Distance
-from sqpd.models.poses import quaternion_to_matrix, yaw_matrix
+from sqpd.models.poses import clip_norm, quaternion_to_matrix, yaw_matrix
 from sqpd.models.scene import SceneBatch
 
 #: Default distance between surface samples, metres: the deepest point of a box-like contact
@@ -315,17 +315,9 @@ def separate(
         delta = -0.5 * torch.linalg.solve(h, (gradient * scale)[:, :, None])[:, :, 0] * scale
         moving = active[scene_of] & (hessian.diagonal(dim1=1, dim2=2).sum(-1) > 0)
         delta = torch.where(moving[:, None], delta, torch.zeros((), dtype=dtype))
-        xy = xy + _cap(delta[:, :2], max_translation_step)
-        yaw = yaw + _cap(delta[:, 2:], max_rotation_step)[:, 0]
+        xy = xy + clip_norm(delta[:, :2], max_translation_step)
+        yaw = yaw + clip_norm(delta[:, 2:], max_rotation_step)[:, 0]
     return Separation(xy, yaw, steps, depth <= tolerance, depth, initial)
-
-
-def _cap(step: Tensor, limit: float | None) -> Tensor:
-    if limit is None:
-        return step
-    norm = step.norm(dim=-1, keepdim=True)
-    capped: Tensor = step * (limit / norm.clamp_min(limit))
-    return capped
 
 
 def surface_depth(

@@ -57,7 +57,7 @@ from torch import Tensor
 
 # A module import, not `from … import`: repulsion.py may import this module while it is itself
 # being imported; the names are looked up only when a function runs.
-import sqpd.models.repulsion as _repulsion
+import sqpd.models.repulsion_loop as _repulsion
 from sqpd.models.columns import (
     _A,
     _CULL_SLACK,
@@ -73,7 +73,7 @@ from sqpd.models.penetration import Distance
 from sqpd.models.scene import SceneBatch
 
 if TYPE_CHECKING:
-    from sqpd.models.repulsion import RepulsionConfig, RepulsionResult
+    from sqpd.models.repulsion_loop import RepulsionConfig, RepulsionResult
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]

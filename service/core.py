@@ -51,9 +51,10 @@ from sqpd.client.schema import (
     Shape,
     Timing,
 )
+from sqpd.models.measurement import MEASUREMENT, PenetrationMeasure
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
-from sqpd.models.penetration import MEASUREMENT, PenetrationMeasure, PenetrationReport
+from sqpd.models.penetration import PenetrationReport
 from sqpd.models.pipeline import GTPipeline, GTPrediction, PushDynamics, RPipeline, pad_clouds
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch, SceneObjects

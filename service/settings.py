@@ -20,7 +20,7 @@ from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from sqpd.client.schema import MAX_OBJECTS, MAX_POINTS, MAX_PUSHES, SegmenterName
-from sqpd.models.penetration import PenetrationMeasure
+from sqpd.models.measurement import PenetrationMeasure
 from sqpd.models.repulsion import RepulsionConfig
 
 
@@ -82,7 +82,7 @@ class Settings(BaseSettings):
     measurement: PenetrationMeasure = Field(
         default_factory=PenetrationMeasure,
         description="how reported penetration figures are measured "
-        "(sqpd.models.penetration.PenetrationMeasure: voxel_size, distance); the default is "
+        "(sqpd.models.measurement.PenetrationMeasure: voxel_size, distance); the default is "
         "the one sqpd eval uses",
     )
     segmenter: SegmenterName = Field(

@@ -6,7 +6,7 @@ depenetration or minimum-translation separation (python-fcl) instead of repulsio
 the imported official network without and with repulsion; and, for scale, "no motion" (every
 object left where it was). Metrics: position error (cm, xy), orientation error (degrees, modulo
 each box's symmetry, over boxes) and penetration ratio (%, measured by
-:data:`~sqpd.models.penetration.MEASUREMENT`). Writes Markdown and JSON.
+:data:`~sqpd.models.measurement.MEASUREMENT`). Writes Markdown and JSON.
 """
 
 from __future__ import annotations

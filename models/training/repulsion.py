@@ -27,7 +27,7 @@ from sqpd.models.data import (
     load_split_arrays,
     scenes_from_arrays,
 )
-from sqpd.models.penetration import PenetrationMeasure
+from sqpd.models.measurement import PenetrationMeasure
 from sqpd.models.poses import yaw_from_quaternion
 from sqpd.models.repulsion import Repulsion, RepulsionConfig, repulse
 from sqpd.models.scene import SceneBatch

@@ -17,7 +17,8 @@ from torch import Tensor
 
 from sqpd.models import metrics
 from sqpd.models.geometry import normalized_distance, volume
-from sqpd.models.penetration import PenetrationMeasure, measure_penetration
+from sqpd.models.measurement import PenetrationMeasure
+from sqpd.models.penetration import measure_penetration
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 

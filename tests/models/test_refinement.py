@@ -8,8 +8,8 @@ import torch
 
 from sqpd.models.geometry import log_implicit_function
 from sqpd.models.penetration import measure_penetration
+from sqpd.models.poses import yaw_quaternion_product
 from sqpd.models.refinement import separate, surface_depth, surface_samples
-from sqpd.models.repulsion import _yaw_quaternion_product
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 
@@ -20,7 +20,7 @@ def _moved(scene: SceneBatch, xy: torch.Tensor, yaw: torch.Tensor) -> SceneBatch
     s, k, _ = scene.packed_index()
     positions, quaternions = scene.positions.clone(), scene.quaternions.clone()
     positions[s, k, :2] += xy
-    quaternions[s, k] = _yaw_quaternion_product(yaw, quaternions[s, k])
+    quaternions[s, k] = yaw_quaternion_product(yaw, quaternions[s, k])
     return scene.with_poses(positions, quaternions)
 
 

@@ -9,9 +9,9 @@ import torch
 
 from sqpd.models.columns import potential_and_planar_gradient
 from sqpd.models.penetration import Distance, measure_penetration, penetration_potential
-from sqpd.models.poses import quaternion_to_matrix, yaw_from_quaternion
+from sqpd.models.poses import quaternion_to_matrix, yaw_from_quaternion, yaw_quaternion_product
 from sqpd.models.refinement import surface_depth
-from sqpd.models.repulsion import Repulsion, RepulsionConfig, _yaw_quaternion_product, repulse
+from sqpd.models.repulsion import Repulsion, RepulsionConfig, repulse
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 from tests.models.test_penetration import BOX, CYLINDER, scene_of
@@ -261,7 +261,7 @@ def test_analytic_planar_gradient_matches_autograd(distance: Distance, tilt: flo
     yaw = torch.zeros(scene.mask.shape, dtype=F64, requires_grad=True)
     moved = scene.with_poses(
         scene.positions + torch.nn.functional.pad(xy, (0, 1)),
-        _yaw_quaternion_product(yaw, scene.quaternions),
+        yaw_quaternion_product(yaw, scene.quaternions),
     )
     dense = penetration_potential(moved, 0.005, distance)
     grad_xy, grad_yaw = torch.autograd.grad(dense.sum(), (xy, yaw))

@@ -1,0 +1,604 @@
+"""The penetration measurement of :func:`~sqpd.models.penetration.measure_penetration` as compiled
+scalar code (numba), for scenes whose objects are all upright.
+
+The torch measurement lists every (pair, voxel) entry near the other object and tests each one:
+some 40 000 entries for a 4-object scene at 2 mm, 20–60 ms on one thread. This module measures the
+same figures for upright scenes (z-axis ±e_z, :func:`~sqpd.models.columns.upright_objects`) in
+float64 scalar loops, column by column, without listing the voxels inside:
+
+- ``ratio`` (B, N): per object i, the number of its voxels (those of
+  :func:`~sqpd.models.geometry.voxelize_batch`, laid out as ``geometry._column_layout`` lays
+  them) whose centre lies inside any other object (``log f < 0``, the test of
+  :func:`~sqpd.models.penetration.inside_entries`), over its voxel count;
+- ``max_depth`` (B, N): the deepest δ_p (:func:`~sqpd.models.penetration.entry_depths`) of the
+  object's voxels inside another object, or of another object's voxels inside it.
+
+The count. Seen from j, column (ix, iy) of i is the vertical line ``q = base + z (0, 0, s)``
+(``s = ±1``: R_jᵀ R_i e_z), its voxels ``z_k = (k − n + 1/2) d``, 0 ≤ k < 2n. For a fixed
+(q_x, q_y), ``log f = logaddexp(T_xy, (2/e1) log(|q_z| / a3))`` rises with |q_z|, so the voxels
+inside j form one run of consecutive k: the ks with ``|q_z| < h``,
+``h = a3 (1 − e^T_xy)^(e1/2)`` (eq. 2.1.2 solved for z). The kernel estimates the run from h,
+then settles both ends with the exact per-voxel test (the arithmetic of ``inside_entries``):
+it walks each end until the test flips, so the run is exactly the voxels the test puts inside
+(about four tests per column whatever the column's length). The computed test can depart
+from the monotone trend only for a voxel whose ``log f`` is within a few ulps of 0; along a
+column neighbouring voxels differ in ``log f`` by about d/(2 a3) or more (1e-2 at 2 mm), so only
+the voxel at an end of the run can be such a voxel, and it is tested itself: the run is the
+per-voxel result, not an approximation of it. A voxel
+inside two objects is counted once: the runs of one column of i against its partners j are
+merged (a union of at most N − 1 intervals of k) before counting. The denominator is Σ 2n over
+the object's columns, which is ``VoxelGrid.voxel_counts()``.
+
+The culls (each keeps a superset of the voxels inside, then the test decides): pairs whose
+bounding spheres (radius ‖a‖) do not overlap are skipped (``FlatObjects.candidate_pairs``);
+a pair visits the columns of i centred in the bounding rectangle of j's inflated footprint
+(``columns.upright_candidates``); a column whose centre is outside j's box (|q_x| ≥ a1 or
+|q_y| ≥ a2) or outside j's footprint (``T_xy ≥ 0``) has no voxel inside: ``log f ≥ T_xy``.
+
+The depth. Every voxel inside has a depth, but only the deepest per object is reported, so the
+kernel keeps, per inside run, an upper bound of its voxels' depths and evaluates a run's voxels
+(:func:`voxel_depth`, the arithmetic of ``entry_depths``) only while the bound exceeds what both
+objects of the pair already have — runs in descending order of their bound. The bounds are
+rigorous: the normalised depth is capped by its box term ``min_k (a_k − |q_k|)`` (exactly, the
+cap is a ``min`` in the same arithmetic); the radial depth ``‖q‖/F − ‖q‖`` by the ray's exit
+from j's box (``‖q‖ min_k a_k/|q_k| − ‖q‖``) and by its bounding sphere (``‖a‖ − ‖q‖``),
+inflated by 1e-9 relative, far above the ~1e-13 relative rounding of the surface radius. A
+voxel skipped is one whose depth cannot raise either maximum, so ``max_depth`` is the maximum
+over every voxel inside.
+
+The packing (``repulsion_kernel._pack``), the column layout, the culls and the per-voxel
+arithmetic are those of :mod:`sqpd.models.repulsion_kernel`: :func:`lay_out` is its
+``_lay_out`` computed on one quadrant of the symmetric grid (bit for bit the same layers, a
+quarter of the work), and :func:`footprint_columns`, :func:`column_base`, :func:`column_terms`,
+:func:`voxel_log_f` and :func:`voxel_depth` are its inner loop (``_pair``) factored into
+functions, operation by operation, so that both kernels can share one implementation.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import numba
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from torch import Tensor
+
+from sqpd.models.columns import _A, _HALF_E1, _LOG_A, _RATIO, _TWO_E1, _TWO_E2
+from sqpd.models.geometry import _COORD_EPS
+from sqpd.models.penetration import Distance, PenetrationReport
+from sqpd.models.repulsion_kernel import (
+    F64,
+    I64,
+    _jit,
+    _logaddexp,
+    _Objects,
+    _pack,
+)
+from sqpd.models.scene import SceneBatch
+
+#: From this many scenes on (and with more than one numba thread) a batch runs in parallel over
+#: scenes; smaller ones take the serial variant, which has no thread launch to pay.
+PARALLEL_MIN_SCENES = 16
+
+#: Relative inflation of the radial depth's bounds (the rounding of the computed surface radius
+#: is ~1e-13 relative), and an absolute one, metres.
+_BOUND_SLACK = 1e-9
+_BOUND_FLOOR = 1e-15
+
+# Columns of the float record of an inside run (see _measure_object).
+_BASE_Z, _AXIS, _TERM_XY, _SOFT_X, _SOFT_Y, _CX, _CY, _SQUARE_XY, _BOX_XY, _BOUND = range(10)
+_FLOATS = 10
+# … and of its integer record: the partner j, the run's first and last k, the column's n.
+_J, _LO, _HI, _LAYERS = range(4)
+
+
+@_jit()
+def lay_out(m: int, objects: _Objects, d: float) -> int:
+    """The layers n of object m's columns into ``objects.layers``, as ``geometry._column_layout``
+    computes them (and ``repulsion_kernel._lay_out``, bit for bit); returns the object's voxel
+    count Σ 2n.
+
+    The grid is symmetric about the object's x- and y-planes, bit for bit (the centres of
+    columns ix and 2h_x − 1 − ix are ±x exactly, and only |x| enters), so one quadrant is
+    computed and mirrored: a quarter of the transcendental calls. A shape too thin to hold a
+    voxel centre (every n = 0) keeps one layer in the columns inside it, or in its innermost
+    column if none is, so that every object has voxels.
+    """
+    hx, hy = objects.half[m, 0], objects.half[m, 1]
+    shape = objects.shape[m]
+    two_e2, ratio, half_e1 = shape[_TWO_E2], shape[_RATIO], shape[_HALF_E1]
+    # log|x/a1|^(2/e2) of the rows ix < h_x and log|y/a2|^(2/e2) of the columns iy < h_y.
+    scaled_x = np.empty(hx)
+    scaled_y = np.empty(hy)
+    for ix in range(hx):
+        scaled_x[ix] = two_e2 * (math.log(abs((ix - hx + 0.5) * d)) - shape[_LOG_A])
+    for iy in range(hy):
+        scaled_y[iy] = two_e2 * (math.log(abs((iy - hy + 0.5) * d)) - shape[_LOG_A + 1])
+    layers = objects.layers
+    first = objects.first[m]
+    ny = 2 * hy
+    total = 0
+    innermost = math.inf
+    for ix in range(hx):
+        low, high = first + ix * ny, first + (2 * hx - 1 - ix) * ny
+        for iy in range(hy):
+            radial = math.exp(ratio * _logaddexp(scaled_x[ix], scaled_y[iy]))
+            z_max = shape[_A + 2] * max(1 - radial, 0.0) ** half_e1
+            n = int(np.floor(z_max / d + 0.5))
+            mirror = ny - 1 - iy
+            layers[low + iy] = layers[low + mirror] = n
+            layers[high + iy] = layers[high + mirror] = n
+            total += n
+            innermost = min(innermost, radial)
+    if total > 0:
+        return 8 * total
+    for ix in range(hx):
+        low, high = first + ix * ny, first + (2 * hx - 1 - ix) * ny
+        for iy in range(hy):
+            radial = math.exp(ratio * _logaddexp(scaled_x[ix], scaled_y[iy]))
+            if radial < 1 or radial <= innermost:
+                mirror = ny - 1 - iy
+                layers[low + iy] = layers[low + mirror] = 1
+                layers[high + iy] = layers[high + mirror] = 1
+                total += 1
+    return 8 * total
+
+
+@_jit()
+def footprint_columns(
+    ri: F64, rj: F64, vx: float, vy: float, reach: F64, hx: int, hy: int, d: float
+) -> tuple[int, int, int, int]:
+    """The columns of i centred in the bounding rectangle, in i's frame, of j's inflated
+    footprint (the cull of ``columns.upright_candidates``): ix ∈ [fx, lx], iy ∈ [fy, ly].
+
+    Args:
+        ri, rj: (3, 3) rotations of i and j. vx, vy: t_j − t_i in the world's xy, metres.
+        reach: (3,) j's inflated half-lengths, metres. hx, hy: i's column half-counts.
+        d: the voxel edge, metres.
+
+    Returns:
+        (fx, lx, fy, ly); the range is empty where lx < fx or ly < fy.
+    """
+    centre_x = ri[0, 0] * vx + ri[1, 0] * vy
+    centre_y = ri[0, 1] * vx + ri[1, 1] * vy
+    width_x = (
+        abs(ri[0, 0] * rj[0, 0] + ri[1, 0] * rj[1, 0]) * reach[0]
+        + abs(ri[0, 0] * rj[0, 1] + ri[1, 0] * rj[1, 1]) * reach[1]
+    )
+    width_y = (
+        abs(ri[0, 1] * rj[0, 0] + ri[1, 1] * rj[1, 0]) * reach[0]
+        + abs(ri[0, 1] * rj[0, 1] + ri[1, 1] * rj[1, 1]) * reach[1]
+    )
+    off_x, off_y = hx - 0.5, hy - 0.5
+    fx = max(np.ceil((centre_x - width_x) / d + off_x), 0.0)
+    lx = min(np.floor((centre_x + width_x) / d + off_x), 2.0 * hx - 1)
+    fy = max(np.ceil((centre_y - width_y) / d + off_y), 0.0)
+    ly = min(np.floor((centre_y + width_y) / d + off_y), 2.0 * hy - 1)
+    # Far outside the grid the floats may exceed int64: clip to one past the grid first.
+    return (
+        int(fx) if fx <= 2 * hx else 2 * hx,
+        int(lx) if lx >= -1 else -1,
+        int(fy) if fy <= 2 * hy else 2 * hy,
+        int(ly) if ly >= -1 else -1,
+    )
+
+
+@_jit()
+def column_base(
+    ri: F64, rj: F64, ti: F64, tj: F64, x: float, y: float
+) -> tuple[float, float, float]:
+    """The base ``T_j⁻¹ T_i (x, y, 0)`` (metres, j's frame) of i's column at (x, y) (metres,
+    i's frame), with the arithmetic of ``penetration._column_segments``; ri, rj (3, 3) and
+    ti, tj (3,) are the poses of i and j."""
+    w0 = ri[0, 0] * x + ri[0, 1] * y + ti[0] - tj[0]
+    w1 = ri[1, 0] * x + ri[1, 1] * y + ti[1] - tj[1]
+    w2 = ri[2, 0] * x + ri[2, 1] * y + ti[2] - tj[2]
+    qx = rj[0, 0] * w0 + rj[1, 0] * w1 + rj[2, 0] * w2
+    qy = rj[0, 1] * w0 + rj[1, 1] * w1 + rj[2, 1] * w2
+    base_z = rj[0, 2] * w0 + rj[1, 2] * w1 + rj[2, 2] * w2
+    return qx, qy, base_z
+
+
+@_jit()
+def column_terms(
+    qx: float, qy: float, shape: F64
+) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """The terms of ``log f`` and of δ_p that depend on q_x, q_y only (metres, j's frame).
+
+    Args:
+        qx, qy: the column's position in j's frame, metres.
+        shape: (10,) j's shape constants (``columns._shape_table``).
+
+    Returns:
+        c_x, c_y (``max(|q|, ε)``), s_x, s_y (``(2/e2) log(c/a)``), T_xy (``(e2/e1)
+        logsumexp(s_x, s_y)``, as torch computes it), the softmax weights of s_x, s_y,
+        c_x² + c_y² and ``min(a1 − |q_x|, a2 − |q_y|)``.
+    """
+    two_e2, ratio = shape[_TWO_E2], shape[_RATIO]
+    cx, cy = max(abs(qx), _COORD_EPS), max(abs(qy), _COORD_EPS)
+    sx = two_e2 * (math.log(cx) - shape[_LOG_A])
+    sy = two_e2 * (math.log(cy) - shape[_LOG_A + 1])
+    top = max(sx, sy)
+    # exp(s − top) of the larger term is exp(0) = 1 exactly: skip that call.
+    ex = 1.0 if sx >= sy else math.exp(sx - top)
+    ey = 1.0 if sy >= sx else math.exp(sy - top)
+    term_xy = ratio * (math.log(ex + ey) + top)
+    soft_x, soft_y = ex / (ex + ey), ey / (ex + ey)
+    square_xy = cx * cx + cy * cy
+    box_xy = min(shape[_A] - abs(qx), shape[_A + 1] - abs(qy))
+    return cx, cy, sx, sy, term_xy, soft_x, soft_y, square_xy, box_xy
+
+
+@_jit()
+def voxel_log_f(qz: float, term_xy: float, shape: F64) -> tuple[float, float, float]:
+    """``c_z = max(|q_z|, ε)``, ``(2/e1) log(c_z/a3)`` and ``log f`` of a voxel at height q_z
+    (metres, j's frame) of a column with ``T_xy`` (:func:`column_terms`); j's shape (10,)."""
+    cz = max(abs(qz), _COORD_EPS)
+    term_z = shape[_TWO_E1] * (math.log(cz) - shape[_LOG_A + 2])
+    return cz, term_z, _logaddexp(term_xy, term_z)
+
+
+@_jit()
+def voxel_depth(
+    qz: float,
+    cz: float,
+    term_z: float,
+    log_f: float,
+    term_xy: float,
+    soft_x: float,
+    soft_y: float,
+    cx: float,
+    cy: float,
+    square_xy: float,
+    box_xy: float,
+    shape: F64,
+    normalized: bool,
+) -> tuple[float, float, float, float, float, float, float, float, float, float]:
+    """δ_p of a voxel inside j (``log f < 0``) and the intermediates of its gradient.
+
+    The arithmetic of ``columns.voxel_depths`` (that of ``geometry.normalized_distance`` and
+    ``radial_distance``). Arguments: the voxel's q_z, c_z, term and ``log f``
+    (:func:`voxel_log_f`), its column's terms (:func:`column_terms`), j's shape (10,) and the
+    depth measure.
+
+    Returns:
+        δ_p (metres), then ‖c‖, the surface radius ‖c‖/F, δ_s = ‖c‖ − ‖c‖/F, the logaddexp
+        weight w, ĝ = ∇_c log F (3 values), the box depth ``max(min_k (a_k − |q_k|), 0)`` and
+        cos φ.
+    """
+    half_e1 = shape[_HALF_E1]
+    square = square_xy + cz * cz
+    norm = math.sqrt(square)
+    surface = math.exp(0.5 * math.log(square) - half_e1 * log_f)
+    radial = norm - surface
+    weight = 1.0 / (1.0 + math.exp(-(term_xy - term_z)))
+    g0, g1, g2 = weight * soft_x / cx, weight * soft_y / cy, (1.0 - weight) / cz
+    box = max(min(box_xy, shape[_A + 2] - abs(qz)), 0.0)
+    cosine = 1.0 / (norm * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2))
+    depth = min(max(-(radial * cosine), 0.0), box) if normalized else max(-radial, 0.0)
+    return depth, norm, surface, radial, weight, g0, g1, g2, box, cosine
+
+
+@_jit()
+def _inside(
+    k: int, n: int, d: float, base_z: float, axis: float, term_xy: float, shape: F64
+) -> bool:
+    """Whether voxel k of a column with n layers lies inside j: the voxel centre
+    ``base + z_k (0, 0, axis)`` (``z_k = (k − n + 1/2) d``, as ``points_in_penetrated_frame``
+    computes it) has ``log f < 0``."""
+    qz = base_z + ((k - n + 0.5) * d) * axis
+    return voxel_log_f(qz, term_xy, shape)[2] < 0
+
+
+@_jit()
+def inside_run(
+    n: int, d: float, base_z: float, axis: float, term_xy: float, shape: F64
+) -> tuple[int, int]:
+    """The voxels of a column (n layers, base and axis ±1 in j's frame, metres) inside j, as
+    one run of k: (first, last), last < first when there is none.
+
+    The run is estimated from ``|q_z| < h`` and its ends are settled by the exact test
+    :func:`_inside` (see the module docstring). Needs ``T_xy < 0`` (the column is inside j's
+    footprint).
+    """
+    top = 2 * n - 1
+    offset = n - 0.5
+    height = shape[_A + 2] * (-math.expm1(term_xy)) ** shape[_HALF_E1]
+    step = axis * d
+    low, high = (-height - base_z) / step, (height - base_z) / step
+    if step < 0:
+        low, high = high, low
+    first = min(max(np.ceil(low + offset), 0.0), float(top))
+    last = max(min(np.floor(high + offset), float(top)), 0.0)
+    lo, hi = int(first), int(last)
+    if np.ceil(low + offset) > np.floor(high + offset):
+        # No centre estimated inside: try the one nearest j's mid-plane (the lowest |q_z|).
+        centre = min(max(np.floor(-base_z / step + offset + 0.5), 0.0), float(top))
+        lo = hi = int(centre)
+    while lo <= hi and not _inside(lo, n, d, base_z, axis, term_xy, shape):
+        lo += 1
+    if lo > hi:
+        return 0, -1
+    while lo > 0 and _inside(lo - 1, n, d, base_z, axis, term_xy, shape):
+        lo -= 1
+    while not _inside(hi, n, d, base_z, axis, term_xy, shape):
+        hi -= 1
+    while hi < top and _inside(hi + 1, n, d, base_z, axis, term_xy, shape):
+        hi += 1
+    return lo, hi
+
+
+@_jit()
+def _union_count(lo: I64, hi: I64, count: int) -> int:
+    """The number of integers in the union of the runs [lo[r], hi[r]], r < count (sorts them in
+    place by their first element)."""
+    for r in range(1, count):  # insertion sort: count ≤ N − 1
+        a, b = lo[r], hi[r]
+        s = r - 1
+        while s >= 0 and lo[s] > a:
+            lo[s + 1], hi[s + 1] = lo[s], hi[s]
+            s -= 1
+        lo[s + 1], hi[s + 1] = a, b
+    total = 0
+    end = -1  # the last k counted so far
+    for r in range(count):
+        start = max(lo[r], end + 1)
+        if hi[r] >= start:
+            total += hi[r] - start + 1
+            end = hi[r]
+    return total
+
+
+@_jit()
+def _radial_bound(norm: float, cx: float, cy: float, cz: float, shape: F64, radius: float) -> float:
+    """An upper bound (metres) of the radial depth ``‖c‖/F − ‖c‖`` of a voxel with ‖c‖ = norm
+    inside j: the surface point on the ray lies in j's box ``|x_k| ≤ a_k`` (so it is at most
+    ``‖c‖ min_k a_k / c_k`` from the centre) and in its bounding sphere ``‖a‖`` (radius)."""
+    exit_: float = min(shape[_A] / cx, shape[_A + 1] / cy, shape[_A + 2] / cz)
+    reach = min(norm * exit_, radius)
+    return (reach - norm) * (1 + _BOUND_SLACK) + _BOUND_FLOOR
+
+
+@_jit()
+def _measure_object(
+    i: int,
+    b: int,
+    objects: _Objects,
+    d: float,
+    normalized: bool,
+    hits: I64,
+    deepest: F64,
+) -> None:
+    """Object i of scene b: its voxels inside any other object (``hits[i]``) and the depths of
+    its voxels inside others into ``deepest`` (M,) (both ends of each pair)."""
+    slots = objects.object_of[b]
+    frame, origin, shape_of = objects.frame0, objects.origin0, objects.shape
+    ri, ti = frame[i], origin[i]
+    hx, hy = objects.half[i, 0], objects.half[i, 1]
+    # The partners j of i (sphere overlap) and their rectangles of i's columns.
+    partners = np.empty(slots.shape[0], dtype=np.int64)
+    rects = np.empty((slots.shape[0], 4), dtype=np.int64)
+    count = 0
+    capacity = 0
+    for j in slots:
+        if j < 0 or j == i:
+            continue
+        dx, dy, dz = ti[0] - origin[j, 0], ti[1] - origin[j, 1], ti[2] - origin[j, 2]
+        if not math.sqrt(dx * dx + dy * dy + dz * dz) < objects.radius[i] + objects.radius[j]:
+            continue
+        vx, vy = origin[j, 0] - ti[0], origin[j, 1] - ti[1]
+        fx, lx, fy, ly = footprint_columns(ri, frame[j], vx, vy, objects.reach[j], hx, hy, d)
+        if lx < fx or ly < fy:
+            continue
+        partners[count] = j
+        rects[count, 0], rects[count, 1], rects[count, 2], rects[count, 3] = fx, lx, fy, ly
+        capacity += (lx - fx + 1) * (ly - fy + 1)
+        count += 1
+    if count == 0:
+        return
+    ux0, ux1 = rects[0, 0], rects[0, 1]
+    uy0, uy1 = rects[0, 2], rects[0, 3]
+    for p in range(1, count):
+        ux0, ux1 = min(ux0, rects[p, 0]), max(ux1, rects[p, 1])
+        uy0, uy1 = min(uy0, rects[p, 2]), max(uy1, rects[p, 3])
+
+    # Pass 1: the inside runs of every column against every partner; their union is counted.
+    floats = np.empty((capacity, _FLOATS))
+    ints = np.empty((capacity, 4), dtype=np.int64)
+    runs = 0
+    run_lo = np.empty(count, dtype=np.int64)
+    run_hi = np.empty(count, dtype=np.int64)
+    layers, first = objects.layers, objects.first[i]
+    for ix in range(ux0, ux1 + 1):
+        for iy in range(uy0, uy1 + 1):
+            n = layers[first + ix * 2 * hy + iy]
+            if n == 0:
+                continue
+            x, y = (ix - (hx - 0.5)) * d, (iy - (hy - 0.5)) * d
+            found = 0
+            for p in range(count):
+                if not (rects[p, 0] <= ix <= rects[p, 1] and rects[p, 2] <= iy <= rects[p, 3]):
+                    continue
+                j = partners[p]
+                rj, shape = frame[j], shape_of[j]
+                qx, qy, base_z = column_base(ri, rj, ti, origin[j], x, y)
+                if not (abs(qx) < shape[_A] and abs(qy) < shape[_A + 1]):
+                    continue  # outside j's box: log(c/a) ≥ 0, so log f ≥ 0
+                cx, cy, _, _, term_xy, soft_x, soft_y, square_xy, box_xy = column_terms(
+                    qx, qy, shape
+                )
+                if not term_xy < 0:
+                    continue  # outside j's footprint: log f ≥ T_xy ≥ 0
+                # R_jᵀ R_i e_z = (0, 0, r_j[2, 2] r_i[2, 2]) for upright objects.
+                axis = rj[0, 2] * ri[0, 2] + rj[1, 2] * ri[1, 2] + rj[2, 2] * ri[2, 2]
+                lo, hi = inside_run(n, d, base_z, axis, term_xy, shape)
+                if hi < lo:
+                    continue
+                run_lo[found], run_hi[found] = lo, hi
+                found += 1
+                if normalized:
+                    bound = max(box_xy, 0.0)
+                else:
+                    z_lo = base_z + ((lo - n + 0.5) * d) * axis
+                    z_hi = base_z + ((hi - n + 0.5) * d) * axis
+                    z_far = max(abs(z_lo), abs(z_hi), _COORD_EPS)
+                    far = math.sqrt(square_xy + z_far * z_far)
+                    near = math.sqrt(square_xy)
+                    exit_ = min(shape[_A] / cx, shape[_A + 1] / cy)
+                    reach = min(far * exit_ - far, objects.radius[j] - near)
+                    bound = reach * (1 + _BOUND_SLACK) + _BOUND_FLOOR
+                f = floats[runs]
+                f[_BASE_Z], f[_AXIS] = base_z, axis
+                f[_TERM_XY], f[_SOFT_X], f[_SOFT_Y] = term_xy, soft_x, soft_y
+                f[_CX], f[_CY], f[_SQUARE_XY], f[_BOX_XY] = cx, cy, square_xy, box_xy
+                f[_BOUND] = bound
+                ints[runs, _J], ints[runs, _LO], ints[runs, _HI] = j, lo, hi
+                ints[runs, _LAYERS] = n
+                runs += 1
+            if found == 1:
+                hits[i] += run_hi[0] - run_lo[0] + 1
+            elif found > 1:
+                hits[i] += _union_count(run_lo, run_hi, found)
+
+    # Pass 2: the depths, runs in descending order of their bound, skipping every voxel whose
+    # bound does not exceed what both objects of its pair already have.
+    order = np.argsort(floats[:runs, _BOUND])
+    for r in order[::-1]:
+        f = floats[r]
+        j = ints[r, _J]
+        floor = min(deepest[i], deepest[j])
+        if not f[_BOUND] > floor:
+            continue
+        shape = shape_of[j]
+        n = ints[r, _LAYERS]
+        base_z, axis, term_xy = f[_BASE_Z], f[_AXIS], f[_TERM_XY]
+        cx, cy, box_xy = f[_CX], f[_CY], f[_BOX_XY]
+        square_xy = f[_SQUARE_XY]
+        for k in range(ints[r, _LO], ints[r, _HI] + 1):
+            qz = base_z + ((k - n + 0.5) * d) * axis
+            if normalized:
+                if not min(box_xy, shape[_A + 2] - abs(qz)) > floor:
+                    continue
+                cz, term_z, log_f = voxel_log_f(qz, term_xy, shape)
+            else:
+                cz = max(abs(qz), _COORD_EPS)
+                norm = math.sqrt(square_xy + cz * cz)
+                if not _radial_bound(norm, cx, cy, cz, shape, objects.radius[j]) > floor:
+                    continue
+                cz, term_z, log_f = voxel_log_f(qz, term_xy, shape)
+            depth = voxel_depth(
+                qz, cz, term_z, log_f, term_xy, f[_SOFT_X], f[_SOFT_Y], cx, cy, square_xy,
+                box_xy, shape, normalized,
+            )[0]  # fmt: skip
+            if depth > deepest[i]:
+                deepest[i] = depth
+            if depth > deepest[j]:
+                deepest[j] = depth
+            floor = min(deepest[i], deepest[j])
+
+
+@_jit()
+def _measure_scene(
+    b: int, objects: _Objects, d: float, normalized: bool, hits: I64, voxels: I64, deepest: F64
+) -> None:
+    """Lay out scene b's objects (``voxels``: (M,) their voxel counts) and measure each one."""
+    slots = objects.object_of[b]
+    for m in slots:
+        if m < 0:
+            continue
+        voxels[m] = lay_out(m, objects, d)
+    for m in slots:
+        if m >= 0:
+            _measure_object(m, b, objects, d, normalized, hits, deepest)
+
+
+@_jit()
+def _measure_serial(
+    objects: _Objects, d: float, normalized: bool, hits: I64, voxels: I64, deepest: F64
+) -> None:
+    """:func:`_measure_scene` of every scene, one after the other."""
+    for b in range(objects.object_of.shape[0]):
+        _measure_scene(b, objects, d, normalized, hits, voxels, deepest)
+
+
+@_jit(parallel=True)
+def _measure_parallel(
+    objects: _Objects, d: float, normalized: bool, hits: I64, voxels: I64, deepest: F64
+) -> None:
+    """:func:`_measure_scene` of every scene, in parallel: scenes touch disjoint rows."""
+    for b in numba.prange(objects.object_of.shape[0]):
+        _measure_scene(b, objects, d, normalized, hits, voxels, deepest)
+
+
+class UprightMeasurement(NamedTuple):
+    """The kernel's raw counts of one batch (a test hook), all (B, N) with 0 for padding.
+
+    Attributes:
+        inside: long, voxels of each object inside any other object.
+        voxels: long, voxels of each object (``VoxelGrid.voxel_counts()``).
+        max_depth: float64, deepest δ_p, metres.
+    """
+
+    inside: Tensor
+    voxels: Tensor
+    max_depth: Tensor
+
+
+def measure_counts(
+    scene: SceneBatch, voxel_size: float, distance: Distance = "normalized"
+) -> UprightMeasurement | None:
+    """The kernel's counts and depths of ``scene`` in float64 (see :func:`measure_upright`);
+    None when an object is tilted."""
+    if not voxel_size > 0:
+        raise ValueError(f"voxel_size must be positive, got {voxel_size}")
+    shape = scene.mask.shape
+    if not bool(scene.mask.any()):
+        zeros = torch.zeros(shape, dtype=torch.long)
+        return UprightMeasurement(zeros, zeros.clone(), torch.zeros(shape, dtype=torch.float64))
+    packed = _pack(scene, float(voxel_size))
+    if packed is None:
+        return None
+    m = packed.scene.shape[0]
+    hits = np.zeros(m, dtype=np.int64)
+    voxels = np.zeros(m, dtype=np.int64)
+    deepest = np.zeros(m)
+    normalized = distance == "normalized"
+    if scene.num_scenes >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1:
+        _measure_parallel(packed.objects, float(voxel_size), normalized, hits, voxels, deepest)
+    else:
+        _measure_serial(packed.objects, float(voxel_size), normalized, hits, voxels, deepest)
+
+    def spread(values: NDArray[Any]) -> Tensor:
+        out = np.zeros(shape, dtype=values.dtype)
+        out[packed.scene, packed.slot] = values
+        return torch.from_numpy(out)
+
+    return UprightMeasurement(spread(hits), spread(voxels), spread(deepest))
+
+
+def measure_upright(
+    scene: SceneBatch, voxel_size: float, distance: Distance = "normalized"
+) -> PenetrationReport | None:
+    """:func:`~sqpd.models.penetration.measure_penetration`, compiled, for upright scenes.
+
+    Args:
+        scene: B scenes of up to N objects, world frame (metres; quaternions x, y, z, w), of
+            any float dtype: the measurement runs in float64.
+        voxel_size: voxel edge ``d``, metres.
+        distance: the depth measure of ``max_depth``.
+
+    Returns:
+        The report of ``measure_penetration`` in the scene's dtype: ``ratio`` (B, N) the same
+        counts over the same voxel counts, ``max_depth`` (B, N) the same depths up to float
+        rounding (~1e-17 m in float64); or None when an object is tilted (its z-axis is not
+        ±e_z): the caller then takes the torch path.
+    """
+    counts = measure_counts(scene, voxel_size, distance)
+    if counts is None:
+        return None
+    dtype = scene.dtype
+    # hits / count in the scene's dtype, as measure_penetration divides them.
+    ratio = counts.inside.to(dtype) / counts.voxels.clamp_min(1)
+    return PenetrationReport(ratio=ratio, max_depth=counts.max_depth.to(dtype))
