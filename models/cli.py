@@ -44,5 +44,5 @@ def add_models_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]
     )
     copy.add_argument("source", help="checkpoint NAME (without suffix)")
     copy.add_argument("destination", help="new checkpoint NAME (without suffix)")
-    copy.add_argument("--note", default=None, help="a note recorded in the sidecar")
+    copy.add_argument("--note", default=None, help="a note recorded in the sidecar (default: none)")
     copy.set_defaults(handler=_run_copy_checkpoint)

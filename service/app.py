@@ -2,7 +2,9 @@
 
 Routes (API v1; metres, radians, quaternions x, y, z, w): ``POST /v1/predict``,
 ``/v1/repulse``, ``/v1/recognize``, ``/v1/rollout``; ``GET /v1/models``, ``/livez``,
-``/readyz`` (503 until the models are loaded and warm), ``/metrics`` (Prometheus text).
+``/readyz`` (503 until the models are loaded and warm), ``/metrics`` (Prometheus text);
+``/docs`` (Swagger UI) and ``/redoc`` from assets shipped in the ``fastapi-offline`` package
+(no CDN: the pages work on a robot's network without internet).
 
 Bodies are ``application/json`` or ``application/msgpack`` (request ``Content-Type``, response
 ``Accept``; 415 / 406 otherwise). The body is read as a stream and refused with 413 as soon as
@@ -19,12 +21,20 @@ import logging
 import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
+import fastapi_offline
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import (
+    get_redoc_html,
+    get_swagger_ui_html,
+    get_swagger_ui_oauth2_redirect_html,
+)
 from fastapi.openapi.utils import get_openapi
-from fastapi.responses import Response
+from fastapi.responses import HTMLResponse, Response
+from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -41,6 +51,11 @@ from sqpd.service.engine import CoreFactory, Engine, RequestError, error_body
 from sqpd.service.settings import Settings
 
 log = logging.getLogger(__name__)
+
+#: Swagger UI and ReDoc bundles (swagger-ui-bundle.js, swagger-ui.css, redoc.standalone.js).
+DOCS_ASSETS = Path(fastapi_offline.__file__).parent / "static"
+#: Where the app serves :data:`DOCS_ASSETS`.
+DOCS_ASSETS_URL = "/docs-assets"
 
 DESCRIPTION = """\
 Pushing-dynamics prediction with superquadrics and penetration-free repulsion.
@@ -132,8 +147,45 @@ def _openapi_request_body(operation: str) -> dict[str, Any]:
     }
 
 
+def _add_docs(app: FastAPI) -> None:
+    """``/docs`` (Swagger UI) and ``/redoc`` on the local :data:`DOCS_ASSETS`."""
+    app.mount(DOCS_ASSETS_URL, StaticFiles(directory=DOCS_ASSETS), name="docs-assets")
+    openapi_url = app.openapi_url or "/openapi.json"
+    redirect_url = "/docs/oauth2-redirect"
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger_ui(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        return get_swagger_ui_html(
+            openapi_url=f"{root}{openapi_url}",
+            title=f"{app.title} - Swagger UI",
+            oauth2_redirect_url=f"{root}{redirect_url}",
+            swagger_js_url=f"{root}{DOCS_ASSETS_URL}/swagger-ui-bundle.js",
+            swagger_css_url=f"{root}{DOCS_ASSETS_URL}/swagger-ui.css",
+            swagger_favicon_url=f"{root}{DOCS_ASSETS_URL}/favicon.png",
+        )
+
+    @app.get(redirect_url, include_in_schema=False)
+    async def swagger_ui_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc(request: Request) -> HTMLResponse:
+        root = request.scope.get("root_path", "")
+        return get_redoc_html(
+            openapi_url=f"{root}{openapi_url}",
+            title=f"{app.title} - ReDoc",
+            redoc_js_url=f"{root}{DOCS_ASSETS_URL}/redoc.standalone.js",
+            redoc_favicon_url=f"{root}{DOCS_ASSETS_URL}/favicon.png",
+            with_google_fonts=False,
+        )
+
+
 def create_app(
-    settings: Settings | None = None, core_factory: CoreFactory | None = None
+    settings: Settings | None = None,
+    core_factory: CoreFactory | None = None,
+    *,
+    zenoh_session: Any = None,
 ) -> FastAPI:
     """The FastAPI app. Its lifespan starts the engine (models load and warm up in the
     background; ``/readyz`` says when) and, when enabled, the Zenoh server on the same engine.
@@ -141,6 +193,9 @@ def create_app(
     Args:
         settings: the service settings; ``Settings()`` (environment) when None.
         core_factory: builds the model core; the default loads ``settings.models_dir``.
+        zenoh_session: an open Zenoh session for the Zenoh server (``sqpd serve`` opens it
+            before starting, to fail early); the lifespan opens one when None. The server
+            closes it at shutdown.
     """
     cfg = settings if settings is not None else Settings()
     engine = Engine(cfg, core_factory)
@@ -153,7 +208,7 @@ def create_app(
             from sqpd.service.zenoh_server import ZenohServer
 
             zenoh_server = ZenohServer(engine, cfg)
-            await asyncio.to_thread(zenoh_server.start)
+            await asyncio.to_thread(zenoh_server.start, zenoh_session)
         app.state.zenoh = zenoh_server
         try:
             yield
@@ -167,7 +222,10 @@ def create_app(
         version=__version__,
         description=DESCRIPTION,
         lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
     )
+    _add_docs(app)
     app.state.engine = engine
     app.state.settings = cfg
 

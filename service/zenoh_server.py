@@ -21,6 +21,8 @@ Sessions: peer mode on loopback by default (multicast scouting off, explicit
 ``tcp/127.0.0.1`` endpoints); client mode against a ``zenohd`` router via ``zenoh_mode`` and
 ``zenoh_connect``. TLS and access control are Zenoh configuration: pass a JSON5 file as
 ``zenoh_config_file`` (``transport/link/tls``, ``access_control``) and use ``tls/`` endpoints.
+:func:`open_session` opens the session (``sqpd serve`` calls it before it starts and hands the
+session to the app) and turns Zenoh's errors into a one-line :class:`ZenohStartError`.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import re
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
@@ -61,6 +64,60 @@ def zenoh_config(settings: Settings) -> Any:
     return conf
 
 
+class ZenohStartError(RuntimeError):
+    """The Zenoh session cannot open; the message (one line) names the endpoint, the cause and
+    the flags that change them."""
+
+
+_RUST_LOCATION = re.compile(r"\s*at /\S+\.rs:\d+\.?")
+_CONFIG_MESSAGE = re.compile(r'msg: "(.+?)"')
+_LISTEN_FAILED = re.compile(r"bound to (?P<endpoint>\S+?): \[\S+: (?P<reason>[^(\]]+)")
+
+
+def _start_error(settings: Settings, exc: Exception) -> ZenohStartError:
+    """A one-line :class:`ZenohStartError` from Zenoh's error text (Rust source locations cut)."""
+    text = " ".join(_RUST_LOCATION.sub("", str(exc)).split())
+    listen = _LISTEN_FAILED.search(text)
+    if listen is not None:
+        reason = listen["reason"].strip().lower().replace("already in use", "in use")
+        return ZenohStartError(
+            f"Zenoh cannot listen on {listen['endpoint']} ({reason}); "
+            "pass --zenoh-listen ENDPOINT or --no-zenoh"
+        )
+    if text.startswith("Unable to connect"):
+        where = ", ".join(settings.zenoh_connect) or "any scouted router"
+        return ZenohStartError(
+            f"Zenoh cannot connect to {where} (is the router up?); "
+            "pass --zenoh-connect ENDPOINT or --no-zenoh"
+        )
+    config = _CONFIG_MESSAGE.search(text)
+    if config is not None:
+        return ZenohStartError(f"invalid Zenoh configuration: {config[1]}; pass --no-zenoh")
+    return ZenohStartError(f"the Zenoh session cannot open: {text}; pass --no-zenoh")
+
+
+def open_session(settings: Settings) -> Any:
+    """Open the service's Zenoh session; in client mode retry while the router is not up yet
+    (10 s).
+
+    Raises:
+        ZenohStartError: the session cannot open (a listen endpoint in use or not on this
+            machine, no router reachable, an invalid configuration).
+    """
+    attempts = 20 if settings.zenoh_mode == "client" else 1
+    for attempt in range(attempts):
+        try:
+            return zenoh.open(zenoh_config(settings))
+        except Exception as exc:
+            error = _start_error(settings, exc)
+            if attempt == attempts - 1 or "cannot connect" not in str(error):
+                raise error from None
+            level = logging.INFO if attempt == 0 else logging.DEBUG
+            log.log(level, "zenoh router not reachable yet, retrying for %.0f s", attempts / 2)
+            time.sleep(0.5)
+    raise AssertionError("unreachable")  # pragma: no cover
+
+
 class ZenohServer:
     """Queryables and stream subscriber over one Zenoh session, answering through ``engine``."""
 
@@ -73,10 +130,11 @@ class ZenohServer:
         self._pool: ThreadPoolExecutor | None = None
         self._closing = False
 
-    def start(self) -> None:
-        """Open the session and declare the queryables and the stream subscriber."""
+    def start(self, session: Any = None) -> None:
+        """Declare the queryables and the stream subscriber on ``session`` (this server closes
+        it at :meth:`stop`), or on a session it opens (:func:`open_session`) when None."""
+        self._session = session if session is not None else open_session(self.settings)
         self._pool = ThreadPoolExecutor(self.settings.zenoh_workers, thread_name_prefix="sqpd-zn")
-        self._session = self._open()
         for operation in OPERATIONS:
             self._declared.append(
                 self._session.declare_queryable(
@@ -86,20 +144,12 @@ class ZenohServer:
         self._declared.append(
             self._session.declare_subscriber(f"{self.prefix}/scenes/*", self._on_sample)
         )
-        log.info("zenoh %s session serving %s/*", self.settings.zenoh_mode, self.prefix)
-
-    def _open(self) -> Any:
-        """Open the session; in client mode retry while the router is not up yet (10 s)."""
-        attempts = 20 if self.settings.zenoh_mode == "client" else 1
-        for attempt in range(attempts):
-            try:
-                return zenoh.open(zenoh_config(self.settings))
-            except Exception:
-                if attempt == attempts - 1:
-                    raise
-                log.info("zenoh router not reachable yet, retrying")
-                time.sleep(0.5)
-        raise AssertionError("unreachable")  # pragma: no cover
+        s = self.settings
+        where = s.zenoh_listen if s.zenoh_mode == "peer" else s.zenoh_connect
+        log.info(
+            "zenoh %s session on %s serving %s/*",
+            s.zenoh_mode, ", ".join(where) or "scouted peers", self.prefix,
+        )  # fmt: skip
 
     def stop(self) -> None:
         self._closing = True
@@ -220,4 +270,4 @@ class ZenohServer:
         self.engine.metrics.answered("zenoh-stream", "predict", status, time.perf_counter() - start)
 
 
-__all__ = ["RequestError", "ZenohServer", "zenoh_config"]
+__all__ = ["RequestError", "ZenohServer", "ZenohStartError", "open_session", "zenoh_config"]

@@ -97,7 +97,9 @@ def add_data_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         default=(1, 2, 3, 4),
         help="object counts, split equally over the scenes (default 1,2,3,4)",
     )
-    gen.add_argument("--seed", type=int, default=0)
+    gen.add_argument(
+        "--seed", type=int, default=0, help="dataset seed (each scene derives its own)"
+    )
     gen.add_argument("--workers", type=int, default=1, help="worker processes")
     gen.add_argument("--shard-size", type=int, default=100, help="scenes per shard file")
     gen.add_argument("--points", type=int, default=2048, help="points per cloud")
@@ -109,7 +111,7 @@ def add_data_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     gen.set_defaults(handler=_run_generate)
     ins = cmds.add_parser("inspect", help="statistics and a PNG sheet of scenes from above")
     ins.add_argument("root", help="dataset folder")
-    ins.add_argument("--sheet", default=None, help="write a PNG sheet here")
+    ins.add_argument("--sheet", default=None, help="write a PNG sheet here (default: no sheet)")
     ins.add_argument("--split", default=None, help="split shown on the sheet (default: the first)")
     ins.add_argument("--scenes", type=int, default=8, help="rows of the sheet")
     ins.set_defaults(handler=_run_inspect)

@@ -135,10 +135,21 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     )  # fmt: skip
     ev.add_argument("--models", default=str(BUNDLED_WEIGHTS), help="models folder")
     ev.add_argument("--dynamics", default=None, help="dynamics checkpoint (default: in --models)")
-    ev.add_argument("--repulsion", default=None, help="repulsion checkpoint with the learned beta")
-    ev.add_argument("--segmentation", default=None, help="segmentation checkpoint")
-    ev.add_argument("--recognition", default=None, help="recognition checkpoint")
-    ev.add_argument("--official", default=None, help="imported official dynamics checkpoint")
+    ev.add_argument(
+        "--repulsion", default=None,
+        help="repulsion checkpoint with the learned beta (default: in --models if there, else "
+        "beta's default)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--segmentation", default=None, help="segmentation checkpoint (default: in --models)"
+    )
+    ev.add_argument(
+        "--recognition", default=None, help="recognition checkpoint (default: in --models)"
+    )
+    ev.add_argument(
+        "--official", default=None,
+        help="imported official dynamics checkpoint, evaluated beside ours (default: none)",
+    )  # fmt: skip
     ev.add_argument(
         "--sections", default=",".join(EVAL_SECTIONS),
         help="comma list of gt, many (5 and 6 objects), r (R path), steps (multi-step), "
@@ -157,7 +168,14 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
                     "in the multi-step section")  # fmt: skip
     ev.add_argument("--steps", type=int, default=5, help="pushes per sequence (multi-step)")
     ev.add_argument("--out", default="models/EVALUATION.md", help="Markdown report (+ .json)")
-    ev.add_argument("--limit", type=int, default=None, help="at most this many scenes / sequences")
-    ev.add_argument("--r-limit", type=int, default=None, help="at most this many R-path scenes")
-    ev.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    ev.add_argument(
+        "--limit", type=int, default=None,
+        help="at most this many scenes / sequences (default: all)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--r-limit", type=int, default=None, help="at most this many R-path scenes (default: all)"
+    )
+    ev.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)"
+    )
     ev.set_defaults(handler=_run_eval)

@@ -100,14 +100,29 @@ def add_train_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
         "--preset", default="small", choices=("small", "default"),
         help="point-network size: small (CPU) or default (official dimensions)",
     )  # fmt: skip
-    train.add_argument("--max-val", type=int, default=None, help="cap on validation scenes")
-    train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
-    train.add_argument("--max-train", type=int, default=None, help="cap on training scenes")
-    train.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    train.add_argument("--stop-after", type=int, default=None, help="epochs in this invocation")
-    train.add_argument("--orientation-loss", default="cosine", choices=("cosine", "squared_cosine"))
+    train.add_argument(
+        "--max-val", type=int, default=None, help="cap on validation scenes (default: all)"
+    )
+    train.add_argument("--seed", type=int, default=0, help="seed of initialisation and shuffling")
+    train.add_argument("--device", default="cpu", choices=("cpu", "cuda"), help="torch device")
+    train.add_argument(
+        "--max-train", type=int, default=None, help="cap on training scenes (default: all)"
+    )
+    train.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)"
+    )
+    train.add_argument(
+        "--stop-after", type=int, default=None,
+        help="epochs in this invocation (default: up to --epochs; a later run resumes)",
+    )  # fmt: skip
+    train.add_argument(
+        "--orientation-loss", default="cosine", choices=("cosine", "squared_cosine"),
+        help="orientation term of the dynamics loss",
+    )  # fmt: skip
     train.add_argument("--orientation-weight", type=float, default=0.005, help="alpha")
     train.add_argument("--length-scale", type=float, default=10.0, help="input length scale")
-    train.add_argument("--dynamics", default=None, help="dynamics checkpoint (for repulsion)")
+    train.add_argument(
+        "--dynamics", default=None,
+        help="dynamics checkpoint (default: none; required to train repulsion)",
+    )  # fmt: skip
     train.set_defaults(handler=_run_train)

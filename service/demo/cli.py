@@ -6,6 +6,7 @@ torch, mujoco and the service are imported only when the command runs.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
@@ -27,7 +28,8 @@ def _run_demo(args: argparse.Namespace) -> int:
         models=Path(args.models) if args.models is not None else None,
         out_dir=Path(args.out), json_path=Path(args.json) if args.json is not None else None,
         rerun_path=Path(args.rerun) if args.rerun is not None else None,
-        url=args.url, token=args.token, zenoh_connect=tuple(args.zenoh_connect or ()),
+        url=args.url, token=args.token or os.environ.get("SQPD_AUTH_TOKEN") or None,
+        zenoh_connect=tuple(args.zenoh_connect or ()),
         zenoh_mode=args.zenoh_mode, zenoh_prefix=args.zenoh_prefix,
     )  # fmt: skip
     try:
@@ -49,35 +51,44 @@ def add_demo_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         description="Simulate pushes in MuJoCo, predict them through the service (GT path), "
         "print position error, orientation error and penetration ratio without and with "
         "repulsion against the simulated truth, and write one PNG per scene (four views from "
-        "above: before, predicted without repulsion, predicted with repulsion, truth).",
+        "above: before, predicted without repulsion, predicted with repulsion, truth). Each "
+        "push is chosen among seeded candidates so that the pushed object mostly meets a "
+        "neighbour; the table marks rows worse than leaving every object in place.",
     )
-    demo.add_argument("--scenes", type=int, default=24, help="number of scenes (default 24)")
+    demo.add_argument("--scenes", type=int, default=24, help="number of scenes")
     demo.add_argument("--seed", type=int, default=0, help="seed of the simulated scenes")
     demo.add_argument(
         "--models", default=None, metavar="DIR",
         help="models folder of the in-process service (default: the bundled models)",
     )  # fmt: skip
     demo.add_argument(
-        "--out", default=".", metavar="DIR",
-        help="folder for the PNGs sqpd_demo_scene_NNN.png (default: the current folder)",
+        "--out", default="sqpd_demo", metavar="DIR",
+        help="folder for the PNGs sqpd_demo_scene_NNN.png, created when missing",
     )  # fmt: skip
-    demo.add_argument("--json", default=None, metavar="FILE", help="also write the table as JSON")
+    demo.add_argument(
+        "--json", default=None, metavar="FILE", help="also write the table as JSON (default: no)"
+    )
     demo.add_argument(
         "--rerun", default=None, metavar="FILE.rrd",
-        help="also write clouds, shapes and poses for the rerun viewer (extra 'viz')",
+        help="also write clouds, shapes and poses for the rerun viewer (extra 'viz'; default: "
+        "no)",
     )  # fmt: skip
     where = demo.add_mutually_exclusive_group()
     where.add_argument(
-        "--url", default=None, help="a running service over HTTP (no in-process service)"
-    )
+        "--url", default=None,
+        help="a running service over HTTP (default: a service in this process on --models)",
+    )  # fmt: skip
     where.add_argument(
         "--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
-        help="a running service over Zenoh, e.g. tcp/127.0.0.1:7447; repeatable",
+        help="a running service over Zenoh, e.g. tcp/127.0.0.1:7447; repeatable (default: "
+        "none, HTTP)",
     )  # fmt: skip
-    demo.add_argument("--token", default=None, help="bearer token for --url")
+    demo.add_argument(
+        "--token", default=None, help="bearer token for --url (default: $SQPD_AUTH_TOKEN, if set)"
+    )
     demo.add_argument(
         "--zenoh-mode", choices=("peer", "client"), default="peer",
-        help="peer: connect to the service's listener (default); client: to a router",
+        help="peer: connect to the service's listener; client: to a router",
     )  # fmt: skip
     demo.add_argument("--zenoh-prefix", default="sqpd/v1", help="the service's Zenoh key prefix")
     demo.add_argument(

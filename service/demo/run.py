@@ -1,11 +1,13 @@
 """``sqpd demo``: live MuJoCo pushes predicted through the service, with and without repulsion.
 
 The demo simulates fresh single pushes with the MuJoCo simulator (2–4 objects of the test
-split's "unknown" sizes), asks the service's ``predict`` for each (GT path: the true objects
-before the push are given; one answer holds the poses without and with repulsion), and compares
-both against the simulated truth. It prints the Table 4.1 layout (position error in cm, box
-orientation error in degrees, penetration ratio in percent), writes one PNG per scene
-(:mod:`sqpd.service.demo.figures`) and, when asked, the table as JSON and a rerun recording
+split's "unknown" sizes), chosen so that most make the pushed object meet a neighbour
+(:mod:`sqpd.service.demo.selection`), asks the service's ``predict`` for each (GT path: the true
+objects before the push are given; one answer holds the poses without and with repulsion), and
+compares both against the simulated truth. It prints the Table 4.1 layout (position error in cm,
+box orientation error in degrees, penetration ratio in percent; a prediction row worse than "no
+motion" is marked), writes one PNG per scene (:mod:`sqpd.service.demo.figures`; in
+``sqpd_demo/`` by default) and, when asked, the table as JSON and a rerun recording
 (:mod:`sqpd.service.demo.rerun`).
 
 The service is, by default, started in this process on the bundled models or ``models``
@@ -32,20 +34,29 @@ from torch import Tensor
 from sqpd.client.http import SqpdClient, SqpdError
 from sqpd.client.schema import PredictResponse
 from sqpd.client.sim.dataset_format import TABLE_Z
-from sqpd.client.sim.episode import SceneConfig, simulate_scene
 from sqpd.models.evaluation.gt_path import per_scene_metrics
-from sqpd.models.evaluation.tables import aggregate_by_object_count, to_json, to_markdown
-from sqpd.models.penetration import MEASUREMENT
+from sqpd.models.evaluation.tables import (
+    MetricTable,
+    aggregate_by_object_count,
+    to_json,
+    to_markdown,
+)
+from sqpd.models.measurement import MEASUREMENT
 from sqpd.models.scene import SceneBatch, SceneObjects
-from sqpd.service.demo.scene import DemoScene, Poses, scene_from_record
+from sqpd.service.demo.scene import DemoScene, Poses
+from sqpd.service.demo.selection import (
+    CANDIDATES,
+    REACH,
+    contact_travel,
+    meets_neighbour,
+    simulate_scenes,
+)
 
 if TYPE_CHECKING:
     from sqpd.client.zenoh_client import ZenohClient
 
 #: A client of the service: HTTP or Zenoh (both have ``predict`` and ``models``).
 ServiceClient: TypeAlias = "SqpdClient | ZenohClient"
-#: Split code of the demo's scene seeds (apart from the dataset's train/val/test codes).
-DEMO_SPLIT = 9
 #: The table's rows: (label, stage of :class:`DemoScene`).
 ROWS = (("no motion", "before"), ("w/o repulsion", "predicted"), ("with repulsion", "repulsed"))
 
@@ -58,7 +69,8 @@ class DemoOptions:
         scenes: how many pushes to simulate and predict.
         seed: seed of the simulated scenes.
         models: models folder of the in-process service (None: the bundled models).
-        out_dir: folder for the PNGs (created when missing).
+        out_dir: folder for the PNGs (created when missing; ``sqpd_demo`` in the current folder by
+            default).
         json_path: where to write the table as JSON (None: nowhere).
         rerun_path: where to write a rerun recording (None: nowhere; needs the extra ``viz``).
         url: a running service's base URL (HTTP); no in-process service then.
@@ -72,7 +84,7 @@ class DemoOptions:
     scenes: int = 24
     seed: int = 0
     models: Path | None = None
-    out_dir: Path = Path()
+    out_dir: Path = Path("sqpd_demo")
     json_path: Path | None = None
     rerun_path: Path | None = None
     url: str | None = None
@@ -97,20 +109,6 @@ class DemoOptions:
             raise FileNotFoundError(f"no dynamics checkpoint (dynamics.json) in {self.models}")
         if self.out_dir.suffix == ".json":
             raise ValueError(f"--out is the PNG folder; write the table with --json {self.out_dir}")
-
-
-def simulate_scenes(count: int, seed: int) -> list[DemoScene]:
-    """``count`` clean single pushes of 2, 3, 4, 2, ... objects ("unknown" sizes); pushes whose
-    outcome is not OK (an object tipped, fell, left the workspace) are skipped."""
-    scenes: list[DemoScene] = []
-    index = 0
-    while len(scenes) < count:
-        config = SceneConfig(n_objects=2 + index % 3, size_set="unknown")
-        record = simulate_scene(config, seed, DEMO_SPLIT, index)[0]
-        index += 1
-        if int(record["status"]) == 0:
-            scenes.append(scene_from_record(record, len(scenes)))
-    return scenes
 
 
 @contextmanager
@@ -184,12 +182,48 @@ def _note(values: dict[str, Tensor], k: int) -> str:
 
 def _figure_notes(rows: dict[str, dict[str, Tensor]], k: int, scene: DemoScene) -> list[str]:
     moved = np.linalg.norm(scene.truth.positions[:, :2] - scene.before.positions[:, :2], axis=1)
+    travel = contact_travel(scene)
+    if math.isfinite(travel):
+        meets = f"meets a neighbour after {100 * travel:.1f} cm"
+    else:
+        meets = f"no neighbour within {100 * REACH:.0f} cm"
     return [
-        f"pen. {float(rows['no motion']['penetration_ratio'][k]):.2f} %",
+        f"pen. {float(rows['no motion']['penetration_ratio'][k]):.2f} %; pushed object {meets}",
         _note(rows["w/o repulsion"], k),
         _note(rows["with repulsion"], k),
         f"MuJoCo; largest move {100 * float(moved.max()):.1f} cm",
     ]
+
+
+#: The errors compared with "no motion" in the printed table (not the penetration ratio: the
+#: scenes before the push do not penetrate, so "no motion" has none).
+COMPARED = (("position_error", "position"), ("orientation_error", "orientation"))
+#: What :func:`mark_worse_than_no_motion` appends to a row.
+WORSE = "← worse than no motion in"
+
+
+def mark_worse_than_no_motion(markdown: str, tables: Sequence[MetricTable], methods: int) -> str:
+    """The printed table (``to_markdown`` of ``tables``, "no motion" first) with a note after each
+    prediction row whose position or orientation error, as printed, is above the "no motion"
+    row's (every object left in place) of the same object count, and a line saying so under the
+    table."""
+    lines = markdown.rstrip("\n").split("\n")
+    marked = 0
+    for i, baseline in enumerate(tables[0].rows):
+        for m in range(1, methods):
+            row = tables[m].rows[i]
+            worse = [  # as printed, 3 decimals; False when either is NaN
+                name
+                for key, name in COMPARED
+                if round(row.values[key], 3) > round(baseline.values[key], 3)
+            ]
+            if worse:
+                lines[2 + i * methods + m] += f" {WORSE} {', '.join(worse)}"
+                marked += 1
+    if marked:
+        lines.append(f"{WORSE} X: the prediction's X error is above that of leaving every "
+                     "object in place")  # fmt: skip
+    return "\n".join(lines) + "\n"
 
 
 def _versions(responses: Sequence[PredictResponse]) -> str:
@@ -221,10 +255,20 @@ def run_gt_demo(options: DemoOptions) -> int:
         from sqpd.service.demo.rerun import require_rerun
 
         require_rerun()
-    print(f"simulating {options.scenes} pushes in MuJoCo (seed {options.seed}) ...", flush=True)
+    print(
+        f"simulating {options.scenes} pushes in MuJoCo (seed {options.seed}), each chosen among "
+        f"up to {CANDIDATES} candidates for the pushed object to meet a neighbour ...",
+        flush=True,
+    )
     start = time.perf_counter()
     scenes = simulate_scenes(options.scenes, options.seed)
     simulated = time.perf_counter() - start
+    meeting = sum(meets_neighbour(s) for s in scenes)
+    print(
+        f"{meeting} of {len(scenes)} pushes make the pushed object meet a neighbour within "
+        f"{100 * REACH:.0f} cm",
+        flush=True,
+    )
     with open_service(options) as (client, where):
         print(f"predicting them through the {where} ...", flush=True)
         start = time.perf_counter()
@@ -236,7 +280,7 @@ def run_gt_demo(options: DemoOptions) -> int:
     rows = {label: per_scene_metrics(scene_batch(scenes, stage), truth) for label, stage in ROWS}
     counts = truth.mask.sum(-1)
     tables = [aggregate_by_object_count(v, counts) for v in rows.values()]
-    print(to_markdown(tables, list(rows)))
+    print(mark_worse_than_no_motion(to_markdown(tables, list(rows)), tables, len(ROWS)))
     compute = float(np.median([r.timing_ms.compute for r in responses]))
     per_scene_ms = 1e3 * predicted_in / len(scenes)
     print(f"service: {where}; models: {_versions(responses)}{balance}")

@@ -44,6 +44,7 @@ class DemoScene:
         truth: the poses after the push in the MuJoCo simulation.
         push_start: (3,) where the pusher starts, metres.
         push_direction: (3,) unit push direction in the table plane.
+        pushed: the index of the object the push aims at (its centre is on the push line).
         cloud_before: (P, 3) camera points before the push, metres.
         labels_before: (P,) point labels: 0 table, i + 1 object i, -1 none.
         cloud_after: (P, 3) camera points after the push, metres.
@@ -59,6 +60,7 @@ class DemoScene:
     truth: Poses
     push_start: FloatArray
     push_direction: FloatArray
+    pushed: int
     cloud_before: NDArray[np.float32]
     labels_before: NDArray[np.int8]
     cloud_after: NDArray[np.float32]
@@ -125,6 +127,7 @@ def scene_from_record(record: Mapping[str, NDArray[Any]], index: int) -> DemoSce
         ),
         push_start=np.asarray(record["push_start"], dtype=np.float64),
         push_direction=np.asarray(record["push_direction"], dtype=np.float64),
+        pushed=int(record["push_object"]),
         cloud_before=np.asarray(record["cloud_before"], dtype=np.float32),
         labels_before=np.asarray(record["labels_before"], dtype=np.int8),
         cloud_after=np.asarray(record["cloud_after"], dtype=np.float32),

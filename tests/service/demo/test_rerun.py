@@ -11,7 +11,7 @@ import pytest
 
 from sqpd.service.cli import main
 from sqpd.service.demo.rerun import superquadric_mesh
-from sqpd.service.demo.run import simulate_scenes
+from sqpd.service.demo.selection import simulate_scenes
 from tests.service.conftest import Services
 
 pytestmark = pytest.mark.timeout(300)

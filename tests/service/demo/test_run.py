@@ -1,10 +1,12 @@
 """``sqpd demo``: in-process on the bundled models, against a running service over HTTP and over
-Zenoh, the PNGs and the JSON table; contradictory options and an unreachable service."""
+Zenoh, the PNGs (with their legend) and the JSON table, the rows marked worse than no motion, the
+pushes chosen to meet a neighbour; contradictory options and an unreachable service."""
 
 from __future__ import annotations
 
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -16,8 +18,10 @@ import torch
 from sqpd.models.evaluation.gt_path import per_scene_metrics
 from sqpd.models.evaluation.tables import MetricTable, aggregate_by_object_count
 from sqpd.service.cli import main
-from sqpd.service.demo.figures import DPI, FIGURE_INCHES
-from sqpd.service.demo.run import figure_path, scene_batch, simulate_scenes
+from sqpd.service.demo.figures import ABBREVIATIONS, DPI, FIGURE_INCHES, LEGEND, scene_figure
+from sqpd.service.demo.run import WORSE, figure_path, scene_batch
+from sqpd.service.demo.scene import DemoScene, Poses
+from sqpd.service.demo.selection import STEP, contact_travel, meets_neighbour, simulate_scenes
 from tests.helpers import assert_png
 from tests.service.conftest import Services
 from tests.service.helpers import NearestObjectDynamics, metric
@@ -30,15 +34,40 @@ METHODS = ("no motion", "w/o repulsion", "with repulsion")
 
 def printed_table(text: str) -> dict[tuple[str, str], list[float]]:
     """(objects, method) → the three numbers of each row of the printed Table 4.1."""
-    rows: dict[tuple[str, str], list[float]] = {}
+    return {key: numbers for key, (numbers, _) in printed_rows(text).items()}
+
+
+def printed_rows(text: str) -> dict[tuple[str, str], tuple[list[float], str]]:
+    """(objects, method) → the three numbers of each row and its note (after the last "|")."""
+    rows: dict[tuple[str, str], tuple[list[float], str]] = {}
     objects = ""
     for line in text.splitlines():
-        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        table, _, note = line.strip().rpartition("|")
+        cells = [c.strip() for c in table.strip("|").split("|")]
         if len(cells) != 5 or cells[1] not in METHODS:
             continue
         objects = cells[0] or objects
-        rows[objects, cells[1]] = [math.nan if c == "–" else float(c) for c in cells[2:]]
+        numbers = [math.nan if c == "–" else float(c) for c in cells[2:]]
+        rows[objects, cells[1]] = (numbers, note.strip())
     return rows
+
+
+def assert_marked_worse_than_no_motion(text: str) -> int:
+    """Each prediction row's note says where its error is above the "no motion" row's; the
+    number of marked rows."""
+    rows = printed_rows(text)
+    marked = 0
+    for (objects, method), (numbers, note) in rows.items():
+        baseline = rows[objects, "no motion"][0]
+        compared = zip(("position", "orientation"), numbers[:2], baseline[:2], strict=True)
+        worse = [name for name, value, base in compared if value > base]
+        if method == "no motion" or not worse:
+            assert note == "", (objects, method, note)
+        else:
+            assert note == f"{WORSE} {', '.join(worse)}", (objects, method, note)
+            marked += 1
+    assert (f"{WORSE} X:" in text) == (marked > 0)
+    return marked
 
 
 def json_rows(path: Path) -> dict[tuple[str, str], dict[str, Any]]:
@@ -57,8 +86,10 @@ def test_in_process_demo_prints_the_table_and_writes_a_png_per_scene(
     printed = capsys.readouterr().out
     assert "service: in-process service http://127.0.0.1:" in printed
     assert "beta " in printed  # the bundled repulsion checkpoint's learned balance
+    assert "2 of 2 pushes make the pushed object meet a neighbour" in printed
     rows = printed_table(printed)
     assert {m for _, m in rows} == set(METHODS)
+    assert_marked_worse_than_no_motion(printed)
     stored = json_rows(table)
     for (objects, method), numbers in rows.items():
         entry = stored[objects, method]
@@ -77,6 +108,64 @@ def test_in_process_demo_prints_the_table_and_writes_a_png_per_scene(
     assert pngs == [figure_path(out, 0), figure_path(out, 1)]
     first, second = (assert_png(p, SIZE, coloured=500) for p in pngs)
     assert not np.array_equal(first, second), "both scenes drew the same picture"
+
+
+# ---------------------------------------------------------------- scenes and pictures
+
+
+def test_most_pushes_meet_a_neighbour_and_the_choice_is_seeded() -> None:
+    scenes = simulate_scenes(6, seed=0)
+    assert [s.num_objects for s in scenes] == [2, 3, 4, 2, 3, 4]
+    assert [s.index for s in scenes] == list(range(6))
+    assert sum(meets_neighbour(s) for s in scenes) >= 5
+    again = simulate_scenes(6, seed=0)
+    for first, second in zip(scenes, again, strict=True):
+        np.testing.assert_array_equal(first.truth.positions, second.truth.positions)
+    other = simulate_scenes(2, seed=1)
+    assert not np.array_equal(other[0].before.positions, scenes[0].before.positions)
+
+
+def two_boxes(gap: float) -> DemoScene:
+    """Two 4 cm boxes on the x axis, ``gap`` apart; the first pushed along +x."""
+    up = np.array([[0.0, 0.0, 0.0, 1.0]] * 2)
+    poses = Poses(np.array([[0.0, 0.0, 0.02], [0.04 + gap, 0.0, 0.02]]), up)
+    none = np.zeros((0, 3), dtype=np.float32)
+    return DemoScene(
+        index=0, sizes=np.full((2, 3), 0.02), exponents=np.full((2, 2), 0.2), before=poses,
+        truth=poses, push_start=np.array([-0.04, 0.0, 0.02]),
+        push_direction=np.array([1.0, 0.0, 0.0]), pushed=0, cloud_before=none,
+        labels_before=np.zeros(0, dtype=np.int8), cloud_after=none,
+        labels_after=np.zeros(0, dtype=np.int8),
+    )  # fmt: skip
+
+
+def test_contact_travel_slides_the_pushed_footprint_along_the_push() -> None:
+    assert contact_travel(two_boxes(0.02)) == pytest.approx(0.02, abs=STEP + 1e-9)
+    assert meets_neighbour(two_boxes(0.02))
+    assert contact_travel(two_boxes(0.05)) == math.inf
+    away = replace(two_boxes(0.01), push_direction=np.array([-1.0, 0.0, 0.0]))
+    assert contact_travel(away) == math.inf
+
+
+def test_each_picture_has_a_legend_and_marks_the_pushed_object() -> None:
+    scene = simulate_scenes(1, seed=0)[0]
+    scene = replace(scene, predicted=scene.before, repulsed=scene.truth)
+    figure = scene_figure(scene, ("a", "b", "c", "d"))
+    (legend,) = figure.legends
+    assert [t.get_text() for t in legend.get_texts()] == list(LEGEND)
+    assert any("dashed" in t for t in LEGEND)
+    assert any("dotted" in t for t in LEGEND)
+    assert any("x axis" in t for t in LEGEND)
+    notes = [t.get_text() for t in figure.texts]
+    assert ABBREVIATIONS in notes
+    assert "pen.: penetration ratio, %" in ABBREVIATIONS
+    stages = (scene.before, scene.before, scene.truth, scene.truth)
+    for ax, poses in zip(figure.axes, stages, strict=True):
+        stars = [line for line in ax.get_lines() if line.get_marker() == "*"]
+        assert len(stars) == 1
+        np.testing.assert_allclose(
+            np.asarray(stars[0].get_xydata())[0], poses.positions[scene.pushed, :2]
+        )
 
 
 # ----------------------------------------------------------------- against running services
@@ -141,6 +230,17 @@ def test_demo_against_a_running_service_over_http(
     )
     pngs = sorted(tmp_path.glob("sqpd_demo_scene_*.png"))
     assert pngs == [figure_path(tmp_path, i) for i in range(3)]
+    # The double moves the nearest object the whole 0.10 m: worse than no motion somewhere.
+    assert assert_marked_worse_than_no_motion(printed) > 0
+
+
+def test_the_pictures_go_to_sqpd_demo_by_default(
+    services: Services, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert main(["demo", "--scenes", "1", "--url", services.b.url]) == 0
+    assert sorted(tmp_path.iterdir()) == [tmp_path / "sqpd_demo"]
+    assert_png(figure_path(tmp_path / "sqpd_demo", 0), SIZE, coloured=500)
 
 
 def test_demo_over_zenoh_through_a_router(
