@@ -35,6 +35,12 @@ official key                            ours
 
 (:data:`sqpd.models.official_import.OFFICIAL_KEY_PREFIXES` holds this table.) All shapes are
 identical, including the (out, in, 1) Conv1d weights of ``scene_point``.
+
+Implementation: :meth:`DynamicsNetwork.forward` runs each MLP as one ``linear`` per layer on the
+rows it acts on (:meth:`Mlp.rows`; the kernel-1 Conv1d as a product on the E·M columns),
+without calling the layer modules, and in place where autograd is off: for the few egos of one
+push the cost is the number of operations, not the arithmetic. :meth:`DynamicsModel.predict`
+runs under ``torch.inference_mode()``.
 """
 
 from __future__ import annotations
@@ -167,10 +173,51 @@ class Mlp(nn.Module):
             )
             width = out
         self.layers = nn.Sequential(*layers)
+        self.negative_slope = negative_slope
+        self.pointwise = pointwise
 
     def forward(self, x: Tensor) -> Tensor:
         out: Tensor = self.layers(x)
         return out
+
+    @property
+    def linears(self) -> tuple[nn.Module, ...]:
+        """The Linear/Conv1d layers (``layers`` 0, 2, 4, …)."""
+        return tuple(self.layers)[::2]
+
+    def rows(self, h: Tensor, inplace: bool = False) -> Tensor:
+        """The MLP on rows: (R, in_dim) → (R, dims[-1]), one matrix product per layer (a
+        Conv1d with kernel 1 is the same product on the rows of its points).
+
+        The layers' parameters are used directly, without calling the layer modules (one
+        module call costs about as much as a small product); a layer with forward hooks or
+        without a plain ``weight`` parameter (pruning, parametrizations) is called as a module.
+
+        Args:
+            h: (R, in_dim) rows.
+            inplace: apply the LeakyReLUs in place (only without autograd); the result may
+                then be modified in place too.
+
+        Returns:
+            (R, dims[-1]) the last layer's output.
+        """
+        linears = self.linears
+        for k, layer in enumerate(linears):
+            params = layer._parameters
+            weight = params.get("weight")
+            fresh = weight is not None and not (layer._forward_hooks or layer._forward_pre_hooks)
+            if weight is not None and fresh:
+                matrix = weight if weight.ndim == 2 else weight[..., 0]
+                h = nn.functional.linear(h, matrix, params.get("bias"))
+            else:  # a hook may keep its output: do not change it in place
+                h = layer(h[..., None])[..., 0] if self.pointwise else layer(h)
+            if k == len(linears) - 1:
+                return h if fresh or not inplace else h.clone()
+            if inplace and fresh:
+                h = nn.functional.leaky_relu_(h, self.negative_slope)
+            else:
+                h = nn.functional.leaky_relu(h, self.negative_slope)
+        return h
 
 
 class DynamicsNetwork(nn.Module):
@@ -191,6 +238,20 @@ class DynamicsNetwork(nn.Module):
         head = (*config.head_hidden_dims, 2)
         self.position_head = Mlp(config.head_input_dim, head, slope)
         self.orientation_head = Mlp(config.head_input_dim, head, slope)
+        # length_scale on the rows of x (positions 1–3 and sizes 8–10) and on a's start point;
+        # not learned and not saved (it comes from the config).
+        ls = config.length_scale
+        feature_scale = torch.ones(config.feature_dim)
+        feature_scale[1:4] = feature_scale[8:11] = ls
+        self.feature_scale: Tensor
+        self.action_scale: Tensor
+        self.register_buffer("feature_scale", feature_scale, persistent=False)
+        self.register_buffer("action_scale", torch.tensor([ls, ls, ls, 1.0, 1.0]), persistent=False)
+
+    def reference_weight(self) -> Tensor:
+        """A parameter of the network: its dtype and device are the network's."""
+        weight = getattr(self.ego.layers[0], "weight", None)
+        return weight if isinstance(weight, Tensor) else next(self.parameters())
 
     def forward(self, x: Tensor, a: Tensor) -> Tensor:
         """Planar motion of each ego in its processed body frame.
@@ -211,23 +272,31 @@ class DynamicsNetwork(nn.Module):
             raise ValueError(
                 f"a must have shape ({x.shape[0]}, {cfg.action_dim}), got {tuple(a.shape)}"
             )
+        e, _, m = x.shape
+        # The point-wise MLP (Conv1d, kernel 1) is one product on the E·M columns as rows.
+        columns = x.transpose(1, 2).contiguous()  # (E, M, 13)
         if cfg.length_scale != 1.0:
-            scale = x.new_ones(cfg.feature_dim)
-            scale[1:4] = scale[8:11] = cfg.length_scale
-            x = x * scale[None, :, None]
-            a = torch.cat((a[:, :3] * cfg.length_scale, a[:, 3:]), dim=1)
-        ego = self.ego(x[:, :, 0])
-        points = self.scene_point(x)  # (E, C, M)
-        padding = (x[:, 0, :] == 0).unsqueeze(1)  # (E, 1, M)
-        pooled = points.masked_fill(padding, float("-inf")).amax(dim=2)
-        pooled = torch.where(torch.isinf(pooled), torch.zeros_like(pooled), pooled)
-        scene = self.scene_global(pooled)
-        action = self.action(a)
-        feature = torch.cat((ego, scene, action), dim=1)
-        position = self.position_head(feature) / cfg.length_scale
-        orientation = nn.functional.normalize(self.orientation_head(feature), dim=1)
-        dtheta = torch.atan2(orientation[:, 0], orientation[:, 1])
-        return torch.cat((position, dtheta.unsqueeze(1)), dim=1)
+            columns = columns * self.feature_scale
+            a = a * self.action_scale
+        inplace = not torch.is_grad_enabled()
+        ego = self.ego.rows(columns[:, 0], inplace)
+        points = self.scene_point.rows(columns.view(e * m, cfg.feature_dim), inplace)
+        points = points.view(e, m, -1)
+        padding = columns[..., :1] == 0  # (E, M, 1)
+        points = (
+            points.masked_fill_(padding, float("-inf"))
+            if inplace
+            else points.masked_fill(padding, float("-inf"))
+        )
+        # Egos without any column (padded ones) pool to −inf: 0 instead (NaN stays NaN).
+        pooled = points.amax(dim=1).nan_to_num(nan=float("nan"), posinf=0.0, neginf=0.0)
+        scene = self.scene_global.rows(pooled, inplace)
+        feature = torch.cat((ego, scene, self.action.rows(a, inplace)), dim=1)
+        position = self.position_head.rows(feature, inplace) / cfg.length_scale
+        # atan2 of the head's 2-vector: the same angle as of its L2-normalised (o₀, o₁).
+        orientation = self.orientation_head.rows(feature, inplace)
+        dtheta = torch.atan2(orientation[:, :1], orientation[:, 1:])
+        return torch.cat((position, dtheta), dim=1)
 
 
 @dataclass(frozen=True)
@@ -268,11 +337,32 @@ class DynamicsModel(nn.Module):
     ) -> DynamicsInputs:
         """Network inputs for the scene and push (see :func:`encode_push`), on the network's
         device and dtype."""
-        param = next(self.network.parameters())
+        param = self.network.reference_weight()
         inputs = encode_push(
             scene, push_start, push_direction, table_z, adapter=self.adapter, dtype=param.dtype
         )
-        return inputs.to(param.device)
+        return inputs if param.device.type == "cpu" else inputs.to(param.device)
+
+    def _predict(
+        self,
+        scene: SceneBatch,
+        push_start: Tensor,
+        push_direction: Tensor,
+        table_z: Tensor,
+        zero_padded: bool = True,
+    ) -> tuple[Tensor, Tensor, Tensor, DynamicsInputs]:
+        """``(positions (B, N, 3), quaternions (B, N, 4), delta (B·N, 3), inputs)``; the rows
+        of padded egos in ``delta`` are 0 if ``zero_padded`` (their poses are the input's in
+        any case)."""
+        inputs = self.encode(scene, push_start, push_direction, table_z)
+        delta = self.network(inputs.x, inputs.a)
+        if zero_padded:
+            delta = torch.where(inputs.ego_mask.unsqueeze(1), delta, 0.0)
+        positions, quaternions = apply_prediction(inputs, delta)
+        device = scene.positions.device
+        if positions.device != device:
+            positions, quaternions = positions.to(device), quaternions.to(device)
+        return positions, quaternions, delta, inputs
 
     def forward(
         self, scene: SceneBatch, push_start: Tensor, push_direction: Tensor, table_z: Tensor
@@ -288,30 +378,29 @@ class DynamicsModel(nn.Module):
         Returns:
             The predicted poses (on the scene's device and dtype) and the raw output.
         """
-        inputs = self.encode(scene, push_start, push_direction, table_z)
-        delta = self.network(inputs.x, inputs.a)
-        delta = delta.masked_fill(~inputs.ego_mask.unsqueeze(1), 0.0)
-        positions, quaternions = apply_prediction(inputs, delta)
-        b, n = scene.mask.shape
-        return DynamicsPrediction(
-            positions=positions.to(scene.positions.device),
-            quaternions=quaternions.to(scene.positions.device),
-            delta=delta.reshape(b, n, 3),
-            inputs=inputs,
+        positions, quaternions, delta, inputs = self._predict(
+            scene, push_start, push_direction, table_z
         )
+        b, n = scene.mask.shape
+        return DynamicsPrediction(positions, quaternions, delta.reshape(b, n, 3), inputs)
 
     def predict(
         self, scene: SceneBatch, push_start: Tensor, push_direction: Tensor, table_z: Tensor
     ) -> tuple[Tensor, Tensor]:
         """Inference only (no gradients): ``(positions (B, N, 3), quaternions (B, N, 4))``
-        after the push, world frame, original object axes (arguments as :meth:`forward`)."""
-        with torch.no_grad():
-            prediction = self(scene, push_start, push_direction, table_z)
-        return prediction.positions, prediction.quaternions
+        after the push, world frame, original object axes (arguments as :meth:`forward`).
+
+        Runs under ``torch.inference_mode()``; the results are copied out of it (two small
+        tensors), so callers may modify them in place or use them in autograd."""
+        with torch.inference_mode():
+            positions, quaternions, _, _ = self._predict(
+                scene, push_start, push_direction, table_z, zero_padded=False
+            )
+        return positions.clone(), quaternions.clone()
 
     def warm_up(self) -> None:
         """One small prediction (2 upright boxes) so that the first real call is not slow."""
-        dtype = next(self.network.parameters()).dtype
+        dtype = self.network.reference_weight().dtype
         scene = SceneBatch(
             torch.full((1, 2, 3), 0.03, dtype=dtype),
             torch.full((1, 2, 2), 0.2, dtype=dtype),

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 from torch import Tensor
@@ -24,14 +27,21 @@ from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNet
 from sqpd.models.nets.dynamics_encoding import (
     FrameAdapter,
     apply_prediction,
+    canonical_axes,
     encode_push,
     motion_loss,
     motion_targets,
+    planar_motion_matrix,
 )
-from sqpd.models.poses import matrix_to_quaternion, quaternion_to_matrix, yaw_matrix
+from sqpd.models.poses import (
+    matrix_to_quaternion,
+    planar_split,
+    quaternion_to_matrix,
+    yaw_matrix,
+)
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
-from tests.helpers import REPO_ROOT
+from tests.helpers import BUNDLED_WEIGHTS, REPO_ROOT
 
 F64 = torch.float64
 OFFICIAL_TABLE_Z = 0.243
@@ -460,3 +470,334 @@ def test_motion_loss_matches_the_formula() -> None:
     expected = ((0.01**2 + 0.02**2 + 0.1 * (1 - math.cos(0.5)) ** 2)
                 + (0.03**2 + 0.04**2 + 0.1 * 4.0)) / 2  # fmt: skip
     assert float(motion_loss(prediction, target, mask)) == pytest.approx(expected, rel=1e-6)
+
+
+# --------------------------------------------------------------------------- regression, fast path
+
+#: Inputs and outputs of the implementation before the vectorised encoding and network (commit
+#: f1487a7), for seeded scenes: upright scenes of 2–4 objects (padded), tilted and lying objects
+#: with padded slots in between, and 8 objects. Written by ``_write_regression`` below.
+REGRESSION = Path(__file__).with_name("dynamics_regression.json")
+#: float32: the bundled checkpoint, identity adapter; float64: :func:`_he_network`, the official
+#: adapter.
+REGRESSION_TOLERANCE = {"float32": 1e-6, "float64": 1e-12}
+
+
+def _he_network(seed: int) -> DynamicsNetwork:
+    """A network (length_scale 10) with He-uniform weights and small biases drawn by numpy: its
+    outputs depend strongly on its inputs, and it does not depend on torch's generator."""
+    rng = np.random.default_rng(seed)
+    network = DynamicsNetwork(DynamicsConfig(length_scale=10.0))
+    state = {}
+    for key, value in network.state_dict().items():
+        bound = math.sqrt(6.0 / value.shape[1]) if value.ndim > 1 else 0.05
+        state[key] = torch.from_numpy(rng.uniform(-bound, bound, tuple(value.shape))).float()
+    network.load_state_dict(state)
+    return network.eval()
+
+
+def _regression_model(kind: str) -> DynamicsModel:
+    if kind == "float32":
+        return load_dynamics(BUNDLED_WEIGHTS / "dynamics")
+    return DynamicsModel(_he_network(0).double(), FrameAdapter(OFFICIAL_TABLE_Z))
+
+
+def _regression_push(
+    case: dict[str, Any], dtype: torch.dtype
+) -> tuple[SceneBatch, Tensor, Tensor, Tensor]:
+    """A case of :data:`REGRESSION`: (scene, push start, push direction, table heights)."""
+
+    def t(key: str) -> Tensor:
+        return torch.tensor(case[key], dtype=F64).to(dtype)
+
+    scene = SceneBatch(
+        t("sizes"), t("exponents"), t("positions"), t("quaternions"), torch.tensor(case["mask"])
+    )
+    return scene, t("push_start"), t("push_direction"), t("table_z")
+
+
+def _regression_cases() -> dict[str, tuple[SceneBatch, Tensor, Tensor, Tensor]]:
+    """The seeded inputs of :data:`REGRESSION` (float64)."""
+    spec = SceneSpec(min_objects=2, max_objects=4, penetration=None, table_z=0.1)
+    upright = random_scenes(3, spec, seed=11, dtype=F64)
+    start, d = _push_at_first_object(upright, torch.tensor([-2.5, 0.4, 2.9], dtype=F64), 0.1)
+    cases = {"upright": (upright, start, d, torch.full((3,), 0.1, dtype=F64))}
+    rng = np.random.default_rng(12)
+    b, n = 3, 6
+    exponents = [[0.2, 0.2], [0.2, 1.0], [0.5, 0.8], [1.0, 1.005], [0.3, 0.7], [0.2, 0.2]]
+    sizes = rng.uniform(0.015, 0.06, (b, n, 3))
+    pos = np.concatenate((rng.uniform(-0.2, 0.2, (b, n, 2)), rng.uniform(0.0, 0.1, (b, n, 1))), -1)
+    q = rng.normal(size=(b, n, 4))
+    s, c = math.sin(math.pi / 4), math.cos(math.pi / 4)
+    q[0, 0], q[1, 2] = [s, 0.0, 0.0, c], [0.0, s, 0.0, c]  # lying about x, y
+    q[2, 0], q[2, 3] = [0.0, 0.0, 0.3, 0.95], [0.7, 0.1, -0.2, 0.1]  # unnormalised, upside down
+    mask = np.ones((b, n), dtype=bool)
+    mask[:, 1] = mask[:, 5] = mask[2, 4] = False
+
+    def t(v: Any) -> Tensor:
+        return torch.tensor(np.asarray(v), dtype=F64)
+
+    tilted = SceneBatch(t(sizes), t(np.tile(exponents, (b, 1, 1))), t(pos), t(q), t(mask).bool())
+    starts = np.concatenate((rng.uniform(-0.3, 0.3, (b, 2)), rng.uniform(0.0, 0.05, (b, 1))), -1)
+    direction = t([[0.3, -1.2, 0.4], [-2.0, -0.1, -0.5], [0.01, 0.9, 0.0]])
+    cases["tilted"] = (tilted, t(starts), direction, t([0.0, -0.02, 0.03]))
+    spec8 = SceneSpec(min_objects=8, max_objects=8, penetration=None)
+    eight = random_scenes(1, spec8, seed=13, dtype=F64)
+    start, d = _push_at_first_object(eight, torch.tensor([1.1], dtype=F64), 0.0)
+    cases["eight"] = (eight, start, d, torch.zeros(1, dtype=F64))
+    return cases
+
+
+def _write_regression(path: Path = REGRESSION) -> None:
+    """Write :data:`REGRESSION` with the current implementation. Only for a change that is
+    meant to change the model's outputs; the file holds the outputs of commit f1487a7."""
+    tensors = BUNDLED_WEIGHTS / "dynamics.safetensors"
+    data: dict[str, Any] = {
+        "about": "Inputs and outputs of the dynamics model before the vectorised encoding and "
+        "network (commit f1487a7), written by _write_regression in tests/models/test_dynamics.py. "
+        "float32: the bundled checkpoint (sha256 below), identity frame adapter; float64: "
+        "_he_network(0).double(), FrameAdapter(0.243).",
+        "float32_checkpoint_sha256": hashlib.sha256(tensors.read_bytes()).hexdigest(),
+        "cases": {},
+        "outputs": {},
+    }
+    cases = _regression_cases()
+    for name, (scene, start, direction, table) in cases.items():
+        data["cases"][name] = {
+            **{k: getattr(scene, k).tolist() for k in ("sizes", "exponents", "positions")},
+            "quaternions": scene.quaternions.tolist(),
+            "mask": scene.mask.tolist(),
+            "push_start": start.tolist(),
+            "push_direction": direction.tolist(),
+            "table_z": table.tolist(),
+        }
+    for kind in REGRESSION_TOLERANCE:
+        model, dtype = _regression_model(kind), getattr(torch, kind)
+        data["outputs"][kind] = {}
+        for name, (scene, start, direction, table) in cases.items():
+            with torch.no_grad():
+                p = model(scene.to(dtype), start.to(dtype), direction.to(dtype), table.to(dtype))
+            values = {"x": p.inputs.x, "a": p.inputs.a, "delta": p.delta}
+            values.update(positions=p.positions, quaternions=p.quaternions)
+            digits = ".9g" if kind == "float32" else ".17g"
+            data["outputs"][kind][name] = {
+                k: [
+                    [float(f"{x:{digits}}") for x in v.double().reshape(-1).tolist()],
+                    list(v.shape),
+                ]
+                for k, v in values.items()
+            }
+    path.write_text(json.dumps(data, separators=(",", ":")))
+
+
+@pytest.fixture(scope="module")
+def regression() -> dict[str, Any]:
+    data: dict[str, Any] = json.loads(REGRESSION.read_text())
+    return data
+
+
+@pytest.mark.parametrize("kind", sorted(REGRESSION_TOLERANCE))
+@pytest.mark.parametrize("name", ["upright", "tilted", "eight"])
+def test_outputs_match_the_previous_implementation(
+    regression: dict[str, Any], kind: str, name: str
+) -> None:
+    if kind == "float32":
+        tensors = (BUNDLED_WEIGHTS / "dynamics.safetensors").read_bytes()
+        if hashlib.sha256(tensors).hexdigest() != regression["float32_checkpoint_sha256"]:
+            pytest.skip("the bundled dynamics checkpoint changed since the reference was written")
+    model, dtype = _regression_model(kind), getattr(torch, kind)
+    scene, start, direction, table = _regression_push(regression["cases"][name], dtype)
+    with torch.no_grad():
+        prediction = model(scene, start, direction, table)
+    positions, quaternions = model.predict(scene, start, direction, table)
+    ours = {"x": prediction.inputs.x, "a": prediction.inputs.a, "delta": prediction.delta}
+    ours.update(positions=positions, quaternions=quaternions)
+    tolerance = REGRESSION_TOLERANCE[kind]
+    for key, value in ours.items():
+        flat, shape = regression["outputs"][kind][name][key]
+        expected = torch.tensor(flat, dtype=F64).reshape(shape)
+        assert value.dtype == dtype, key
+        torch.testing.assert_close(value.double(), expected, atol=tolerance, rtol=0.0, msg=key)
+    assert torch.equal(prediction.positions, positions)
+    assert torch.equal(prediction.quaternions, quaternions)
+
+
+def _module_forward(network: DynamicsNetwork, x: Tensor, a: Tensor) -> Tensor:
+    """The network's forward through its modules (Conv1d on columns, Sequential MLPs,
+    normalised orientation), as before the row-wise products."""
+    cfg = network.config
+    scale = x.new_ones(cfg.feature_dim)
+    scale[1:4] = scale[8:11] = cfg.length_scale
+    x = x * scale[None, :, None]
+    a = torch.cat((a[:, :3] * cfg.length_scale, a[:, 3:]), dim=1)
+    points = network.scene_point(x).masked_fill((x[:, 0, :] == 0).unsqueeze(1), float("-inf"))
+    pooled = points.amax(dim=2)
+    pooled = torch.where(torch.isinf(pooled), torch.zeros_like(pooled), pooled)
+    feature = torch.cat(
+        (network.ego(x[:, :, 0]), network.scene_global(pooled), network.action(a)), dim=1
+    )
+    position = network.position_head(feature) / cfg.length_scale
+    orientation = torch.nn.functional.normalize(network.orientation_head(feature), dim=1)
+    return torch.cat((position, torch.atan2(orientation[:, :1], orientation[:, 1:])), dim=1)
+
+
+def _network_inputs(dtype: torch.dtype = F64) -> tuple[Tensor, Tensor]:
+    """Encoded inputs of padded scenes (padded columns and egos included)."""
+    spec = SceneSpec(min_objects=1, max_objects=4, penetration=None)
+    scene = random_scenes(6, spec, seed=21, dtype=F64)
+    start, d = _push_at_first_object(scene, torch.linspace(-3.0, 3.0, 6, dtype=F64), 0.0)
+    inputs = encode_push(scene, start, d, 0.0, dtype=dtype)
+    assert not bool(inputs.ego_mask.all())
+    return inputs.x, inputs.a
+
+
+def test_network_matches_its_modules_with_and_without_autograd() -> None:
+    network = _he_network(3).double()
+    x, a = _network_inputs()
+    expected = _module_forward(network, x, a)
+    with torch.inference_mode():
+        torch.testing.assert_close(network(x, a), expected, atol=1e-12, rtol=0.0)
+    out = network(x, a)
+    torch.testing.assert_close(out, expected, atol=1e-12, rtol=0.0)
+    weights = torch.linspace(-1.0, 1.0, out.numel(), dtype=F64).reshape(out.shape)
+    ours = torch.autograd.grad((out * weights).sum(), list(network.parameters()))
+    theirs = torch.autograd.grad((expected * weights).sum(), list(network.parameters()))
+    for name, g1, g2 in zip(dict(network.named_parameters()), ours, theirs, strict=True):
+        torch.testing.assert_close(g1, g2, atol=1e-10, rtol=1e-10, msg=name)
+
+
+def test_hooked_and_pruned_layers_are_called_as_modules() -> None:
+    from torch.nn.utils import prune
+
+    network = _he_network(4).double()
+    x, a = _network_inputs()
+    prune.random_unstructured(  # type: ignore[no-untyped-call]
+        network.scene_point.layers[2], "weight", amount=0.5
+    )
+    calls: list[int] = []
+
+    def halve(module: torch.nn.Module, args: tuple[Any, ...], output: Tensor) -> Tensor:
+        calls.append(1)
+        return 0.5 * output
+
+    network.position_head.layers[4].register_forward_hook(halve)
+    expected = _module_forward(network, x, a)
+    calls.clear()
+    with torch.no_grad():
+        torch.testing.assert_close(network(x, a), expected, atol=1e-12, rtol=0.0)
+    assert calls == [1]
+
+
+def test_predict_returns_ordinary_tensors() -> None:
+    scene, start, direction = _scenes(seed=4, count=3)
+    model = _random_model(8)
+    table = torch.full((3,), 0.1, dtype=F64)
+    positions, quaternions = model.predict(scene, start, direction, table)
+    assert not positions.is_inference()
+    assert not quaternions.is_inference()
+    with torch.no_grad():
+        prediction = model(scene, start, direction, table)
+    assert torch.equal(positions, prediction.positions)
+    assert torch.equal(quaternions, prediction.quaternions)
+    positions[:, :, 2] += 1.0  # callers may change them in place
+
+
+def _reference_canonical_axes(
+    rotation: Tensor, exponents: Tensor, direction_xy: Tensor
+) -> tuple[Tensor, Tensor]:
+    """The canonical frame rule written out per object (module docstring, step 1)."""
+    b, n = rotation.shape[:2]
+    axes = torch.zeros(b, n, 3, 3, dtype=rotation.dtype)
+    order = torch.zeros(b, n, 3, dtype=torch.long)
+    d = torch.cat((direction_xy, torch.zeros(b, 1, dtype=direction_xy.dtype)), dim=-1)
+    for i in range(b):
+        for j in range(n):
+            r, (e1, e2) = rotation[i, j], exponents[i, j].tolist()
+            up = r[2].tolist()
+            k_z = max(range(3), key=lambda k: abs(up[k])) if abs(e1 - e2) < 0.01 else 2
+            along = (d[i] @ r).tolist()  # r_k · d
+            k_x = max((k for k in range(3) if k != k_z), key=lambda k: abs(along[k]))
+            col_x = torch.eye(3, dtype=r.dtype)[k_x] * (-1.0 if along[k_x] < 0 else 1.0)
+            col_z = torch.eye(3, dtype=r.dtype)[k_z] * (-1.0 if up[k_z] < 0 else 1.0)
+            axes[i, j] = torch.stack((col_x, torch.linalg.cross(col_z, col_x), col_z), dim=-1)
+            order[i, j] = torch.tensor([k_x, 3 - k_x - k_z, k_z])
+    return axes, order
+
+
+def test_canonical_axes_follow_the_rule() -> None:
+    g = torch.Generator().manual_seed(5)
+    b, n = 40, 5
+    q = torch.randn(b, n, 4, generator=g, dtype=F64)
+    q[:10, :, :2] = 0.0  # upright
+    q[10:14, :, 1:3] = 0.0  # lying about x
+    rotation = quaternion_to_matrix(q)
+    exponents = torch.rand(b, n, 2, generator=g, dtype=F64) * 1.9 + 0.1
+    exponents[::2, :, 1] = exponents[::2, :, 0] + 0.005  # box-like: any axis may be vertical
+    angle = torch.rand(b, generator=g, dtype=F64) * 6.0 - 3.0
+    direction = torch.stack((angle.cos(), angle.sin()), dim=-1)
+    axes, order = canonical_axes(rotation, exponents, direction)
+    expected_axes, expected_order = _reference_canonical_axes(rotation, exponents, direction)
+    assert torch.equal(order, expected_order)
+    assert torch.equal(axes, expected_axes)
+    assert torch.allclose(torch.linalg.det(axes), torch.ones(b, n, dtype=F64))
+
+
+def test_planar_yaw_is_the_planar_split_of_the_processed_pose() -> None:
+    scene, start, direction = _scenes(seed=9)
+    g = torch.Generator().manual_seed(9)
+    q = torch.randn(scene.quaternions.shape, generator=g, dtype=F64)
+    for s in (scene, scene.with_poses(scene.positions, q)):
+        inputs = encode_push(s, start, direction, 0.1)
+        yaw, _, _, _ = planar_split(inputs.rotation, inputs.position)
+        turn = torch.remainder(inputs.planar_yaw - yaw + math.pi, 2 * math.pi) - math.pi
+        assert float(turn[s.mask].abs().max()) < 1e-12
+        assert float(inputs.planar_yaw.abs().max()) <= math.pi
+
+
+def test_apply_prediction_without_turn_basis() -> None:
+    scene, start, direction = _scenes(seed=6)
+    inputs = encode_push(scene, start, direction, 0.1)
+    g = torch.Generator().manual_seed(2)
+    delta = torch.randn(scene.num_scenes * scene.mask.shape[1], 3, generator=g, dtype=F64)
+    positions, quaternions = apply_prediction(inputs, delta)
+    derived = apply_prediction(replace(inputs, turn_basis=None), delta)
+    torch.testing.assert_close(derived[0], positions, atol=1e-12, rtol=0.0)
+    torch.testing.assert_close(derived[1], quaternions, atol=1e-12, rtol=0.0)
+    # The same as T'_old · M(Δ) with R_new = R'_new Pᵀ, written with matrices.
+    m_rot, m_trans = planar_motion_matrix(delta.reshape(*scene.mask.shape, 3))
+    p = inputs.position + (inputs.rotation @ m_trans[..., None])[..., 0]
+    r = inputs.rotation @ m_rot @ inputs.axes.transpose(-1, -2)
+    m = scene.mask
+    torch.testing.assert_close(positions[m], p[m], atol=1e-12, rtol=0.0)
+    torch.testing.assert_close(quaternion_to_matrix(quaternions)[m], r[m], atol=1e-12, rtol=0.0)
+
+
+def test_non_finite_pushes_name_the_argument() -> None:
+    scene, start, direction = _scenes(seed=1, count=2)
+    bad = start.clone()
+    bad[1, 0] = float("nan")
+    with pytest.raises(ValueError, match="push_start must be finite"):
+        encode_push(scene, bad, direction, 0.0)
+    bad = direction.clone()
+    bad[0, 2] = float("inf")
+    with pytest.raises(ValueError, match="push_direction must be finite"):
+        encode_push(scene, start, bad, 0.0)
+    with pytest.raises(ValueError, match="table_z must be finite"):
+        encode_push(scene, start, direction, torch.tensor([0.0, float("inf")]))
+    big = start * 1e308  # finite, but their sum overflows: still accepted
+    assert torch.isfinite(encode_push(scene, big, direction, 0.0, dtype=F64).a).any()
+
+
+def test_predict_dispatches_few_operators() -> None:
+    """One 4-object prediction: 1 896 ATen calls before the vectorised encoding and network
+    (torch 2.13, nested calls included), about 700 after."""
+    from torch.profiler import ProfilerActivity, profile
+
+    model = load_dynamics(BUNDLED_WEIGHTS / "dynamics")
+    scene = random_scenes(1, SceneSpec(min_objects=4, max_objects=4, penetration=None), 0)
+    start, direction = _push_at_first_object(scene, torch.tensor([0.5]), 0.0)
+    model.predict(scene, start, direction, torch.zeros(1))
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        model.predict(scene, start, direction, torch.zeros(1))
+    calls = sum(e.count for e in prof.key_averages() if e.key.startswith("aten::"))
+    assert calls < 1000, calls
