@@ -9,28 +9,43 @@ Run: ``python bench/repulsion_kernel.py [--quick]``. Prints Markdown tables:
 (b) throughput (scenes/s) of batches of 1024 4-object scenes at 1 and 2 threads (numba and
     torch thread counts set alike), both paths;
 (c) the targets (p50 ≤ 2 ms for one 4-object scene on one thread; ≥ 2000 scenes/s batched on
-    two threads), with measured / target.
+    two threads), with measured / target;
+(d) the surface stage alone (:func:`sqpd.models.refinement.separate` in torch beside the
+    compiled :func:`sqpd.models.refinement_kernel.separate_upright`) on the scenes as the voxel
+    stage hands them over (``repulse(scene, RepulsionConfig(stopping="voxel", tolerance=0.005))``),
+    with repulse's default surface settings (1 mm): latency of one scene per call at 1 thread
+    for 2, 4 and 8 objects, p50 and p90, and throughput (scenes/s) of the 1024 scenes of (b) at 1
+    and 2 threads (torch on their first 64, a batch it can hold);
+(e) the whole repulsion, :func:`~sqpd.models.repulsion.repulse` with the default config (voxel
+    stage to 5 mm, surface stage to 1 mm), with both stages compiled, against the targets of (c);
+    beside it today's repulse, whose surface stage is torch's. Until ``refinement.separate``
+    itself tries ``separate_upright`` first, this benchmark routes repulse's surface stage through
+    it (:func:`surface_kernel_wired`); once it does, that changes nothing.
 
 Scenes are those of ``bench/repulsion.py``: :func:`sqpd.models.scene_builder.random_scenes` with
 fixed seeds, exactly n objects (penetration 2–20 mm as placed), float32, and the voxel loop
 alone (``RepulsionConfig(stopping="voxel", tolerance=0.005)``, 5 mm voxels): the kernel replaces
 that loop, not the surface stage :func:`~sqpd.models.repulsion.repulse` runs after it by default.
 Both paths are warmed up first (the kernel's first call loads or compiles its numba code; that
-time is printed). Times are wall-clock (``time.perf_counter``). About 20 s on 2 cores
-(``--quick``: 5 s).
+time is printed; so is the surface stage's first call on new shapes, which samples them in torch).
+Times are wall-clock (``time.perf_counter``). About 100 s on 2 cores (``--quick``: 30 s;
+``--surface-only`` skips (a)–(c)).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import os
 import statistics
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
+from unittest import mock
 
 import numba
 import numba.np.ufunc
@@ -50,6 +65,10 @@ from bench.repulsion import (
     seed_for,
     table,
 )
+from sqpd.models import repulsion
+from sqpd.models.refinement import Separation, separate
+from sqpd.models.refinement_kernel import PARALLEL_MIN_SCENES as SURFACE_PARALLEL_MIN_SCENES
+from sqpd.models.refinement_kernel import separate_upright
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.repulsion_kernel import PARALLEL_MIN_SCENES, repulse_upright
 from sqpd.models.scene import SceneBatch
@@ -205,20 +224,323 @@ def throughput_section(sizes: Sizes, cfg: RepulsionConfig) -> tuple[str, dict[in
     return table(header, rows), best
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="fewer scenes, batch 256")
-    args = parser.parse_args()
-    sizes = QUICK if args.quick else FULL
-    cfg = VOXEL_STAGE
-    started = time.perf_counter()
-    now = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
-    print(f"# Repulsion kernel benchmark ({'quick' if args.quick else 'full'})\n")
-    print(f"- date: {now}")
-    print(f"- machine: {machine()}; numba {numba.__version__}")
-    print(f"- load average at start (1/5/15 min): {os.getloadavg()}")
-    print(f"- command: python bench/repulsion_kernel.py{' --quick' if args.quick else ''}")
-    print(f"- config: {cfg}; kernel parallel over scenes from {PARALLEL_MIN_SCENES} scenes")
+# The surface stage (models/refinement_kernel.py) and the whole repulsion.
+
+#: repulse's defaults: the voxel loop to 5 mm (coarse_tolerance), the surface stage to 1 mm.
+DEFAULT = RepulsionConfig()
+SURFACE_OBJECT_COUNTS = (2, 4, 8)
+#: Scenes of the throughput batch that the torch surface stage is timed on (its samples of 1024
+#: scenes would take ~2 GB).
+TORCH_SURFACE_BATCH = 64
+
+SurfaceMethod = Callable[[SceneBatch], Separation]
+
+
+def surface_settings(cfg: RepulsionConfig = DEFAULT) -> dict[str, Any]:
+    """The settings ``repulsion._refine`` gives the surface stage."""
+    return {
+        "distance": cfg.distance,
+        "spacing": cfg.surface_spacing,
+        "iterations": cfg.refine_iterations,
+        "balance": min(max(cfg.balance, -0.999), 0.999),
+        "max_translation_step": cfg.max_translation_step,
+        "max_rotation_step": cfg.max_rotation_step,
+    }
+
+
+def surface_tolerance(scene: SceneBatch) -> torch.Tensor:
+    return torch.full((scene.num_scenes,), DEFAULT.tolerance, dtype=scene.dtype)
+
+
+def after_voxel_stage(scene: SceneBatch) -> SceneBatch:
+    """The scenes as repulse hands them to its surface stage: moved by the voxel loop to 5 mm."""
+    voxel = repulse(scene, VOXEL_STAGE)
+    return scene.with_poses(voxel.positions, voxel.quaternions)
+
+
+def torch_surface(scene: SceneBatch) -> Separation:
+    return separate(scene, surface_tolerance(scene), **surface_settings())
+
+
+def kernel_surface(scene: SceneBatch) -> Separation:
+    result = separate_upright(scene, surface_tolerance(scene), **surface_settings())
+    if result is None:
+        raise RuntimeError("the benchmark scenes are upright, the kernel must take them")
+    return result
+
+
+def separate_upright_first(scene: SceneBatch, tolerance: torch.Tensor, **kw: Any) -> Separation:
+    """``refinement.separate`` as it is to be wired: compiled where every object is upright."""
+    return separate_upright(scene, tolerance, **kw) or separate(scene, tolerance, **kw)
+
+
+@contextlib.contextmanager
+def surface_kernel_wired() -> Iterator[None]:
+    """Inside: repulse's surface stage takes :func:`separate_upright_first`."""
+    with mock.patch.object(repulsion, "separate", separate_upright_first):
+        yield
+
+
+def full_repulsion(scene: SceneBatch, config: RepulsionConfig = DEFAULT) -> RepulsionResult:
+    """repulse with the default config (both stages compiled inside surface_kernel_wired)."""
+    return repulse(scene, config)
+
+
+def median_time(method: Callable[[SceneBatch], object], scene: SceneBatch, repeats: int) -> float:
+    """Median wall time of ``repeats`` calls ``method(scene)``, seconds."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        method(scene)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def surface_latency_section(sizes: Sizes) -> str:
+    """Table (d), latency part."""
+    set_threads(1)
+    rows = []
+    for n in SURFACE_OBJECT_COUNTS:
+        batch = random_scenes(sizes.scenes, SceneSpec(min_objects=n, max_objects=n), seed_for(n))
+        scenes = [after_voxel_stage(one_scene(batch, b)) for b in range(sizes.scenes)]
+        for s in scenes:  # warm-up: sample the shapes (torch), load the kernel
+            torch_surface(s)
+            kernel_surface(s)
+        meter = OtherLoad()
+        ours = [median_time(kernel_surface, s, sizes.repeats) for s in scenes]
+        theirs = [median_time(torch_surface, s, sizes.repeats) for s in scenes]
+        load = meter.cores()
+        results = [(kernel_surface(s), torch_surface(s)) for s in scenes]
+        gap = max(float((k.xy - t.xy).abs().max()) for k, t in results)
+        same = statistics.mean(float(torch.equal(k.iterations, t.iterations)) for k, t in results)
+        steps = statistics.mean(float(k.iterations.sum()) for k, _ in results)
+        ratios = [t / o for t, o in zip(theirs, ours, strict=True)]
+        rows.append(
+            [
+                str(n),
+                f"{steps:.2f}",
+                ms(quantile(theirs, 0.5)),
+                ms(quantile(theirs, 0.9)),
+                ms(quantile(ours, 0.5)),
+                ms(quantile(ours, 0.9)),
+                f"{statistics.median(ratios):.1f}",
+                f"{1e6 * gap:.2f}",
+                f"{same:.2f}",
+                f"{load:.2f}",
+            ]
+        )
+        print(f"  done: surface stage, {n} objects", flush=True)
+    header = [
+        "objects",
+        "steps (mean)",
+        "torch p50 ms",
+        "torch p90 ms",
+        "kernel p50 ms",
+        "kernel p90 ms",
+        "torch / kernel",
+        "max |Δxy| µm",
+        "same iterations",
+        "other load (cores)",
+    ]
+    return table(header, rows)
+
+
+def surface_throughput_section(sizes: Sizes) -> tuple[str, float]:
+    """Table (d), throughput part; also returns the first call's seconds (new shapes)."""
+    set_threads(2)
+    pool = random_scenes(sizes.batch, SceneSpec(min_objects=4, max_objects=4), THROUGHPUT_SEED)
+    pool = after_voxel_stage(pool)
+    start = time.perf_counter()
+    kernel_surface(pool)  # samples every shape (torch), once
+    first = time.perf_counter() - start
+    head = pool.select(slice(0, min(TORCH_SURFACE_BATCH, sizes.batch)))
+    rows = []
+    for threads in THREADS:
+        set_threads(threads)
+        kernel_surface(pool.select(slice(0, 2 * SURFACE_PARALLEL_MIN_SCENES)))  # both variants
+        meter = OtherLoad()
+        ours = sizes.batch / median_time(kernel_surface, pool, sizes.batch_repeats)
+        theirs = head.num_scenes / median_time(torch_surface, head, 1)
+        rows.append(
+            [
+                str(sizes.batch),
+                str(threads),
+                f"{theirs:.0f}",
+                f"{ours:.0f}",
+                f"{1e3 / ours:.3f}",
+                f"{ours / theirs:.0f}",
+                f"{meter.cores():.2f}",
+            ]
+        )
+        print(f"  done: surface stage, batch {sizes.batch}, {threads} thread(s)", flush=True)
+    header = [
+        "batch",
+        "threads",
+        f"torch scenes/s (first {head.num_scenes})",
+        "kernel scenes/s",
+        "kernel ms/scene",
+        "kernel / torch",
+        "other load (cores)",
+    ]
+    return table(header, rows), first
+
+
+def voxel_stage(scene: SceneBatch) -> RepulsionResult:
+    """repulse's voxel stage with the default config: the compiled loop to 5 mm."""
+    coarse = torch.full((scene.num_scenes,), DEFAULT.coarse_tolerance, dtype=scene.dtype)
+    result = repulse_upright(scene, DEFAULT, DEFAULT.balance, coarse)
+    if result is None:
+        raise RuntimeError("the benchmark scenes are upright, the kernel must take them")
+    return result
+
+
+def full_section(sizes: Sizes) -> tuple[str, str, float, float, dict[int, float]]:
+    """Table (e): the whole repulsion per scene and batched, and where one scene's time goes;
+    also returns its p50 (seconds) with both stages compiled and with today's torch surface
+    stage, and scenes/s per thread count."""
+    set_threads(1)
+    batch = random_scenes(sizes.scenes, SceneSpec(min_objects=4, max_objects=4), seed_for(4))
+    scenes = [one_scene(batch, b) for b in range(sizes.scenes)]
+    today = [median_time(full_repulsion, s, sizes.repeats) for s in scenes]
+    with surface_kernel_wired():
+        for s in scenes:
+            full_repulsion(s)  # warm-up
+        meter = OtherLoad()
+        ours = [median_time(full_repulsion, s, sizes.repeats) for s in scenes]
+        load = meter.cores()
+        steps = statistics.mean(float(full_repulsion(s).iterations.sum()) for s in scenes)
+        separated = statistics.mean(float(full_repulsion(s).converged.all()) for s in scenes)
+    voxel = [median_time(voxel_stage, s, sizes.repeats) for s in scenes]
+    handed = [after_voxel_stage(s) for s in scenes]
+    surface = [median_time(kernel_surface, s, sizes.repeats) for s in handed]
+    glue = [t - v - f for t, v, f in zip(ours, voxel, surface, strict=True)]
+    parts = table(
+        ["part of repulse (one 4-object scene, 1 thread)", "p50 ms", "p90 ms"],
+        [
+            [name, ms(quantile(values, 0.5)), ms(quantile(values, 0.9))]
+            for name, values in (
+                ("all (the first row of the table above)", ours),
+                ("voxel stage: repulsion_kernel.repulse_upright", voxel),
+                ("surface stage: refinement_kernel.separate_upright", surface),
+                ("the rest: repulse's torch glue (per scene: all − the two)", glue),
+            )
+        ],
+    )
+    rows = [
+        [
+            "one 4-object scene per call",
+            "1",
+            f"{steps:.2f}",
+            f"{separated:.2f}",
+            f"{ms(quantile(ours, 0.5))} / {ms(quantile(ours, 0.9))}",
+            f"{1 / statistics.mean(ours):.0f}",
+            f"{ms(quantile(today, 0.5))} / {ms(quantile(today, 0.9))}",
+            f"{load:.2f}",
+        ]
+    ]
+    pool = random_scenes(sizes.batch, SceneSpec(min_objects=4, max_objects=4), THROUGHPUT_SEED)
+    rates: dict[int, float] = {}
+    with surface_kernel_wired():
+        full_repulsion(pool)  # warm-up (the shapes are those of (d))
+        for threads in THREADS:
+            set_threads(threads)
+            full_repulsion(pool.select(slice(0, 2 * SURFACE_PARALLEL_MIN_SCENES)))
+            meter = OtherLoad()
+            seconds = median_time(full_repulsion, pool, sizes.batch_repeats)
+            result = full_repulsion(pool)
+            rates[threads] = sizes.batch / seconds
+            rows.append(
+                [
+                    f"batch of {sizes.batch}",
+                    str(threads),
+                    f"{float(result.iterations.double().mean()):.2f}",
+                    f"{float(result.converged.double().mean()):.2f}",
+                    f"{1e3 * seconds / sizes.batch:.3f} per scene",
+                    f"{rates[threads]:.0f}",
+                    "",
+                    f"{meter.cores():.2f}",
+                ]
+            )
+    print("  done: whole repulsion", flush=True)
+    header = [
+        "calls",
+        "threads",
+        "steps (mean, both stages)",
+        "separated",
+        "ms (p50 / p90)",
+        "scenes/s",
+        "today's repulse ms (p50 / p90)",
+        "other load (cores)",
+    ]
+    return table(header, rows), parts, quantile(ours, 0.5), quantile(today, 0.5), rates
+
+
+def print_surface_sections(sizes: Sizes) -> None:
+    """Run and print (d) and (e)."""
+    probe = after_voxel_stage(random_scenes(1, SceneSpec(4, 4), seed=1))
+    torch_surface(probe)  # its shapes' samples
+    loaded = median_time(kernel_surface, probe, 1)
+    print(f"- surface kernel's first call (numba cache load or compile): {loaded:.2f} s")
+    print(f"- surface settings: {surface_settings()}; tolerance {DEFAULT.tolerance} m; kernel "
+          f"parallel over scenes from {SURFACE_PARALLEL_MIN_SCENES} scenes")  # fmt: skip
+    print("Running the surface stage ...", flush=True)
+    latency = surface_latency_section(sizes)
+    throughput, first = surface_throughput_section(sizes)
+    print("Running the whole repulsion ...", flush=True)
+    full, parts, p50, today_p50, rates = full_section(sizes)
+
+    print("\n## (d) The surface stage after the voxel stage\n")
+    print(latency)
+    print(
+        f"\n1 thread; {sizes.scenes} scenes per row, each timed {sizes.repeats}× (median kept), "
+        f"after a warm-up (a shape's samples are made in torch the first time it is seen). "
+        f"'steps': Gauss–Newton steps per scene. 'max |Δxy|': largest difference of the offsets "
+        f"(float32 scenes: the torch path rounds every step to float32, the kernel runs in "
+        f"float64).\n"
+    )
+    print(throughput)
+    print(
+        f"\nOne call per batch, median of {sizes.batch_repeats}. The first call on the batch's "
+        f"{4 * sizes.batch} new shapes took {first:.1f} s ({1e3 * first / (4 * sizes.batch):.1f} "
+        f"ms per shape: sampling the shapes in torch, refinement._object_samples)."
+    )
+    print("\n## (e) The whole repulsion (default config), both stages compiled\n")
+    print(full)
+    print()
+    print(parts)
+    rate = rates.get(2, float("nan"))
+    print()
+    print(
+        table(
+            ["target", "measured", "target value", "measured / target", "met", "today"],
+            [
+                [
+                    "p50 latency, one 4-object scene, 1 thread",
+                    f"{1e3 * p50:.2f} ms",
+                    "≤ 2 ms",
+                    f"{p50 / TARGET_LATENCY_S:.2f}×",
+                    "yes" if p50 <= TARGET_LATENCY_S else "no",
+                    f"{1e3 * today_p50:.2f} ms",
+                ],
+                [
+                    f"throughput, batch {sizes.batch} of 4-object scenes, 2 threads",
+                    f"{rate:.0f} scenes/s",
+                    "≥ 2000 scenes/s",
+                    f"{rate / TARGET_THROUGHPUT:.2f}×",
+                    "yes" if rate >= TARGET_THROUGHPUT else "no",
+                    "",
+                ],
+            ],
+        )
+    )
+    print(
+        "\nWarm shapes (seen before): a service whose shapes are new each call pays the sampling "
+        "of (d) on top."
+    )
+
+
+def voxel_sections(sizes: Sizes, cfg: RepulsionConfig) -> None:
+    """Run and print (a), (b) and (c)."""
     first = random_scenes(1, SceneSpec(min_objects=4, max_objects=4), seed=0)
     start = time.perf_counter()
     kernel_path(first, cfg)
@@ -272,6 +594,27 @@ def main() -> None:
             ],
         )
     )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer scenes, batch 256")
+    parser.add_argument("--surface-only", action="store_true", help="only (d) and (e)")
+    args = parser.parse_args()
+    sizes = QUICK if args.quick else FULL
+    cfg = VOXEL_STAGE
+    started = time.perf_counter()
+    now = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
+    print(f"# Repulsion kernel benchmark ({'quick' if args.quick else 'full'})\n")
+    print(f"- date: {now}")
+    print(f"- machine: {machine()}; numba {numba.__version__}")
+    print(f"- load average at start (1/5/15 min): {os.getloadavg()}")
+    print(f"- command: python bench/repulsion_kernel.py{' --quick' if args.quick else ''}")
+    print(f"- config: {cfg}; kernel parallel over scenes from {PARALLEL_MIN_SCENES} scenes")
+    if not args.surface_only:
+        voxel_sections(sizes, cfg)
+        print()
+    print_surface_sections(sizes)
     print(f"\nLoad average at end: {os.getloadavg()}; total {time.perf_counter() - started:.0f} s")
 
 

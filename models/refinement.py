@@ -104,14 +104,20 @@ def _face_patches(size: Tensor, spacing: float) -> tuple[Tensor, Tensor]:
 @functools.lru_cache(maxsize=4096)
 def _object_samples(
     size: tuple[float, ...], exponents: tuple[float, ...], spacing: float
-) -> tuple[Tensor, Tensor]:
-    """One object's samples (object frame, float64) and its patch sizes; cached by shape, since
-    a service sees the same objects again and again."""
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """One object's samples (object frame, float64), its patch sizes, centres and radii; cached
+    by shape, since a service sees the same objects again and again."""
     a = torch.tensor(size, dtype=torch.float64)
     e = torch.tensor(exponents, dtype=torch.float64)
     grid, counts = _face_patches(a, spacing)
     log_f = log_implicit_function(grid, a.expand_as(grid), e.expand(len(grid), 2))
-    return grid * torch.exp(-0.5 * e[0] * log_f)[:, None], counts
+    points = grid * torch.exp(-0.5 * e[0] * log_f)[:, None]
+    owner = torch.repeat_interleave(torch.arange(len(counts)), counts)
+    centre = torch.zeros(len(counts), 3, dtype=torch.float64).index_add_(0, owner, points)
+    centre = centre / counts[:, None]
+    reach = (points - centre[owner]).norm(dim=-1)
+    radius = points.new_zeros(len(counts)).scatter_reduce(0, owner, reach, reduce="amax")
+    return points, counts, centre, radius
 
 
 def surface_samples(sizes: Tensor, exponents: Tensor, spacing: float) -> SurfaceSamples:
@@ -130,15 +136,13 @@ def surface_samples(sizes: Tensor, exponents: Tensor, spacing: float) -> Surface
         none = torch.zeros(0, dtype=torch.long)
         return SurfaceSamples(sizes.new_zeros(0, 3), none, none, sizes.new_zeros(0, 3),
                               sizes.new_zeros(0), none, none)  # fmt: skip
-    flat = torch.cat([points for points, _ in parts]).to(dtype)
-    patch_count = torch.cat([counts for _, counts in parts])
+    points, counts, centres, radii = zip(*parts, strict=True)
+    flat = torch.cat(points).to(dtype)
+    patch_count = torch.cat(counts)
     patch_start = torch.cumsum(patch_count, 0) - patch_count
-    owner = torch.repeat_interleave(torch.arange(len(patch_count)), patch_count)
-    centre = torch.zeros(len(patch_count), 3, dtype=dtype).index_add_(0, owner, flat)
-    centre = centre / patch_count[:, None]
-    reach = (flat - centre[owner]).norm(dim=-1)
-    radius = flat.new_zeros(len(patch_count)).scatter_reduce(0, owner, reach, reduce="amax")
-    count = torch.tensor([len(counts) for _, counts in parts], dtype=torch.long)
+    centre = torch.cat(centres).to(dtype)
+    radius = torch.cat(radii).to(dtype)
+    count = torch.tensor([len(c) for c in counts], dtype=torch.long)
     start = torch.cumsum(count, 0) - count
     return SurfaceSamples(flat, patch_start, patch_count, centre, radius, start, count)
 

@@ -37,6 +37,7 @@ from sqpd.models.columns import (
 from sqpd.models.penetration import FlatObjects, PairEntries, entry_depths, inside_entries
 from sqpd.models.poses import yaw_matrix
 from sqpd.models.refinement import separate
+from sqpd.models.refinement_kernel import separate_upright
 from sqpd.models.repulsion_kernel import repulse_upright
 from sqpd.models.repulsion_loop import (
     RepulsionConfig,
@@ -103,12 +104,17 @@ def _refine(
     scene: SceneBatch, coarse: RepulsionResult, cfg: RepulsionConfig, beta: float, tolerance: Tensor
 ) -> RepulsionResult:
     """The voxel loop's result, then separated on the surfaces to ``tolerance`` (B,)."""
-    separation = separate(
-        scene.with_poses(coarse.positions, coarse.quaternions), tolerance,
-        distance=cfg.distance, spacing=cfg.surface_spacing, iterations=cfg.refine_iterations,
-        balance=beta, max_translation_step=cfg.max_translation_step,
-        max_rotation_step=cfg.max_rotation_step,
-    )  # fmt: skip
+    moved = scene.with_poses(coarse.positions, coarse.quaternions)
+    options = {
+        "distance": cfg.distance, "spacing": cfg.surface_spacing,
+        "iterations": cfg.refine_iterations, "balance": beta,
+        "max_translation_step": cfg.max_translation_step,
+        "max_rotation_step": cfg.max_rotation_step,
+    }  # fmt: skip
+    # Compiled where every object is upright (the tabletop case), else torch's (same result).
+    separation = separate_upright(moved, tolerance, **options)  # type: ignore[arg-type]
+    if separation is None:
+        separation = separate(moved, tolerance, **options)  # type: ignore[arg-type]
     s, k, _ = scene.packed_index()
     displacement = coarse.displacement.clone()
     displacement[s, k] += torch.cat((separation.xy, separation.yaw[:, None]), -1)

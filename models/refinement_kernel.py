@@ -1,0 +1,707 @@
+"""The surface separation of :func:`~sqpd.models.refinement.separate` as compiled scalar code.
+
+The torch separation spends ~10 ms per Gauss–Newton step of one scene dispatching small tensor
+operations. For scenes whose objects are all upright (z-axis ±e_z, the test of
+:mod:`~sqpd.models.repulsion_kernel`) this module runs the same algorithm as float64 scalar
+loops compiled by numba: the same samples (:func:`~sqpd.models.refinement.surface_samples`),
+the same samples inside other objects, depths δ and gradients ∂δ/∂q
+(:func:`~sqpd.models.columns.voxel_depths`, :func:`~sqpd.models.columns.voxel_depth_gradient`),
+normal equations and capped steps, so the result is the torch path's up to float rounding
+(~1e-15 m in float64).
+
+The loop of one scene (scenes are independent, so a batch runs in parallel over scenes)::
+
+    for step in 0 … iterations:
+        R_m = R_z(θ_m) R0_m, t_m = t0_m + (x_m, y_m, 0) for every object m
+        for every ordered pair (i, j), i ≠ j, with ‖t_i − t_j‖ < ‖a_i‖ + ‖a_j‖:
+            for every patch of i whose sphere (centre c, radius ρ) reaches j's box,
+                    |R_jᵀ (R_i c + t_i − t_j)|_k ≤ a_j,k + ρ, and so does its bounding box:
+                for every sample p of the patch with q = R_jᵀ (R_i p + t_i − t_j) in j's box:
+                    δ(q), and where δ > 0: G = R_j ∂δ/∂q, w = R_j q + t_j and
+                    J_i = (G_x, G_y, [(w − t_i) × G]_z), J_j = −(G_x, G_y, [(w − t_j) × G]_z);
+                    g_m += (δ + margin) J_m, H_m += J_m J_mᵀ for m = i, j (margin: tolerance/2)
+        deepest = max δ; stop if deepest ≤ tolerance_b (separated) or step = iterations
+        every object with tr H_m > 0 takes the step
+            Δ = −½ S (S H_m S + λ diag(w))⁻¹ S g_m,  S = diag(1, 1, 1/‖a_m‖),
+            λ = 10⁻³ tr(S H_m S), w = (1/(1 + β), 1/(1 + β), 1/(1 − β)),
+        with (Δx, Δy) and Δθ capped; iterations += 1
+
+The patch's bounding box, and for objects j with e2 ≥ 1 (round footprints) the ellipse
+(q_x/a1)² + (q_y/a2)² ≤ 1 that holds their footprint, are extra culls of this module: they drop
+only samples that lie outside j by far more than rounding, so the samples inside, and the
+result, are those of the torch path.
+
+The per-point depth (:func:`planar_logs`, :func:`planar_terms`, :func:`point_depth`) is the
+voxel kernel's arithmetic (``repulsion_kernel._pair``) operation by operation, split into the
+terms that depend on (q_x, q_y) only and the rest, so that a column of voxels and a single sample
+can share one implementation.
+
+Shapes: B scenes of N slots, M packed objects, Q_k patches and T_k samples of shape k. Metres,
+radians, world frame.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import numba
+import numpy as np
+import torch
+from numba.typed import List
+from torch import Tensor
+
+from sqpd.models.columns import _A, _HALF_E1, _LOG_A, _RATIO, _TWO_E1, _TWO_E2
+from sqpd.models.geometry import _COORD_EPS
+from sqpd.models.penetration import Distance
+from sqpd.models.refinement import (
+    SURFACE_SPACING,
+    Separation,
+    _object_samples,
+    surface_samples,
+)
+from sqpd.models.repulsion_kernel import (
+    F64,
+    I64,
+    _jit,
+    _Loop,
+    _new_loop,
+    _Objects,
+    _pack,
+    _pose,
+    _sign,
+)
+from sqpd.models.scene import SceneBatch
+
+#: From this many scenes on (and with more than one numba thread) a batch runs in parallel over
+#: scenes. A scene costs ~0.1–1 ms here, so the thread launch (~10 µs) pays off early.
+PARALLEL_MIN_SCENES = 4
+
+#: The voxel edge given to ``repulsion_kernel._pack``, metres: only its column fields depend on
+#: it and this kernel does not read them; 1 m keeps them to 4 columns per object.
+_NO_VOXELS = 1.0
+
+
+#: Samples with (q_x/a1)² + (q_y/a2)² above this lie outside a footprint with e2 ≥ 1: then
+#: log f ≥ (e2/e1) log(1 + 1e-9) > 2e-10, far above the rounding of log f (~1e-14).
+_ELLIPSE = 1 + 1e-9
+
+
+#: Metres by which a patch's box is widened in its cull: far above the rounding of its corners
+#: in j's frame (~1e-17 m), far below the sample spacing.
+_PATCH_SLACK = 1e-9
+
+
+class PlanarTerms(NamedTuple):
+    """The terms of δ_p at q = (q_x, q_y, ·) that do not depend on q_z (:func:`planar_terms`).
+
+    Attributes:
+        qx, qy: the point's x and y in the penetrated object's frame, metres.
+        cx, cy: max(|q_x|, ε), max(|q_y|, ε). sx, sy: (2/e2) log(c_x,y / a_1,2).
+        term_xy: (e2/e1) log(e^sx + e^sy), as torch's logsumexp computes it.
+        soft_x, soft_y: the softmax of (sx, sy). square_xy: c_x² + c_y².
+        box_xy: min(a1 − |q_x|, a2 − |q_y|), metres. t0, t1: d|q_x,y|/dq where the clamp
+            passes it (sign, else 0).
+    """
+
+    qx: float
+    qy: float
+    cx: float
+    cy: float
+    sx: float
+    sy: float
+    term_xy: float
+    soft_x: float
+    soft_y: float
+    square_xy: float
+    box_xy: float
+    t0: float
+    t1: float
+
+
+@_jit()
+def planar_logs(qx: float, qy: float, shape: F64) -> tuple[float, float, float, float]:
+    """c_x = max(|q_x|, ε), c_y and s_x = (2/e2) log(c_x / a1), s_y at (q_x, q_y) for an object
+    of (10,) shape constants (``columns._shape_table``)."""
+    two_e2 = shape[_TWO_E2]
+    cx, cy = max(abs(qx), _COORD_EPS), max(abs(qy), _COORD_EPS)
+    sx = two_e2 * (math.log(cx) - shape[_LOG_A])
+    sy = two_e2 * (math.log(cy) - shape[_LOG_A + 1])
+    return cx, cy, sx, sy
+
+
+@_jit()
+def planar_terms(
+    qx: float, qy: float, logs: tuple[float, float, float, float], shape: F64
+) -> PlanarTerms:
+    """The q_z-free terms of δ_p at (q_x, q_y), with ``logs`` = :func:`planar_logs` there, for
+    an object of (10,) shape constants: those of ``columns.voxel_depths``, in its order."""
+    cx, cy, sx, sy = logs
+    # top = max(sx, sy) and e^(s − top), with exp(0) = 1 exactly not called for.
+    if sx >= sy:
+        top, ex, ey = sx, 1.0, math.exp(sy - sx)
+    else:
+        top, ex, ey = sy, math.exp(sx - sy), 1.0
+    term_xy = shape[_RATIO] * (math.log(ex + ey) + top)
+    soft_x, soft_y = ex / (ex + ey), ey / (ex + ey)
+    square_xy = cx * cx + cy * cy
+    box_xy = min(shape[_A] - abs(qx), shape[_A + 1] - abs(qy))
+    t0 = _sign(qx) if cx > _COORD_EPS else 0.0  # d|q|/dq where the clamp passes it
+    t1 = _sign(qy) if cy > _COORD_EPS else 0.0
+    return PlanarTerms(
+        qx, qy, cx, cy, sx, sy, term_xy, soft_x, soft_y, square_xy, box_xy, t0, t1
+    )  # fmt: skip
+
+
+@_jit()
+def point_depth(
+    xy: PlanarTerms, qz: float, shape: F64, normalized: bool
+) -> tuple[float, float, float, float]:
+    """δ_p at q = (xy.qx, xy.qy, qz) (metres, the object's frame) and ∂δ_p/∂q.
+
+    The arithmetic of ``columns.voxel_depths`` and ``columns.voxel_depth_gradient`` for one
+    point inside an object of (10,) shape constants: returns (δ_p, ∂δ_p/∂q_x, ∂/∂q_y, ∂/∂q_z),
+    all 0 where δ_p is 0 (outside, ``log f ≥ 0``, or on the surface).
+    """
+    two_e1, half_e1 = shape[_TWO_E1], shape[_HALF_E1]
+    cx, cy = xy.cx, xy.cy
+    cz = max(abs(qz), _COORD_EPS)
+    term_z = two_e1 * (math.log(cz) - shape[_LOG_A + 2])
+    # _logaddexp (both terms are finite), keeping e^−|Δ| for the sigmoid w = 1/(1 + e^−Δ).
+    difference = xy.term_xy - term_z
+    small = math.exp(-abs(difference))
+    log_f = max(xy.term_xy, term_z) + math.log1p(small)
+    if not log_f < 0:
+        return 0.0, 0.0, 0.0, 0.0  # outside: δ_p = 0, no gradient
+    square = xy.square_xy + cz * cz
+    norm = math.sqrt(square)
+    surface = math.exp(0.5 * math.log(square) - half_e1 * log_f)
+    radial = norm - surface
+    weight = 1.0 / (1.0 + (small if difference >= 0 else math.exp(-difference)))
+    # ĝ = ∇_c log F, c = max(|q|, ε).
+    soft_x, soft_y = xy.soft_x, xy.soft_y
+    g0, g1, g2 = weight * soft_x / cx, weight * soft_y / cy, (1.0 - weight) / cz
+    a2 = shape[_A + 2]
+    box = max(min(xy.box_xy, a2 - abs(qz)), 0.0)
+    cosine = 1.0 / (norm * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2))
+    depth = min(max(-(radial * cosine), 0.0), box) if normalized else max(-radial, 0.0)
+    if not depth > 0:
+        return 0.0, 0.0, 0.0, 0.0
+
+    t0, t1 = xy.t0, xy.t1
+    t2 = _sign(qz) if cz > _COORD_EPS else 0.0
+    # ∂δ_s/∂c = c/N (1 − 1/F) + (N/F) ĝ; surface = N/F.
+    ratio_s = 1 - surface / norm
+    dr0 = cx / norm * ratio_s + surface * g0
+    dr1 = cy / norm * ratio_s + surface * g1
+    dr2 = cz / norm * ratio_s + surface * g2
+    if not normalized:
+        return depth, -t0 * dr0, -t1 * dr1, -t2 * dr2
+    # ∂(δ_s cos φ)/∂c, cos φ = 1/(N ‖ĝ‖); h = ∂(‖ĝ‖²/2)/∂ log c.
+    gg0, gg1, gg2 = g0 * g0, g1 * g1, g2 * g2
+    k1 = two_e1 * ((1 - weight) * (gg0 + gg1) - weight * gg2)
+    k2 = shape[_TWO_E2] * (gg0 * soft_y - gg1 * soft_x)
+    h0, h1, h2 = k1 * soft_x + k2 - gg0, k1 * soft_y + -k2 - gg1, -k1 - gg2
+    gsum, nn = gg0 + gg1 + gg2, norm * norm
+    gx = -t0 * (cosine * (dr0 - radial * (cx / nn + h0 / (gsum * cx))))
+    gy = -t1 * (cosine * (dr1 - radial * (cy / nn + h1 / (gsum * cy))))
+    gz = -t2 * (cosine * (dr2 - radial * (cz / nn + h2 / (gsum * cz))))
+    estimate = radial * cosine
+    if estimate <= -box:
+        # The box cap is the depth: −sign(q_k) on its minimal axes, ties split as autograd
+        # splits them (evenly; half to the estimate on a tie).
+        share = 0.5 if estimate == -box else 0.0
+        l0, l1, l2 = shape[_A] - abs(xy.qx), shape[_A + 1] - abs(xy.qy), a2 - abs(qz)
+        low = min(l0, l1, l2)
+        e0 = 1.0 if l0 == low else 0.0
+        e1 = 1.0 if l1 == low else 0.0
+        e2 = 1.0 if l2 == low else 0.0
+        ties = e0 + e1 + e2
+        gx = share * gx + (1 - share) * (-_sign(xy.qx) * e0 / ties)
+        gy = share * gy + (1 - share) * (-_sign(xy.qy) * e1 / ties)
+        gz = share * gz + (1 - share) * (-_sign(qz) * e2 / ties)
+    return depth, gx, gy, gz
+
+
+@_jit()
+def _point_depths(points: F64, shape: F64, normalized: bool, out: F64) -> None:
+    """:func:`point_depth` of (E, 3) points in objects of (E, 10) shape constants, into (E, 4)
+    rows (δ_p, ∂δ_p/∂q): a test hook."""
+    for e in range(points.shape[0]):
+        q, constants = points[e], shape[e]
+        xy = planar_terms(q[0], q[1], planar_logs(q[0], q[1], constants), constants)
+        out[e, 0], out[e, 1], out[e, 2], out[e, 3] = point_depth(xy, q[2], constants, normalized)
+
+
+def point_depths(points: Tensor, shape: Tensor, distance: Distance = "normalized") -> Tensor:
+    """(E, 4) δ_p and ∂δ_p/∂q of (E, 3) points (metres, each in its object's frame) in objects
+    of (E, 10) shape constants (``columns._shape_table``), by :func:`point_depth`: what
+    ``columns.voxel_depths`` and ``columns.voxel_depth_gradient`` give (a test hook)."""
+    out = np.empty((points.shape[0], 4))
+    _point_depths(
+        np.ascontiguousarray(points.detach().to(torch.float64).numpy()),
+        np.ascontiguousarray(shape.detach().to(torch.float64).numpy()),
+        distance == "normalized",
+        out,
+    )
+    return torch.from_numpy(out)
+
+
+class _Samples(NamedTuple):
+    """The surface samples of the M packed objects, by shape (see :class:`_Library`).
+
+    Attributes:
+        points: per shape, (T_k, 3) samples in the object's frame, metres, grouped by patch.
+        patches: per shape, (Q_k, 10) each patch's centre (object frame) and radius, then its
+            bounding box's centre and half-sizes (metres).
+        bounds: per shape, (Q_k + 1,) patch q holds the samples bounds[q] … bounds[q + 1] − 1.
+        shape_of: (M,) each object's shape.
+    """
+
+    points: Sequence[F64]
+    patches: Sequence[F64]
+    bounds: Sequence[I64]
+    shape_of: I64
+
+
+class _Settings(NamedTuple):
+    """The separation's settings: the depth measure, each scene's tolerance (B,) (metres), the
+    damping weights 1/(1 ± β), the translation and yaw caps (≤ 0 for none) and the step cap."""
+
+    normalized: bool
+    tolerance: F64
+    weight_xy: float
+    weight_yaw: float
+    cap_xy: float
+    cap_yaw: float
+    iterations: int
+
+
+@_jit()
+def _add(
+    m: int,
+    g0: float,
+    g1: float,
+    g2: float,
+    h00: float,
+    h01: float,
+    h02: float,
+    h11: float,
+    h12: float,
+    h22: float,
+    gradient: F64,
+    hessian: F64,
+) -> None:
+    """Add one pair's Σ r J (g) and Σ J Jᵀ (h, upper triangle) to object m's rows of
+    ``gradient`` (M, 3) and ``hessian`` (M, 3, 3)."""
+    gradient[m, 0] += g0
+    gradient[m, 1] += g1
+    gradient[m, 2] += g2
+    hessian[m, 0, 0] += h00
+    hessian[m, 0, 1] += h01
+    hessian[m, 0, 2] += h02
+    hessian[m, 1, 1] += h11
+    hessian[m, 1, 2] += h12
+    hessian[m, 2, 2] += h22
+
+
+@_jit()
+def _patch_near(
+    patch: F64,
+    ri: F64,
+    ti: F64,
+    rj: F64,
+    tj: F64,
+    turn: tuple[float, float, float, float, float],
+    shape: F64,
+    kx: float,
+    ky: float,
+) -> bool:
+    """Whether a patch of i may hold a sample in j's box (and ellipse, where kx, ky > 0):
+    ``surface_entries``' test of its (10,) row's sphere (centre, radius), then that of its box
+    (centre, half-sizes, i's frame) turned into j's frame by ``turn`` (R_jᵀ R_i), widened by
+    :data:`_PATCH_SLACK` so that rounding drops no sample."""
+    a0, a1, a2 = shape[_A], shape[_A + 1], shape[_A + 2]
+    w0 = ri[0, 0] * patch[0] + ri[0, 1] * patch[1] + ti[0] - tj[0]
+    w1 = ri[1, 0] * patch[0] + ri[1, 1] * patch[1] + ti[1] - tj[1]
+    w2 = ri[2, 2] * patch[2] + ti[2] - tj[2]
+    reach = patch[3]
+    if not abs(rj[2, 2] * w2) <= a2 + reach:
+        return False
+    if not abs(rj[0, 0] * w0 + rj[1, 0] * w1) <= a0 + reach:
+        return False
+    if not abs(rj[0, 1] * w0 + rj[1, 1] * w1) <= a1 + reach:
+        return False
+    w0 = ri[0, 0] * patch[4] + ri[0, 1] * patch[5] + ti[0] - tj[0]
+    w1 = ri[1, 0] * patch[4] + ri[1, 1] * patch[5] + ti[1] - tj[1]
+    w2 = ri[2, 2] * patch[6] + ti[2] - tj[2]
+    h0, h1, h2 = patch[7], patch[8], patch[9]
+    # The distances by which the box clears j's box along each axis (≤ 0: it does not).
+    g2 = abs(rj[2, 2] * w2) - abs(turn[4]) * h2 - _PATCH_SLACK
+    g0 = abs(rj[0, 0] * w0 + rj[1, 0] * w1) - (abs(turn[0]) * h0 + abs(turn[1]) * h1)
+    g1 = abs(rj[0, 1] * w0 + rj[1, 1] * w1) - (abs(turn[2]) * h0 + abs(turn[3]) * h1)
+    g0, g1 = g0 - _PATCH_SLACK, g1 - _PATCH_SLACK
+    if g2 > a2 or g0 > a0 or g1 > a1:
+        return False
+    g0, g1 = max(g0, 0.0), max(g1, 0.0)
+    return not g0 * g0 * kx + g1 * g1 * ky > _ELLIPSE
+
+
+@_jit()
+def _pair(
+    i: int,
+    j: int,
+    objects: _Objects,
+    samples: _Samples,
+    loop: _Loop,
+    normalized: bool,
+    margin: float,
+    hessian: F64,
+) -> float:
+    """The samples of i inside j: returns their deepest δ (metres) and adds their terms of the
+    normal equations to ``loop.gradient`` (M, 3) and ``hessian`` (M, 3, 3), rows i and j.
+
+    Upright frames have R[0:2, 2] = R[2, 0:2] = 0: those products are left out (adding ±0
+    changes no sum), the rest is ``refinement._in_frame`` and ``surface_entries``' order.
+    """
+    ri, rj = loop.frame[i], loop.frame[j]
+    ti, tj = loop.origin[i], loop.origin[j]
+    shape = objects.shape[j]
+    a0, a1, a2 = shape[_A], shape[_A + 1], shape[_A + 2]
+    # A footprint with e2 ≥ 1 lies inside its ellipse (|u|^(2/e2) ≥ u² for |u| ≤ 1): samples
+    # outside the ellipse by more than rounding have log f > 0 and are skipped before δ.
+    wide = objects.exponents[j, 1] >= 1
+    kx, ky = (1 / (a0 * a0), 1 / (a1 * a1)) if wide else (0.0, 0.0)
+    # Σ r J and Σ J Jᵀ (upper triangle) of i and of j over the pair's samples.
+    gi0 = gi1 = gi2 = hi00 = hi01 = hi02 = hi11 = hi12 = hi22 = 0.0
+    gj0 = gj1 = gj2 = hj00 = hj01 = hj02 = hj11 = hj12 = hj22 = 0.0
+    deepest = 0.0
+    k = samples.shape_of[i]
+    points, patches, bounds = samples.points[k], samples.patches[k], samples.bounds[k]
+    # R_jᵀ R_i (its planar block and zz), which turns a patch's half-sizes into j's frame.
+    turn = (
+        rj[0, 0] * ri[0, 0] + rj[1, 0] * ri[1, 0],
+        rj[0, 0] * ri[0, 1] + rj[1, 0] * ri[1, 1],
+        rj[0, 1] * ri[0, 0] + rj[1, 1] * ri[1, 0],
+        rj[0, 1] * ri[0, 1] + rj[1, 1] * ri[1, 1],
+        rj[2, 2] * ri[2, 2],
+    )
+    for patch in range(patches.shape[0]):
+        if not _patch_near(patches[patch], ri, ti, rj, tj, turn, shape, kx, ky):
+            continue
+        for s in range(bounds[patch], bounds[patch + 1]):
+            p = points[s]
+            # R_i p + t_i − t_j as (R_i p + t_i) − t_j, then R_jᵀ of it.
+            w2 = (ri[2, 2] * p[2] + ti[2]) - tj[2]
+            qz = rj[2, 2] * w2
+            if not abs(qz) <= a2:
+                continue
+            w0 = (ri[0, 0] * p[0] + ri[0, 1] * p[1] + ti[0]) - tj[0]
+            w1 = (ri[1, 0] * p[0] + ri[1, 1] * p[1] + ti[1]) - tj[1]
+            qx = rj[0, 0] * w0 + rj[1, 0] * w1
+            if not abs(qx) <= a0:
+                continue
+            qy = rj[0, 1] * w0 + rj[1, 1] * w1
+            if not abs(qy) <= a1 or qx * qx * kx + qy * qy * ky > _ELLIPSE:
+                continue
+            depth, dx, dy, _ = point_depth(
+                planar_terms(qx, qy, planar_logs(qx, qy, shape), shape), qz, shape, normalized
+            )
+            if not depth > 0:
+                continue
+            deepest = max(deepest, depth)
+            # World gradient G = R_j ∂δ/∂q, and the sample in the world, w = R_j q + t_j.
+            big_x = rj[0, 0] * dx + rj[0, 1] * dy
+            big_y = rj[1, 0] * dx + rj[1, 1] * dy
+            world_x = rj[0, 0] * qx + rj[0, 1] * qy + tj[0]
+            world_y = rj[1, 0] * qx + rj[1, 1] * qy + tj[1]
+            turn_i = big_y * (world_x - ti[0]) - big_x * (world_y - ti[1])
+            turn_j = big_y * (world_x - tj[0]) - big_x * (world_y - tj[1])
+            r = depth + margin
+            gi0 += r * big_x
+            gi1 += r * big_y
+            gi2 += r * turn_i
+            hi00 += big_x * big_x
+            hi01 += big_x * big_y
+            hi02 += big_x * turn_i
+            hi11 += big_y * big_y
+            hi12 += big_y * turn_i
+            hi22 += turn_i * turn_i
+            # J_j = −(G_x, G_y, turn_j): its products with itself keep their sign.
+            gj0 -= r * big_x
+            gj1 -= r * big_y
+            gj2 -= r * turn_j
+            hj00 += big_x * big_x
+            hj01 += big_x * big_y
+            hj02 += big_x * turn_j
+            hj11 += big_y * big_y
+            hj12 += big_y * turn_j
+            hj22 += turn_j * turn_j
+    _add(i, gi0, gi1, gi2, hi00, hi01, hi02, hi11, hi12, hi22, loop.gradient, hessian)
+    _add(j, gj0, gj1, gj2, hj00, hj01, hj02, hj11, hj12, hj22, loop.gradient, hessian)
+    return deepest
+
+
+@_jit()
+def _evaluate_scene(
+    b: int,
+    objects: _Objects,
+    samples: _Samples,
+    loop: _Loop,
+    normalized: bool,
+    margin: float,
+    hessian: F64,
+) -> float:
+    """Scene b at the poses ``loop.frame``, ``loop.origin``: returns its deepest δ (metres) and
+    writes its objects' Σ r J into ``loop.gradient`` (M, 3) and Σ J Jᵀ (upper triangle) into
+    ``hessian`` (M, 3, 3)."""
+    slots = objects.object_of[b]
+    for m in slots:
+        if m >= 0:
+            loop.gradient[m] = 0.0
+            hessian[m] = 0.0
+    deepest = 0.0
+    for si in range(slots.shape[0]):
+        i = slots[si]
+        if i < 0:
+            continue
+        for sj in range(slots.shape[0]):
+            j = slots[sj]
+            if j < 0 or sj == si:
+                continue
+            dx = loop.origin[i, 0] - loop.origin[j, 0]
+            dy = loop.origin[i, 1] - loop.origin[j, 1]
+            dz = loop.origin[i, 2] - loop.origin[j, 2]
+            if not math.sqrt(dx * dx + dy * dy + dz * dz) < objects.radius[i] + objects.radius[j]:
+                continue
+            pair = _pair(i, j, objects, samples, loop, normalized, margin, hessian)
+            deepest = max(deepest, pair)
+    return deepest
+
+
+@_jit()
+def _capped(x: float, y: float, cap: float) -> tuple[float, float]:
+    """(x, y) scaled down to norm ``cap`` (``refinement._cap``); unchanged when cap ≤ 0."""
+    if cap <= 0:
+        return x, y
+    scale = cap / max(math.sqrt(x * x + y * y), cap)
+    return x * scale, y * scale
+
+
+@_jit()
+def _step(m: int, objects: _Objects, settings: _Settings, loop: _Loop, hessian: F64) -> None:
+    """Object m's damped Gauss–Newton step (see the module docstring), when tr H_m > 0.
+
+    The 3 × 3 system is solved by Cholesky (S H S is a Gram matrix, the damping makes it
+    positive definite), where torch solves it by LU: the two differ by rounding only.
+    """
+    h, g = hessian[m], loop.gradient[m]
+    if not (h[0, 0] + h[1, 1]) + h[2, 2] > 0:
+        return  # no sample of m is inside another object, nor of another inside m
+    s = 1 / objects.radius[m]  # the yaw column's scale: its arms are metres
+    a00, a01, a02 = h[0, 0], h[0, 1], h[0, 2] * s
+    a11, a12, a22 = h[1, 1], h[1, 2] * s, h[2, 2] * s * s
+    damping = 1e-3 * max((a00 + a11) + a22, 1e-12)
+    a00 += damping * settings.weight_xy
+    a11 += damping * settings.weight_xy
+    a22 += damping * settings.weight_yaw
+    l00 = math.sqrt(a00)
+    l10, l20 = a01 / l00, a02 / l00
+    l11 = math.sqrt(a11 - l10 * l10)
+    l21 = (a12 - l20 * l10) / l11
+    l22 = math.sqrt(a22 - l20 * l20 - l21 * l21)
+    y0 = g[0] / l00
+    y1 = (g[1] - l10 * y0) / l11
+    y2 = (g[2] * s - l20 * y0 - l21 * y1) / l22
+    x2 = y2 / l22
+    x1 = (y1 - l21 * x2) / l11
+    x0 = (y0 - l10 * x1 - l20 * x2) / l00
+    step_x, step_y = _capped(-0.5 * x0, -0.5 * x1, settings.cap_xy)
+    step_yaw, _ = _capped(-0.5 * x2 * s, 0.0, settings.cap_yaw)
+    loop.xy[m, 0] += step_x
+    loop.xy[m, 1] += step_y
+    loop.yaw[m] += step_yaw
+
+
+@_jit()
+def _separate_scene(
+    b: int, objects: _Objects, samples: _Samples, settings: _Settings, loop: _Loop, hessian: F64
+) -> None:
+    """Scene b's loop (``refinement.separate``'s, for one scene); ``loop.converged``: separated."""
+    slots = objects.object_of[b]
+    tolerance = settings.tolerance[b]
+    margin = 0.5 * tolerance
+    for step in range(settings.iterations + 1):
+        for m in slots:
+            if m >= 0:
+                _pose(m, objects, loop.xy, loop.yaw, loop.frame, loop.origin)
+        deepest = _evaluate_scene(b, objects, samples, loop, settings.normalized, margin, hessian)
+        loop.depth[b] = deepest
+        if step == 0:
+            loop.initial_depth[b] = deepest
+        if not deepest > tolerance:
+            loop.converged[b] = True
+            return
+        if step == settings.iterations:
+            return
+        loop.iterations[b] += 1
+        for m in slots:
+            if m >= 0:
+                _step(m, objects, settings, loop, hessian)
+
+
+@_jit()
+def _separate_serial(
+    objects: _Objects, samples: _Samples, settings: _Settings, loop: _Loop, hessian: F64
+) -> None:
+    """:func:`_separate_scene` of every scene, one after the other."""
+    for b in range(objects.object_of.shape[0]):
+        _separate_scene(b, objects, samples, settings, loop, hessian)
+
+
+@_jit(parallel=True)
+def _separate_parallel(
+    objects: _Objects, samples: _Samples, settings: _Settings, loop: _Loop, hessian: F64
+) -> None:
+    """:func:`_separate_scene` of every scene, in parallel: scenes touch disjoint rows."""
+    for b in numba.prange(objects.object_of.shape[0]):
+        _separate_scene(b, objects, samples, settings, loop, hessian)
+
+
+class _Library:
+    """The samples of the shapes seen so far, kept for the kernel as numba lists of arrays.
+
+    A shape's points are those of :func:`~sqpd.models.refinement.surface_samples` (its cache,
+    ``refinement._object_samples``, shared without a copy); its patches' centres and radii are
+    surface_samples' too (a patch's depend on its own samples only, so they are those of any
+    batch), and so is a box around each patch's samples, for a second cull. Putting a batch's
+    samples together per call instead (``surface_samples`` of the batch) costs ~1 ms per 4
+    objects in torch and copies ~0.4 MB per object. Up to :attr:`LIMIT` shapes are kept between
+    calls (at 2 mm about as many as ``refinement._object_samples`` keeps, ~0.4 MB each); past
+    that the library starts afresh. A new shape costs ~2–6 ms, mostly its sampling in torch.
+    """
+
+    LIMIT = 4096
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.index: dict[tuple[float, ...], int] = {}
+        self._lists: tuple[Any, Any, Any] | None = None  # made on first use (~0.3 s)
+
+    def _reset(self) -> None:
+        self.index = {}
+        self._lists = (
+            List.empty_list(numba.types.float64[:, ::1]),
+            List.empty_list(numba.types.float64[:, ::1]),
+            List.empty_list(numba.types.int64[::1]),
+        )
+
+    def samples(self, sizes: F64, exponents: F64, spacing: float) -> _Samples:
+        """The samples of M objects of (M, 3) sizes and (M, 2) exponents, ``spacing`` apart."""
+        keys = [(*a, *e, spacing) for a, e in zip(sizes.tolist(), exponents.tolist(), strict=True)]
+        with self._lock:
+            new = sum(key not in self.index for key in set(keys))
+            if self._lists is None or len(self.index) + new > self.LIMIT:
+                self._reset()
+            shape_of = np.array([self._shape(key) for key in keys], dtype=np.int64)
+            # The lists of this moment: a later reset makes new ones, these stay as they are.
+            assert self._lists is not None
+            return _Samples(*self._lists, shape_of)
+
+    def _shape(self, key: tuple[float, ...]) -> int:
+        """The index of the shape (a1, a2, a3, e1, e2, spacing), added if new."""
+        found = self.index.get(key)
+        if found is not None:
+            return found
+        size, exponents, spacing = key[:3], key[3:5], key[5]
+        points, counts, _, _ = _object_samples(size, exponents, spacing)
+        one = surface_samples(
+            torch.tensor([size], dtype=torch.float64),
+            torch.tensor([exponents], dtype=torch.float64),
+            spacing,
+        )
+        bounds = torch.nn.functional.pad(torch.cumsum(counts, 0), (1, 0)).numpy()
+        grid = np.ascontiguousarray(points.numpy())
+        low = np.minimum.reduceat(grid, bounds[:-1], axis=0)
+        high = np.maximum.reduceat(grid, bounds[:-1], axis=0)
+        patches = np.concatenate(
+            (one.centre.numpy(), one.radius.numpy()[:, None], (low + high) / 2, (high - low) / 2),
+            axis=-1,
+        )
+        assert self._lists is not None
+        self._lists[0].append(grid)
+        self._lists[1].append(patches)
+        self._lists[2].append(np.ascontiguousarray(bounds))
+        self.index[key] = len(self.index)
+        return self.index[key]
+
+
+_LIBRARY = _Library()
+
+
+def separate_upright(
+    scene: SceneBatch,
+    tolerance: Tensor,
+    *,
+    distance: Distance = "normalized",
+    spacing: float = SURFACE_SPACING,
+    iterations: int = 30,
+    balance: float = 0.0,
+    max_translation_step: float | None = 0.005,
+    max_rotation_step: float | None = 0.2,
+) -> Separation | None:
+    """:func:`~sqpd.models.refinement.separate`, compiled, for scenes whose objects are upright.
+
+    Args:
+        scene: B scenes of up to N objects, world frame (metres; quaternions x, y, z, w), of
+            any float dtype: the loop runs in float64, its results are returned in the scene's
+            dtype.
+        tolerance: (B,) deepest penetration accepted per scene, metres.
+        distance, spacing, iterations, balance, max_translation_step, max_rotation_step: as
+            for :func:`~sqpd.models.refinement.separate`.
+
+    Returns:
+        What ``separate`` returns, up to float rounding (in float32 scenes the torch path
+        rounds to float32 at every step, this loop does not), or None when an object is tilted
+        (its z-axis is not ±e_z): the caller then takes the torch path. A shape's samples are
+        made the first time it is seen (:class:`_Library`).
+    """
+    b = scene.num_scenes
+    if tuple(tolerance.shape) != (b,):
+        raise ValueError(f"tolerance must have shape ({b},), got {tuple(tolerance.shape)}")
+    if not spacing > 0:
+        raise ValueError(f"spacing must be positive, got {spacing}")
+    packed = _pack(scene, _NO_VOXELS)
+    if packed is None:
+        return None
+    objects = packed.objects
+    settings = _Settings(
+        normalized=distance == "normalized",
+        tolerance=np.ascontiguousarray(tolerance.detach().to(torch.float64).numpy()),
+        weight_xy=1 / (1 + balance),
+        weight_yaw=1 / (1 - balance),
+        cap_xy=float(max_translation_step or -1.0),
+        cap_yaw=float(max_rotation_step or -1.0),
+        iterations=int(iterations),
+    )
+    samples = _LIBRARY.samples(objects.sizes, objects.exponents, float(spacing))
+    m = packed.scene.shape[0]
+    loop, hessian = _new_loop(m, b), np.empty((m, 3, 3))
+    if b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1:
+        _separate_parallel(objects, samples, settings, loop, hessian)
+    else:
+        _separate_serial(objects, samples, settings, loop, hessian)
+
+    def out(values: F64) -> Tensor:
+        return torch.from_numpy(values).to(scene.dtype)
+
+    return Separation(
+        xy=out(loop.xy),
+        yaw=out(loop.yaw),
+        iterations=torch.from_numpy(loop.iterations),
+        separated=torch.from_numpy(loop.converged),
+        depth=out(loop.depth),
+        initial_depth=out(loop.initial_depth),
+    )
