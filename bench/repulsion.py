@@ -50,7 +50,7 @@ from bench.baselines import (
     mujoco_depenetrate,
     planar_translation,
 )
-from sqpd.models.penetration import measure_penetration
+from sqpd.models.measurement import PenetrationMeasure
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
@@ -188,7 +188,7 @@ class MethodRecord:
 def superquadric_depth(scene_one: SceneBatch) -> float:
     """Deepest penetration between the superquadrics of one scene, metres, on CHECK_VOXEL
     voxels (float64)."""
-    report = measure_penetration(scene_one.to(torch.float64), CHECK_VOXEL)
+    report = PenetrationMeasure(CHECK_VOXEL)(scene_one.to(torch.float64))
     return float(report.scene_max_depth()[0])
 
 
