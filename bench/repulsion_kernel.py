@@ -17,10 +17,9 @@ Run: ``python bench/repulsion_kernel.py [--quick]``. Prints Markdown tables:
     for 2, 4 and 8 objects, p50 and p90, and throughput (scenes/s) of the 1024 scenes of (b) at 1
     and 2 threads (torch on their first 64, a batch it can hold);
 (e) the whole repulsion, :func:`~sqpd.models.repulsion.repulse` with the default config (voxel
-    stage to 5 mm, surface stage to 1 mm), with both stages compiled, against the targets of (c);
-    beside it today's repulse, whose surface stage is torch's. Until ``refinement.separate``
-    itself tries ``separate_upright`` first, this benchmark routes repulse's surface stage through
-    it (:func:`surface_kernel_wired`); once it does, that changes nothing.
+    stage to 5 mm, surface stage to 1 mm; both compiled for these upright scenes), where its time
+    goes, and the targets of (c); beside it repulse with the torch surface stage
+    (:func:`torch_surface_stage`).
 
 Scenes are those of ``bench/repulsion.py``: :func:`sqpd.models.scene_builder.random_scenes` with
 fixed seeds, exactly n objects (penetration 2–20 mm as placed), float32, and the voxel loop
@@ -233,8 +232,6 @@ SURFACE_OBJECT_COUNTS = (2, 4, 8)
 #: scenes would take ~2 GB).
 TORCH_SURFACE_BATCH = 64
 
-SurfaceMethod = Callable[[SceneBatch], Separation]
-
 
 def surface_settings(cfg: RepulsionConfig = DEFAULT) -> dict[str, Any]:
     """The settings ``repulsion._refine`` gives the surface stage."""
@@ -269,20 +266,20 @@ def kernel_surface(scene: SceneBatch) -> Separation:
     return result
 
 
-def separate_upright_first(scene: SceneBatch, tolerance: torch.Tensor, **kw: Any) -> Separation:
-    """``refinement.separate`` as it is to be wired: compiled where every object is upright."""
-    return separate_upright(scene, tolerance, **kw) or separate(scene, tolerance, **kw)
+def no_kernel(scene: SceneBatch, tolerance: torch.Tensor, **settings: Any) -> Separation | None:
+    """A ``separate_upright`` that takes no scene."""
+    return None
 
 
 @contextlib.contextmanager
-def surface_kernel_wired() -> Iterator[None]:
-    """Inside: repulse's surface stage takes :func:`separate_upright_first`."""
-    with mock.patch.object(repulsion, "separate", separate_upright_first):
+def torch_surface_stage() -> Iterator[None]:
+    """Inside: repulse's surface stage is torch's (``refinement.separate``)."""
+    with mock.patch.object(repulsion, "separate_upright", no_kernel):
         yield
 
 
 def full_repulsion(scene: SceneBatch, config: RepulsionConfig = DEFAULT) -> RepulsionResult:
-    """repulse with the default config (both stages compiled inside surface_kernel_wired)."""
+    """repulse with the default config."""
     return repulse(scene, config)
 
 
@@ -396,20 +393,20 @@ def voxel_stage(scene: SceneBatch) -> RepulsionResult:
 
 def full_section(sizes: Sizes) -> tuple[str, str, float, float, dict[int, float]]:
     """Table (e): the whole repulsion per scene and batched, and where one scene's time goes;
-    also returns its p50 (seconds) with both stages compiled and with today's torch surface
-    stage, and scenes/s per thread count."""
+    also returns its p50 (seconds) with both stages compiled and with the torch surface stage,
+    and scenes/s per thread count."""
     set_threads(1)
     batch = random_scenes(sizes.scenes, SceneSpec(min_objects=4, max_objects=4), seed_for(4))
     scenes = [one_scene(batch, b) for b in range(sizes.scenes)]
-    today = [median_time(full_repulsion, s, sizes.repeats) for s in scenes]
-    with surface_kernel_wired():
-        for s in scenes:
-            full_repulsion(s)  # warm-up
-        meter = OtherLoad()
-        ours = [median_time(full_repulsion, s, sizes.repeats) for s in scenes]
-        load = meter.cores()
-        steps = statistics.mean(float(full_repulsion(s).iterations.sum()) for s in scenes)
-        separated = statistics.mean(float(full_repulsion(s).converged.all()) for s in scenes)
+    with torch_surface_stage():
+        torch_stage = [median_time(full_repulsion, s, sizes.repeats) for s in scenes]
+    for s in scenes:
+        full_repulsion(s)  # warm-up
+    meter = OtherLoad()
+    ours = [median_time(full_repulsion, s, sizes.repeats) for s in scenes]
+    load = meter.cores()
+    steps = statistics.mean(float(full_repulsion(s).iterations.sum()) for s in scenes)
+    separated = statistics.mean(float(full_repulsion(s).converged.all()) for s in scenes)
     voxel = [median_time(voxel_stage, s, sizes.repeats) for s in scenes]
     handed = [after_voxel_stage(s) for s in scenes]
     surface = [median_time(kernel_surface, s, sizes.repeats) for s in handed]
@@ -434,33 +431,32 @@ def full_section(sizes: Sizes) -> tuple[str, str, float, float, dict[int, float]
             f"{separated:.2f}",
             f"{ms(quantile(ours, 0.5))} / {ms(quantile(ours, 0.9))}",
             f"{1 / statistics.mean(ours):.0f}",
-            f"{ms(quantile(today, 0.5))} / {ms(quantile(today, 0.9))}",
+            f"{ms(quantile(torch_stage, 0.5))} / {ms(quantile(torch_stage, 0.9))}",
             f"{load:.2f}",
         ]
     ]
     pool = random_scenes(sizes.batch, SceneSpec(min_objects=4, max_objects=4), THROUGHPUT_SEED)
     rates: dict[int, float] = {}
-    with surface_kernel_wired():
-        full_repulsion(pool)  # warm-up (the shapes are those of (d))
-        for threads in THREADS:
-            set_threads(threads)
-            full_repulsion(pool.select(slice(0, 2 * SURFACE_PARALLEL_MIN_SCENES)))
-            meter = OtherLoad()
-            seconds = median_time(full_repulsion, pool, sizes.batch_repeats)
-            result = full_repulsion(pool)
-            rates[threads] = sizes.batch / seconds
-            rows.append(
-                [
-                    f"batch of {sizes.batch}",
-                    str(threads),
-                    f"{float(result.iterations.double().mean()):.2f}",
-                    f"{float(result.converged.double().mean()):.2f}",
-                    f"{1e3 * seconds / sizes.batch:.3f} per scene",
-                    f"{rates[threads]:.0f}",
-                    "",
-                    f"{meter.cores():.2f}",
-                ]
-            )
+    full_repulsion(pool)  # warm-up (the shapes are those of (d))
+    for threads in THREADS:
+        set_threads(threads)
+        full_repulsion(pool.select(slice(0, 2 * SURFACE_PARALLEL_MIN_SCENES)))
+        meter = OtherLoad()
+        seconds = median_time(full_repulsion, pool, sizes.batch_repeats)
+        result = full_repulsion(pool)
+        rates[threads] = sizes.batch / seconds
+        rows.append(
+            [
+                f"batch of {sizes.batch}",
+                str(threads),
+                f"{float(result.iterations.double().mean()):.2f}",
+                f"{float(result.converged.double().mean()):.2f}",
+                f"{1e3 * seconds / sizes.batch:.3f} per scene",
+                f"{rates[threads]:.0f}",
+                "",
+                f"{meter.cores():.2f}",
+            ]
+        )
     print("  done: whole repulsion", flush=True)
     header = [
         "calls",
@@ -469,10 +465,10 @@ def full_section(sizes: Sizes) -> tuple[str, str, float, float, dict[int, float]
         "separated",
         "ms (p50 / p90)",
         "scenes/s",
-        "today's repulse ms (p50 / p90)",
+        "with the torch surface stage: ms (p50 / p90)",
         "other load (cores)",
     ]
-    return table(header, rows), parts, quantile(ours, 0.5), quantile(today, 0.5), rates
+    return table(header, rows), parts, quantile(ours, 0.5), quantile(torch_stage, 0.5), rates
 
 
 def print_surface_sections(sizes: Sizes) -> None:
@@ -487,7 +483,7 @@ def print_surface_sections(sizes: Sizes) -> None:
     latency = surface_latency_section(sizes)
     throughput, first = surface_throughput_section(sizes)
     print("Running the whole repulsion ...", flush=True)
-    full, parts, p50, today_p50, rates = full_section(sizes)
+    full, parts, p50, torch_p50, rates = full_section(sizes)
 
     print("\n## (d) The surface stage after the voxel stage\n")
     print(latency)
@@ -500,7 +496,9 @@ def print_surface_sections(sizes: Sizes) -> None:
     )
     print(throughput)
     print(
-        f"\nOne call per batch, median of {sizes.batch_repeats}. The first call on the batch's "
+        f"\nOne call per batch, median of {sizes.batch_repeats}. With OMP_WAIT_POLICY unset, "
+        f"numba's OpenMP workers spin for seconds after a parallel call, and slow what runs "
+        f"next (torch above all) when the cores are shared. The first call on the batch's "
         f"{4 * sizes.batch} new shapes took {first:.1f} s ({1e3 * first / (4 * sizes.batch):.1f} "
         f"ms per shape: sampling the shapes in torch, refinement._object_samples)."
     )
@@ -512,7 +510,7 @@ def print_surface_sections(sizes: Sizes) -> None:
     print()
     print(
         table(
-            ["target", "measured", "target value", "measured / target", "met", "today"],
+            ["target", "measured", "target value", "measured / target", "met", "torch surface"],
             [
                 [
                     "p50 latency, one 4-object scene, 1 thread",
@@ -520,7 +518,7 @@ def print_surface_sections(sizes: Sizes) -> None:
                     "≤ 2 ms",
                     f"{p50 / TARGET_LATENCY_S:.2f}×",
                     "yes" if p50 <= TARGET_LATENCY_S else "no",
-                    f"{1e3 * today_p50:.2f} ms",
+                    f"{1e3 * torch_p50:.2f} ms",
                 ],
                 [
                     f"throughput, batch {sizes.batch} of 4-object scenes, 2 threads",
@@ -609,6 +607,8 @@ def main() -> None:
     print(f"- date: {now}")
     print(f"- machine: {machine()}; numba {numba.__version__}")
     print(f"- load average at start (1/5/15 min): {os.getloadavg()}")
+    # libgomp's workers spin after a parallel region unless told otherwise (see (d)).
+    print(f"- OMP_WAIT_POLICY: {os.environ.get('OMP_WAIT_POLICY', 'unset')}")
     print(f"- command: python bench/repulsion_kernel.py{' --quick' if args.quick else ''}")
     print(f"- config: {cfg}; kernel parallel over scenes from {PARALLEL_MIN_SCENES} scenes")
     if not args.surface_only:

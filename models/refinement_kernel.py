@@ -60,7 +60,6 @@ from sqpd.models.refinement import (
     SURFACE_SPACING,
     Separation,
     _object_samples,
-    surface_samples,
 )
 from sqpd.models.repulsion_kernel import (
     F64,
@@ -573,12 +572,11 @@ def _separate_parallel(
 class _Library:
     """The samples of the shapes seen so far, kept for the kernel as numba lists of arrays.
 
-    A shape's points are those of :func:`~sqpd.models.refinement.surface_samples` (its cache,
-    ``refinement._object_samples``, shared without a copy); its patches' centres and radii are
-    surface_samples' too (a patch's depend on its own samples only, so they are those of any
-    batch), and so is a box around each patch's samples, for a second cull. Putting a batch's
-    samples together per call instead (``surface_samples`` of the batch) costs ~1 ms per 4
-    objects in torch and copies ~0.4 MB per object. Up to :attr:`LIMIT` shapes are kept between
+    A shape's points, patches' centres and radii are those of
+    :func:`~sqpd.models.refinement.surface_samples` (its cache ``refinement._object_samples``,
+    shared without a copy), with a box around each patch's samples for a second cull. Putting a
+    batch's samples together per call instead (``surface_samples`` of the batch) costs ~1 ms per
+    4 objects in torch and copies ~0.4 MB per object. Up to :attr:`LIMIT` shapes are kept between
     calls (at 2 mm about as many as ``refinement._object_samples`` keeps, ~0.4 MB each); past
     that the library starts afresh. A new shape costs ~2–6 ms, mostly its sampling in torch.
     """
@@ -616,19 +614,13 @@ class _Library:
         if found is not None:
             return found
         size, exponents, spacing = key[:3], key[3:5], key[5]
-        points, counts, _, _ = _object_samples(size, exponents, spacing)
-        one = surface_samples(
-            torch.tensor([size], dtype=torch.float64),
-            torch.tensor([exponents], dtype=torch.float64),
-            spacing,
-        )
+        points, counts, centre, radius = _object_samples(size, exponents, spacing)
         bounds = torch.nn.functional.pad(torch.cumsum(counts, 0), (1, 0)).numpy()
         grid = np.ascontiguousarray(points.numpy())
         low = np.minimum.reduceat(grid, bounds[:-1], axis=0)
         high = np.maximum.reduceat(grid, bounds[:-1], axis=0)
         patches = np.concatenate(
-            (one.centre.numpy(), one.radius.numpy()[:, None], (low + high) / 2, (high - low) / 2),
-            axis=-1,
+            (centre.numpy(), radius.numpy()[:, None], (low + high) / 2, (high - low) / 2), axis=-1
         )
         assert self._lists is not None
         self._lists[0].append(grid)

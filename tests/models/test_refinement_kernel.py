@@ -24,6 +24,15 @@ F64 = torch.float64
 DISTANCES: tuple[Distance, ...] = ("normalized", "radial")
 
 
+@pytest.fixture(autouse=True)
+def serial_by_default(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every test but the last runs the serial variant. After a parallel call numba's OpenMP
+    workers spin for seconds (libgomp's default wait policy), which slows the torch reference
+    many times over when other processes share the two cores; the last test runs the parallel
+    variant and checks that it gives the serial one's results bit for bit."""
+    monkeypatch.setattr(refinement_kernel, "PARALLEL_MIN_SCENES", 10**9)
+
+
 def scenes(batch: int, objects: int, seed: int, penetrating: bool = True) -> SceneBatch:
     """``batch`` float64 scenes of exactly ``objects`` objects (penetrating 2–12 mm as placed)."""
     spec = SceneSpec(
@@ -175,19 +184,6 @@ def test_padding_and_scenes_without_pairs() -> None:
     assert int(nothing.iterations.abs().sum()) == 0
 
 
-def test_serial_and_parallel_variants_agree_bit_for_bit(monkeypatch: pytest.MonkeyPatch) -> None:
-    if numba.get_num_threads() < 2:
-        pytest.skip("needs two numba threads")
-    scene = scenes(12, 4, seed=27)
-    tolerance = tolerances(12, seed=27)
-    monkeypatch.setattr(refinement_kernel, "PARALLEL_MIN_SCENES", 10**9)
-    serial = kernel(scene, tolerance)
-    monkeypatch.setattr(refinement_kernel, "PARALLEL_MIN_SCENES", 1)
-    parallel = kernel(scene, tolerance)
-    for name in ("xy", "yaw", "iterations", "separated", "depth", "initial_depth"):
-        assert torch.equal(getattr(serial, name), getattr(parallel, name)), name
-
-
 def test_a_full_sample_library_starts_afresh(monkeypatch: pytest.MonkeyPatch) -> None:
     scene = scenes(2, 4, seed=28)
     tolerance = tolerances(2, seed=28)
@@ -212,3 +208,15 @@ def test_float32_scenes_run_the_float64_loop_and_keep_their_dtype() -> None:
     assert torch.equal(ours.xy, wide.xy.to(torch.float32))
     # The torch float32 path, which rounds every step to float32, lands close by.
     torch.testing.assert_close(ours.xy, torch_separate(scene, tolerance).xy, rtol=0.0, atol=1e-4)
+
+
+def test_serial_and_parallel_variants_agree_bit_for_bit(monkeypatch: pytest.MonkeyPatch) -> None:
+    if numba.get_num_threads() < 2:
+        pytest.skip("needs two numba threads")
+    scene = scenes(12, 4, seed=27)
+    tolerance = tolerances(12, seed=27)
+    serial = kernel(scene, tolerance)  # serial: see serial_by_default
+    monkeypatch.setattr(refinement_kernel, "PARALLEL_MIN_SCENES", 1)
+    parallel = kernel(scene, tolerance)
+    for name in ("xy", "yaw", "iterations", "separated", "depth", "initial_depth"):
+        assert torch.equal(getattr(serial, name), getattr(parallel, name)), name
