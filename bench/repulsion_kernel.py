@@ -68,7 +68,7 @@ from sqpd.models import repulsion
 from sqpd.models.refinement import Separation, separate
 from sqpd.models.refinement_kernel import PARALLEL_MIN_SCENES as SURFACE_PARALLEL_MIN_SCENES
 from sqpd.models.refinement_kernel import separate_upright
-from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
+from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, _repulse_analytic, repulse
 from sqpd.models.repulsion_kernel import PARALLEL_MIN_SCENES, repulse_upright
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
@@ -99,7 +99,10 @@ Method = Callable[[SceneBatch, RepulsionConfig], RepulsionResult]
 
 
 def torch_path(scene: SceneBatch, config: RepulsionConfig) -> RepulsionResult:
-    return repulse(scene, config)
+    """The torch voxel loop itself (``repulse`` would dispatch upright scenes to the kernel)."""
+    tolerance = torch.full((scene.num_scenes,), config.tolerance, dtype=scene.dtype)
+    with torch.no_grad():
+        return _repulse_analytic(scene, config, torch.tensor(config.balance), tolerance)
 
 
 def kernel_path(scene: SceneBatch, config: RepulsionConfig) -> RepulsionResult:
