@@ -51,6 +51,9 @@ def _run_generate(args: argparse.Namespace) -> int:
         workers=args.workers,
         progress=not args.no_progress,
         scene=scene,
+        sizes=args.sizes,
+        train_pushes=args.train_pushes,
+        engine=args.engine,
     )
     t = time.perf_counter()
     manifest, cost = generate(cfg)
@@ -96,6 +99,25 @@ def add_data_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         type=_counts,
         default=(1, 2, 3, 4),
         help="object counts, split equally over the scenes (default 1,2,3,4)",
+    )
+    gen.add_argument(
+        "--sizes",
+        choices=("thesis", "fresh"),
+        default="thesis",
+        help="thesis: train on the official 'known' size lists, validate and test on 'unknown'; "
+        "fresh: every split's sizes drawn continuously over the lists' ranges (default thesis)",
+    )
+    gen.add_argument(
+        "--train-pushes",
+        type=int,
+        default=1,
+        help="consecutive pushes per training scene (default 1, as the thesis)",
+    )
+    gen.add_argument(
+        "--engine",
+        choices=("mujoco", "pybullet"),
+        default="mujoco",
+        help="physics engine (pybullet: the second-engine test data; needs the 'bullet' extra)",
     )
     gen.add_argument(
         "--seed", type=int, default=0, help="dataset seed (each scene derives its own)"

@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -34,7 +35,7 @@ from sqpd.client.sim.task import (
     sample_push,
     yaw_quaternion,
 )
-from sqpd.client.sim.world import Physics, PhysicsParams
+from sqpd.client.sim.world import Physics, PhysicsParams, Simulator
 
 #: The most objects a scene may have.
 MAX_OBJECTS = 6
@@ -42,6 +43,9 @@ MAX_OBJECTS = 6
 #: datasets of up to 4 objects keep those bytes.
 DEFAULT_SLOTS = 4
 Record = dict[str, NDArray[np.generic]]
+#: The physics engine of a scene: MuJoCo (``Physics``) or PyBullet (``BulletPhysics``).
+Engine = Literal["mujoco", "pybullet"]
+ENGINES: tuple[Engine, ...] = ("mujoco", "pybullet")
 
 
 @dataclass(frozen=True)
@@ -122,16 +126,30 @@ class _Scan:
         self.visible = np.bincount(labels, minlength=slots + 1)[1 : slots + 1]
 
 
+def build_physics(objects: list[ObjectSpec], params: PhysicsParams, engine: Engine) -> Simulator:
+    """The scene in ``engine`` (pybullet is imported only here, when asked for)."""
+    if engine == "pybullet":
+        from sqpd.client.sim.bullet import BulletPhysics
+
+        return BulletPhysics.build(objects, params)
+    if engine != "mujoco":
+        raise ValueError(f"engine must be one of {ENGINES}, got {engine!r}")
+    return Physics.build(objects, params)
+
+
 def _place(
-    cfg: SceneConfig, rng: np.random.Generator, cost: CostSplit, camera: RayCamera
-) -> tuple[Physics, _Scan]:
+    cfg: SceneConfig, rng: np.random.Generator, cost: CostSplit, camera: RayCamera, engine: Engine
+) -> tuple[Simulator, _Scan]:
     for _ in range(20):
         objects = [sample_object(rng, cfg.size_set, cfg.materials) for _ in range(cfg.n_objects)]
         with cost.measure("physics"):
-            physics = Physics.build(objects, cfg.physics)
+            physics = build_physics(objects, cfg.physics, engine)
         for _ in range(10):
             with cost.measure("physics"):
-                pos, yaw = sample_placement(objects, rng, cfg.placement)
+                try:
+                    pos, yaw = sample_placement(objects, rng, cfg.placement)
+                except RuntimeError:  # these objects do not fit the square: draw others
+                    break
                 physics.set_poses(pos, yaw_quaternion(yaw))
                 physics.settle()
                 p1, q1 = physics.poses()
@@ -140,7 +158,7 @@ def _place(
             ):
                 continue
             with cost.measure("camera"):
-                scan = _Scan(*camera.scan(physics, rng), cfg.slots)
+                scan = _Scan(*camera.scan(physics.camera_view(), rng), cfg.slots)
             if np.all(scan.visible[: cfg.n_objects] >= cfg.min_visible_points):
                 return physics, scan
     raise RuntimeError("no acceptable placement found in 200 draws")
@@ -215,9 +233,14 @@ def _cloud(scan: _Scan, count: int, rng: np.random.Generator, tag: str) -> Recor
 
 
 def simulate_scene(
-    cfg: SceneConfig, seed: int, split_code: int, scene_index: int, cost: CostSplit | None = None
+    cfg: SceneConfig,
+    seed: int,
+    split_code: int,
+    scene_index: int,
+    cost: CostSplit | None = None,
+    engine: Engine = "mujoco",
 ) -> list[Record]:
-    """All push records of one scene (``cfg.pushes`` of them, in order).
+    """All push records of one scene (``cfg.pushes`` of them, in order), simulated by ``engine``.
 
     A push whose outcome is not OK (tipped, dropped, left the workspace, no valid start) is
     recorded with its status; the scene is then put back in its state before that push and the
@@ -226,7 +249,7 @@ def simulate_scene(
     cost = cost if cost is not None else CostSplit()
     rng = scene_rng(seed, split_code, scene_index)
     camera = _ray_camera(cfg.cameras, cfg.cloud)
-    physics, scan = _place(cfg, rng, cost, camera)
+    physics, scan = _place(cfg, rng, cost, camera, engine)
     objects = physics.objects
     common = _object_fields(objects, cfg.slots)
     common["scene_index"] = np.array(scene_index, dtype=np.int64)
@@ -248,7 +271,7 @@ def simulate_scene(
         else:
             status, moved = classify(pos0, quat0, pos1, quat1)
             with cost.measure("camera"):
-                scan_after = _Scan(*camera.scan(physics, rng), cfg.slots)
+                scan_after = _Scan(*camera.scan(physics.camera_view(), rng), cfg.slots)
         with cost.measure("camera"):
             after = _cloud(scan_after, cfg.cloud.n_points, rng, "after")
         rec = dict(common)

@@ -17,7 +17,7 @@ import tempfile
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from tqdm import tqdm
 
@@ -25,8 +25,10 @@ from sqpd import __version__
 from sqpd.client.sim import dataset_format as fmt
 from sqpd.client.sim.episode import (
     DEFAULT_SLOTS,
+    ENGINES,
     MAX_OBJECTS,
     CostSplit,
+    Engine,
     SceneConfig,
     simulate_scene,
 )
@@ -47,7 +49,14 @@ class SplitSpec:
 @dataclass(frozen=True)
 class GenerateConfig:
     """What ``sqpd data generate`` makes. ``scene`` is the template; its n_objects, size_set and
-    pushes are set per scene from ``object_counts`` and the split."""
+    pushes are set per scene from ``object_counts`` and the split.
+
+    ``sizes="thesis"`` draws train sizes from the official "known" lists and the other splits'
+    from the "unknown" lists; ``"fresh"`` draws every split's sizes continuously over the lists'
+    ranges (so no test size was trained on). ``train_pushes`` consecutive pushes are made on
+    each training scene (1 = the thesis's single-push data). ``engine`` simulates the scenes
+    (``"pybullet"``: the second-engine split, same rules and format).
+    """
 
     out: Path
     seed: int = 0
@@ -61,6 +70,9 @@ class GenerateConfig:
     workers: int = 1
     progress: bool = True
     scene: SceneConfig = field(default_factory=lambda: SceneConfig(n_objects=1))
+    sizes: Literal["thesis", "fresh"] = "thesis"
+    train_pushes: int = 1
+    engine: Engine = "mujoco"
 
     def __post_init__(self) -> None:
         if not self.object_counts:
@@ -71,6 +83,12 @@ class GenerateConfig:
         for name in ("train", "val", "test", "sequences"):
             if getattr(self, name) < 0:
                 raise ValueError(f"--{name} must be >= 0, got {getattr(self, name)}")
+        if self.sizes not in ("thesis", "fresh"):
+            raise ValueError(f"sizes must be 'thesis' or 'fresh', got {self.sizes!r}")
+        if self.train_pushes < 1:
+            raise ValueError(f"--train-pushes must be >= 1, got {self.train_pushes}")
+        if self.engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}, got {self.engine!r}")
         if self.sequence_length < 1:
             raise ValueError(f"sequence length must be >= 1, got {self.sequence_length}")
         if self.shard_size < 1:
@@ -79,12 +97,14 @@ class GenerateConfig:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
 
     def splits(self) -> list[SplitSpec]:
-        """The non-empty splits; train uses the official "known" sizes, the others "unknown"."""
+        """The non-empty splits, with the size sets that ``sizes`` gives them."""
+        train_set: SizeSet = "known" if self.sizes == "thesis" else "fresh"
+        other_set: SizeSet = "unknown" if self.sizes == "thesis" else "fresh"
         all_splits = [
-            SplitSpec("train", 0, self.train, 1, "known"),
-            SplitSpec("val", 1, self.val, 1, "unknown"),
-            SplitSpec("test", 2, self.test, 1, "unknown"),
-            SplitSpec("sequences", 3, self.sequences, self.sequence_length, "unknown"),
+            SplitSpec("train", 0, self.train, self.train_pushes, train_set),
+            SplitSpec("val", 1, self.val, 1, other_set),
+            SplitSpec("test", 2, self.test, 1, other_set),
+            SplitSpec("sequences", 3, self.sequences, self.sequence_length, other_set),
         ]
         return [s for s in all_splits if s.scenes > 0]
 
@@ -93,6 +113,10 @@ class GenerateConfig:
         d: dict[str, Any] = _jsonable(dataclasses.asdict(self))
         for k in ("out", "workers", "progress"):
             d.pop(k)
+        # Datasets made before these settings existed keep their stored settings (and resume).
+        for k, default in (("sizes", "thesis"), ("train_pushes", 1), ("engine", "mujoco")):
+            if d[k] == default:
+                d.pop(k)
         d["format"], d["version"] = fmt.FORMAT_NAME, fmt.FORMAT_VERSION
         return d
 
@@ -119,6 +143,7 @@ class ShardTask:
     seed: int
     object_counts: tuple[int, ...]
     scene: SceneConfig
+    engine: Engine = "mujoco"
 
 
 @dataclass
@@ -158,7 +183,7 @@ def make_shard(task: ShardTask) -> ShardResult:
             task.scene, n_objects=n, size_set=task.split.size_set, pushes=task.split.pushes,
             slots=max(DEFAULT_SLOTS, *task.object_counts),
         )  # fmt: skip
-        records.extend(simulate_scene(cfg, task.seed, task.split.code, i, cost))
+        records.extend(simulate_scene(cfg, task.seed, task.split.code, i, cost, task.engine))
     with cost.measure("writing"):
         sha = fmt.write_shard(task.path, fmt.stack_records(records))
         fmt.write_json(
@@ -181,7 +206,9 @@ def plan(cfg: GenerateConfig) -> list[ShardTask]:
             count = min(cfg.shard_size, split.scenes - first)
             path = cfg.out / split.name / f"shard-{k:05d}.npz"
             tasks.append(
-                ShardTask(split, k, first, count, path, cfg.seed, cfg.object_counts, cfg.scene)
+                ShardTask(
+                    split, k, first, count, path, cfg.seed, cfg.object_counts, cfg.scene, cfg.engine
+                )
             )
     return tasks
 

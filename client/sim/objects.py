@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 Kind = Literal["box", "cylinder"]
-SizeSet = Literal["known", "unknown"]
+SizeSet = Literal["known", "unknown", "fresh"]
 
 KIND_CODES: dict[str, int] = {"box": 1, "cylinder": 2}
 """Integer codes stored in the dataset (0 = no object / padding)."""
@@ -45,6 +45,14 @@ CYLINDER_SIZES_CM: dict[str, tuple[tuple[float, float], ...]] = {
     ),
 }  # fmt: skip
 _BOX_PERMUTATIONS = ((0, 1, 2), (1, 2, 0), (2, 0, 1))
+
+# "fresh" sizes (cm) are drawn continuously over the ranges the official lists span: box extents
+# 2-19 (volume at most that of the largest listed box, rounded up), cylinder radius 2-4.4 and
+# height 3-20. Every draw is a size no list holds, and any face of a box can be its bottom.
+FRESH_BOX_EXTENT_CM = (2.0, 19.0)
+FRESH_BOX_MAX_VOLUME_CM3 = 900.0
+FRESH_CYLINDER_RADIUS_CM = (2.0, 4.4)
+FRESH_CYLINDER_HEIGHT_CM = (3.0, 20.0)
 
 BOX_EXPONENTS = (0.2, 0.2)
 CYLINDER_EXPONENTS = (0.2, 1.0)
@@ -110,8 +118,11 @@ class MaterialRanges:
 def sample_object(
     rng: np.random.Generator, size_set: SizeSet, materials: MaterialRanges
 ) -> ObjectSpec:
-    """Draw one object: kind uniform, size uniform from the official list, material uniform."""
+    """Draw one object: kind uniform, size uniform from the official list (or, for "fresh",
+    uniform over the lists' ranges), material uniform."""
     friction = float(rng.uniform(*materials.friction))
+    if size_set == "fresh":
+        return _fresh_object(rng, materials, friction)
     if rng.integers(2) == 0:
         sizes = BOX_SIZES_CM[size_set]
         base = sizes[int(rng.integers(len(sizes)))]
@@ -123,6 +134,22 @@ def sample_object(
     r, h = cyl[int(rng.integers(len(cyl)))]
     density = float(rng.uniform(*materials.cylinder_density))
     return ObjectSpec("cylinder", (r / 100.0, r / 100.0, h / 100.0), friction, density)
+
+
+def _fresh_object(
+    rng: np.random.Generator, materials: MaterialRanges, friction: float
+) -> ObjectSpec:
+    if rng.integers(2) == 0:
+        while True:
+            dims_cm = rng.uniform(*FRESH_BOX_EXTENT_CM, size=3)
+            if np.prod(dims_cm) <= FRESH_BOX_MAX_VOLUME_CM3:
+                break
+        sx, sy, sz = (float(d) / 100.0 for d in dims_cm)
+        return ObjectSpec("box", (sx, sy, sz), friction, float(rng.uniform(*materials.box_density)))
+    r = float(rng.uniform(*FRESH_CYLINDER_RADIUS_CM)) / 100.0
+    h = float(rng.uniform(*FRESH_CYLINDER_HEIGHT_CM)) / 100.0
+    density = float(rng.uniform(*materials.cylinder_density))
+    return ObjectSpec("cylinder", (r, r, h), friction, density)
 
 
 def sample_surface(

@@ -19,7 +19,7 @@ from sqpd.client.sim.world import (
     TABLE_TOP,
     WORKSPACE_MAX,
     WORKSPACE_MIN,
-    Physics,
+    Simulator,
 )
 
 
@@ -45,7 +45,7 @@ class PushTiming:
     settle: float
 
 
-def execute_push(physics: Physics, action: PushAction) -> PushTiming:
+def execute_push(physics: Simulator, action: PushAction) -> PushTiming:
     """Drive the pusher along ``action`` and let the scene settle."""
     dt = physics.params.timestep
     d = action.direction

@@ -18,7 +18,7 @@ from sqpd.client.sim.world import (
     WORKSPACE_CENTRE,
     WORKSPACE_MAX,
     WORKSPACE_MIN,
-    Physics,
+    Simulator,
 )
 
 PUSH_OFFSETS = (0.0, 0.02, 0.04, 0.06)
@@ -114,7 +114,7 @@ def yaw_quaternion(yaw: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def sample_push(
-    physics: Physics,
+    physics: Simulator,
     rng: np.random.Generator,
     distance: float = 0.10,
     speed: float = 0.075,

@@ -13,6 +13,7 @@ camera does not see.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import mujoco
 import numpy as np
@@ -87,6 +88,44 @@ def build_mjcf(objects: list[ObjectSpec], params: PhysicsParams) -> str:
   </worldbody>
 </mujoco>
 """
+
+
+class Simulator(Protocol):
+    """What the task, the push and the episode use of a physics engine: ``Physics`` (MuJoCo) or
+    ``sqpd.client.sim.bullet.BulletPhysics`` (PyBullet). Quaternions are scalar-last."""
+
+    objects: list[ObjectSpec]
+    params: PhysicsParams
+
+    @property
+    def time(self) -> float: ...
+    def poses(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]: ...
+    def set_poses(
+        self, positions: NDArray[np.float64], quats_xyzw: NDArray[np.float64]
+    ) -> None: ...
+    def set_pusher(
+        self, tip: NDArray[np.float64] | tuple[float, ...], yaw: float = 0.0
+    ) -> None: ...
+    def park_pusher(self) -> None: ...
+    def pusher_touches(self, clearance: float = 0.0) -> bool: ...
+    def step(self, n: int = 1) -> None: ...
+    def max_speed(self) -> float: ...
+    def settle(self, min_time: float = 0.1) -> float: ...
+    def camera_view(self) -> Physics:
+        """A MuJoCo Physics showing the current object poses, for the ray-cast camera."""
+        ...
+
+
+def settle_until_rest(sim: Simulator, min_time: float = 0.1) -> float:
+    """Step ``sim`` until all objects rest (speeds < ``params.settle_tol``, at most
+    ``params.settle_max_time``); return the simulated time it took (s)."""
+    dt = sim.params.timestep
+    start = sim.time
+    sim.step(max(1, round(min_time / dt)))
+    chunk = max(1, round(0.02 / dt))
+    while sim.max_speed() > sim.params.settle_tol and sim.time - start < sim.params.settle_max_time:
+        sim.step(chunk)
+    return sim.time - start
 
 
 @dataclass
@@ -190,13 +229,8 @@ class Physics:
 
     def settle(self, min_time: float = 0.1) -> float:
         """Step until all objects rest (speeds < ``params.settle_tol``); return the time (s)."""
-        dt = self.params.timestep
-        start = self.time
-        self.step(max(1, round(min_time / dt)))
-        chunk = max(1, round(0.02 / dt))
-        while (
-            self.max_speed() > self.params.settle_tol
-            and self.time - start < self.params.settle_max_time
-        ):
-            self.step(chunk)
-        return self.time - start
+        return settle_until_rest(self, min_time)
+
+    def camera_view(self) -> Physics:
+        """The camera casts its rays into this model itself."""
+        return self

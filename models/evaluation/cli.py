@@ -17,7 +17,14 @@ if TYPE_CHECKING:
 #: The models bundled with the package (``models/weights``), found without importing torch.
 
 #: The sections of ``sqpd eval``, in the order they run.
-EVAL_SECTIONS = ("gt", "many", "r", "steps", "figures")
+EVAL_SECTIONS = ("gt", "many", "fresh", "bullet", "ablation", "r", "steps", "figures")
+#: GT-path sections: section → (report key, the argument naming its dataset).
+GT_SECTIONS = {
+    "gt": ("gt", "data"),
+    "many": ("gt_many", "many_data"),
+    "fresh": ("gt_fresh", "fresh_data"),
+    "bullet": ("gt_bullet", "bullet_data"),
+}
 
 
 def _run_eval(args: argparse.Namespace) -> int:
@@ -43,18 +50,38 @@ def _run_eval(args: argparse.Namespace) -> int:
     repulsion = load_repulsion_config(repulsion_path) if repulsion_path else RepulsionConfig()
     command = shlex.join(["sqpd", *args.argv])
     out = Path(args.out)
-    if "gt" in sections:
+    thesis = args.thesis_dynamics
+    if thesis is None and (BUNDLED_WEIGHTS / "thesis" / "dynamics.json").exists():
+        thesis = str(BUNDLED_WEIGHTS / "thesis" / "dynamics")
+    for name, (key, data_arg) in GT_SECTIONS.items():
+        if name not in sections:
+            continue
+        from sqpd.client.sim.resimulate import ResimulationConfig
         from sqpd.models.evaluation.gt_path import evaluate_gt_path
 
-        result = evaluate_gt_path(args.data, dynamics, repulsion, args.official, args.limit)
-        write_report(result, out, command)
+        resimulation = (
+            ResimulationConfig(draws=args.resim_draws, workers=args.resim_workers)
+            if args.resim_draws > 0
+            else None
+        )
+        result = evaluate_gt_path(
+            getattr(args, data_arg), dynamics, repulsion, args.official, args.limit,
+            thesis=thesis if thesis != dynamics else None, resimulation=resimulation,
+        )  # fmt: skip
+        write_report(result, out, command, key=key)
         print(result["markdown"])
-    if "many" in sections:
-        from sqpd.models.evaluation.gt_path import evaluate_gt_path
+    if "ablation" in sections:
+        from sqpd.models.evaluation.ablation import evaluate_ablation
 
-        result = evaluate_gt_path(args.many_data, dynamics, repulsion, args.official, args.limit)
-        write_report(result, out, command, key="gt_many")
-        print(result["markdown"])
+        ablation = evaluate_ablation(args.fresh_data, Path(args.ablation), args.limit)
+        from sqpd.models.evaluation.report import section, write_sections
+
+        write_sections(
+            out,
+            [section("ablation", command, ablation["markdown"],
+                     ablation["json"], ablation["notes"])],
+        )  # fmt: skip
+        print(ablation["markdown"])
     if {"r", "steps", "figures"} & set(sections):
         _run_eval_models(args, sections, models, dynamics, repulsion, command, out)
     print(f"wrote {out}")
@@ -133,6 +160,33 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         help="dataset of 5- and 6-object scenes for the 'many' section (sqpd data generate "
         "data/many --train 0 --val 0 --test 400 --objects 5,6 --seed 0)",
     )  # fmt: skip
+    ev.add_argument(
+        "--fresh-data", default="data/fresh",
+        help="dataset of fresh (continuously drawn) sizes for the 'fresh' and 'ablation' "
+        "sections (see models/README.md for its command)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--bullet-data", default="data/bullet",
+        help="dataset simulated by PyBullet for the 'bullet' section (sqpd data generate "
+        "data/bullet --engine pybullet --sizes fresh --train 0 --val 0 --test 1200 "
+        "--objects 1,2,3,4,5,6 --seed 2)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--thesis-dynamics", default=None,
+        help="dynamics network trained by the thesis protocol, a row of the GT sections "
+        "(default: the bundled one in models/weights/thesis, if there)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--resim-draws", type=int, default=6,
+        help="friction draws of the MuJoCo re-simulation row (0: no such row; default 6)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--resim-workers", type=int, default=2, help="processes of the re-simulation row"
+    )
+    ev.add_argument(
+        "--ablation", default="runs/ablation",
+        help="folder of the ablation's training runs (one sub-folder each, with best.json)",
+    )  # fmt: skip
     ev.add_argument("--models", default=str(BUNDLED_WEIGHTS), help="models folder")
     ev.add_argument("--dynamics", default=None, help="dynamics checkpoint (default: in --models)")
     ev.add_argument(
@@ -152,8 +206,9 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     )  # fmt: skip
     ev.add_argument(
         "--sections", default=",".join(EVAL_SECTIONS),
-        help="comma list of gt, many (5 and 6 objects), r (R path), steps (multi-step), "
-        "figures (Figures 4.6 and 4.7)",
+        help="comma list of gt (thesis test split), many (5 and 6 objects), fresh (fresh "
+        "sizes), bullet (PyBullet), ablation, r (R path), steps (multi-step), figures "
+        "(Figures 4.6 and 4.7)",
     )  # fmt: skip
     ev.add_argument(
         "--figures", default=None, metavar="DIR",

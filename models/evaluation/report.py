@@ -20,6 +20,9 @@ import torch
 SECTIONS = {
     "gt": "GT path (Table 4.1 layout)",
     "gt_many": "GT path on scenes of 5 and 6 objects (Table 4.1 layout)",
+    "gt_fresh": "GT path on fresh sizes, 2–6 objects (Table 4.1 layout)",
+    "gt_bullet": "GT path on scenes simulated by PyBullet, the second engine (Table 4.1 layout)",
+    "ablation": "Dynamics ablation (validation split of fresh sizes)",
     "r_path": "R path by segmenter (Tables 4.2 and 4.3 layout)",
     "multistep": "Multi-step prediction (thesis §5.2.2)",
     "figures": "Figures (Figures 4.6 and 4.7 layout)",

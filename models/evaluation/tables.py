@@ -23,6 +23,19 @@ TABLE_4_1_COLUMNS: tuple[tuple[str, str], ...] = (
     ("penetration_ratio", "Penetration ratio (%)"),
 )
 
+#: The dynamics tables: Table 4.1's columns with the position error split between the pushed
+#: object and the others.
+DYNAMICS_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("position_error", "Position error (cm)"),
+    ("pushed_position_error", "pushed (cm)"),
+    ("others_position_error", "others (cm)"),
+    ("orientation_error", "Orientation error (°)"),
+    ("penetration_ratio", "Penetration ratio (%)"),
+)
+
+#: A row of a table: one object count, or a group of them (written "5–6").
+CountGroup = int | tuple[int, ...]
+
 #: Table 4.2 / 4.3 columns (R-SQPD-Net): flow error instead of pose errors.
 TABLE_4_2_COLUMNS: tuple[tuple[str, str], ...] = (
     ("flow_error", "Flow error (cm)"),
@@ -40,7 +53,7 @@ class MetricRow:
     """One row of a metric table.
 
     Attributes:
-        label: "2", "3", "4" (object count) or "Total".
+        label: "2", "3", "4" (object count), "5–6" (a group of counts) or "Total".
         scenes: number of scenes in the row.
         values: metric key → mean over the row's scenes with a defined (non-NaN) value; NaN
             when there is none.
@@ -70,7 +83,7 @@ class MetricTable:
 def aggregate_by_object_count(
     per_scene: Mapping[str, Tensor],
     object_counts: Tensor,
-    counts: Sequence[int] = (2, 3, 4),
+    counts: Sequence[CountGroup] = (2, 3, 4),
     total: Total = "scenes",
 ) -> MetricTable:
     """Group per-scene metrics by the scenes' object counts, as in Table 4.1.
@@ -90,7 +103,8 @@ def aggregate_by_object_count(
         per_scene: metric key → (B,) per-scene values (e.g.
             :func:`~sqpd.models.metrics.scene_position_error`).
         object_counts: (B,) integer number of objects of each scene (``mask.sum(-1)``).
-        counts: the object counts that get a row, in order.
+        counts: the object counts that get a row, in order; a tuple of counts is one row
+            (labelled "5–6" for (5, 6)).
         total: how the Total row averages, see above.
 
     Returns:
@@ -102,7 +116,9 @@ def aggregate_by_object_count(
         raise ValueError(f"object_counts must be an integer tensor, got {object_counts.dtype}")
     if not per_scene:
         raise ValueError("per_scene must hold at least one metric")
-    if len(set(counts)) != len(counts) or not counts:
+    groups = [(c,) if isinstance(c, int) else tuple(c) for c in counts]
+    members = [c for g in groups for c in g]
+    if len(set(members)) != len(members) or not groups or not all(groups):
         raise ValueError(f"counts must be distinct and non-empty, got {tuple(counts)}")
     if total not in ("scenes", "groups"):
         raise ValueError(f"total must be 'scenes' or 'groups', got {total!r}")
@@ -122,8 +138,14 @@ def aggregate_by_object_count(
             means[key] = float(value[ok].mean()) if defined[key] else math.nan
         return MetricRow(label, int(selected.sum()), means, defined)
 
-    rows = [row(str(c), object_counts == c) for c in counts]
-    in_table = torch.isin(object_counts, torch.tensor(list(counts), dtype=object_counts.dtype))
+    def label(group: tuple[int, ...]) -> str:
+        return str(group[0]) if len(group) == 1 else f"{group[0]}–{group[-1]}"
+
+    rows = [
+        row(label(g), torch.isin(object_counts, torch.tensor(g, dtype=object_counts.dtype)))
+        for g in groups
+    ]
+    in_table = torch.isin(object_counts, torch.tensor(members, dtype=object_counts.dtype))
     total_row = row("Total", in_table)
     if total == "groups":
         means = {}

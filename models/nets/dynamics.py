@@ -52,6 +52,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from sqpd.models.nets.dynamics_contact import CONTACT_DIM, CONTACT_LENGTH_ROWS, contact_features
 from sqpd.models.nets.dynamics_encoding import (
     ACTION_DIM,
     FEATURE_DIM,
@@ -94,6 +95,7 @@ class DynamicsConfig:
     head_hidden_dims: tuple[int, ...] = (256, 256, 128, 128, 64, 64)
     negative_slope: float = 0.2
     length_scale: float = 1.0
+    contact_features: bool = False
 
     def __post_init__(self) -> None:
         if not self.length_scale > 0:
@@ -122,6 +124,11 @@ class DynamicsConfig:
                 raise ValueError(f"{name} must be a tuple of positive ints, got {dims!r}")
         if not 0.0 <= self.negative_slope < 1.0:
             raise ValueError(f"negative_slope must lie in [0, 1), got {self.negative_slope}")
+
+    @property
+    def column_dim(self) -> int:
+        """Rows the ego and point-wise MLPs read per column: 13, plus 7 contact features."""
+        return self.feature_dim + (CONTACT_DIM if self.contact_features else 0)
 
     @property
     def head_input_dim(self) -> int:
@@ -231,18 +238,20 @@ class DynamicsNetwork(nn.Module):
         super().__init__()
         self.config = config = config if config is not None else DynamicsConfig()
         slope = config.negative_slope
-        self.ego = Mlp(config.feature_dim, config.ego_dims, slope)
-        self.scene_point = Mlp(config.feature_dim, config.scene_point_dims, slope, pointwise=True)
+        self.ego = Mlp(config.column_dim, config.ego_dims, slope)
+        self.scene_point = Mlp(config.column_dim, config.scene_point_dims, slope, pointwise=True)
         self.scene_global = Mlp(config.scene_point_dims[-1], config.scene_global_dims, slope)
         self.action = Mlp(config.action_dim, config.action_dims, slope)
         head = (*config.head_hidden_dims, 2)
         self.position_head = Mlp(config.head_input_dim, head, slope)
         self.orientation_head = Mlp(config.head_input_dim, head, slope)
-        # length_scale on the rows of x (positions 1–3 and sizes 8–10) and on a's start point;
-        # not learned and not saved (it comes from the config).
+        # length_scale on the rows of x (positions 1–3 and sizes 8–10, contact lengths) and on
+        # a's start point; not learned and not saved (it comes from the config).
         ls = config.length_scale
-        feature_scale = torch.ones(config.feature_dim)
+        feature_scale = torch.ones(config.column_dim)
         feature_scale[1:4] = feature_scale[8:11] = ls
+        if config.contact_features:
+            feature_scale[[config.feature_dim + r for r in CONTACT_LENGTH_ROWS]] = ls
         self.feature_scale: Tensor
         self.action_scale: Tensor
         self.register_buffer("feature_scale", feature_scale, persistent=False)
@@ -253,13 +262,16 @@ class DynamicsNetwork(nn.Module):
         weight = getattr(self.ego.layers[0], "weight", None)
         return weight if isinstance(weight, Tensor) else next(self.parameters())
 
-    def forward(self, x: Tensor, a: Tensor) -> Tensor:
+    def forward(self, x: Tensor, a: Tensor, contact: Tensor | None = None) -> Tensor:
         """Planar motion of each ego in its processed body frame.
 
         Args:
             x: (E, 13, M) scene features per ego (column 0 = the ego, row 0 = confidence;
                 columns with confidence 0 are ignored by the max-pool).
             a: (E, 5) push per ego: start point (m) and (cos, sin) of the direction, ego frame.
+            contact: (E, M, 7) :func:`~sqpd.models.nets.dynamics_contact.contact_features` of
+                ``(x, a)`` when computed beforehand (training does it once); None computes them
+                when the config asks for them.
 
         Returns:
             (E, 3) (Δx, Δy, Δθ): metres, metres, radians. Rows whose columns are all masked
@@ -274,13 +286,17 @@ class DynamicsNetwork(nn.Module):
             )
         e, _, m = x.shape
         # The point-wise MLP (Conv1d, kernel 1) is one product on the E·M columns as rows.
-        columns = x.transpose(1, 2).contiguous()  # (E, M, 13)
+        columns = x.transpose(1, 2)  # (E, M, 13)
+        if cfg.contact_features:
+            contact = contact_features(x, a) if contact is None else contact
+            columns = torch.cat((columns, contact.to(columns.dtype)), dim=-1)
+        columns = columns.contiguous()
         if cfg.length_scale != 1.0:
             columns = columns * self.feature_scale
             a = a * self.action_scale
         inplace = not torch.is_grad_enabled()
         ego = self.ego.rows(columns[:, 0], inplace)
-        points = self.scene_point.rows(columns.view(e * m, cfg.feature_dim), inplace)
+        points = self.scene_point.rows(columns.view(e * m, cfg.column_dim), inplace)
         points = points.view(e, m, -1)
         padding = columns[..., :1] == 0  # (E, M, 1)
         points = (

@@ -29,6 +29,8 @@ def _run_train(args: argparse.Namespace) -> int:
             max_train=args.max_train,
             stop_after=args.stop_after, orientation_loss=args.orientation_loss,
             orientation_weight=args.orientation_weight, length_scale=args.length_scale,
+            contact_features=args.contact_features, input_noise=args.input_noise,
+            rollout_weight=args.rollout_weight,
         )  # fmt: skip
         best = train_dynamics(config, command=command)
         print(f"best checkpoint: {best}")
@@ -121,6 +123,18 @@ def add_train_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     )  # fmt: skip
     train.add_argument("--orientation-weight", type=float, default=0.005, help="alpha")
     train.add_argument("--length-scale", type=float, default=10.0, help="input length scale")
+    train.add_argument(
+        "--contact-features", action="store_true",
+        help="dynamics: feed the network gaps to the ego and the push line (dynamics_contact)",
+    )  # fmt: skip
+    train.add_argument(
+        "--rollout-weight", type=float, default=0.0,
+        help="dynamics: weight of the two-step (pushforward) term; needs multi-push scenes",
+    )  # fmt: skip
+    train.add_argument(
+        "--input-noise", type=float, default=0.0,
+        help="dynamics: std (m) of noise on the other objects' positions in training batches",
+    )  # fmt: skip
     train.add_argument(
         "--dynamics", default=None,
         help="dynamics checkpoint (default: none; required to train repulsion)",

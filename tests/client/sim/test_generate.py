@@ -289,3 +289,54 @@ def test_scenes_of_more_than_four_objects_pad_to_their_count(tmp_path: Path) -> 
     assert sorted(np.asarray(shard["n_objects"]).tolist()) == [5, 6]
     labels = np.asarray(shard["labels_before"])
     assert set(np.unique(labels[labels > 0]).tolist()) <= set(range(1, 7))
+
+
+def test_fresh_sizes_are_continuous_within_the_official_ranges() -> None:
+    from sqpd.client.sim.objects import (
+        BOX_SIZES_CM,
+        CYLINDER_SIZES_CM,
+        FRESH_BOX_MAX_VOLUME_CM3,
+        MaterialRanges,
+        sample_object,
+    )
+
+    rng = np.random.default_rng(0)
+    objects = [sample_object(rng, "fresh", MaterialRanges()) for _ in range(400)]
+    boxes = np.array([o.dims for o in objects if o.kind == "box"]) * 100.0
+    cylinders = np.array([o.dims for o in objects if o.kind == "cylinder"]) * 100.0
+    assert 150 < len(boxes) < 250
+    assert boxes.min() >= 2.0
+    assert boxes.max() <= 19.0
+    assert np.prod(boxes, axis=1).max() <= FRESH_BOX_MAX_VOLUME_CM3
+    assert cylinders[:, 0].min() >= 2.0
+    assert cylinders[:, 0].max() <= 4.4
+    assert cylinders[:, 2].min() >= 3.0
+    assert cylinders[:, 2].max() <= 20.0
+    # Continuous draws: every size is new, none is on the official lists.
+    listed = {tuple(sorted(b)) for s in BOX_SIZES_CM.values() for b in s}
+    listed |= {(r, h) for s in CYLINDER_SIZES_CM.values() for r, h in s}
+    drawn = [tuple(sorted(b)) for b in boxes] + [(c[0], c[2]) for c in cylinders]
+    assert len(set(drawn)) == len(drawn)
+    assert not set(drawn) & listed
+    # Any face down: the tallest extent is the vertical one for about a third of the boxes.
+    assert 0.2 < np.mean(boxes[:, 2] == boxes.max(axis=1)) < 0.5
+
+
+def test_fresh_multi_push_training_split_and_unchanged_thesis_settings(tmp_path: Path) -> None:
+    thesis = GenerateConfig(out=tmp_path / "t", progress=False).settings()
+    assert "sizes" not in thesis  # old datasets still resume
+    assert "train_pushes" not in thesis
+    cfg = GenerateConfig(out=tmp_path / "f", seed=4, train=3, val=1, test=0, sizes="fresh",
+                         train_pushes=2, object_counts=(1, 2), progress=False)  # fmt: skip
+    assert cfg.settings()["sizes"] == "fresh"
+    assert cfg.settings()["train_pushes"] == 2
+    manifest, _ = generate(cfg)
+    assert manifest["splits"]["train"]["size_set"] == "fresh"
+    assert manifest["splits"]["train"]["records"] == 6
+    assert manifest["splits"]["val"]["records"] == 1
+    shard = fmt.read_shard(tmp_path / "f" / manifest["splits"]["train"]["shards"][0]["file"])
+    assert np.asarray(shard["step"]).tolist() == [0, 1, 0, 1, 0, 1]
+    with pytest.raises(ValueError, match="sizes must be"):
+        GenerateConfig(out=tmp_path, sizes="other")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="--train-pushes"):
+        GenerateConfig(out=tmp_path, train_pushes=0)

@@ -20,8 +20,10 @@ def test_eval_cli_writes_sections_and_keeps_the_others(
     common = ["eval", "--data", str(tiny_dataset), "--out", str(out), "--limit", "4"]
     assert main([*common, "--sections", "steps,r", "--steps", "2",
                  "--segmenters", "ground-truth,euclidean"]) == 0  # fmt: skip
-    assert main([*common, "--sections", "gt"]) == 0
+    assert main([*common, "--sections", "gt", "--resim-draws", "1", "--resim-workers", "1"]) == 0
     text = out.read_text()
+    assert "MuJoCo re-simulation, friction unknown (1 draws)" in text
+    assert "| pushed (cm) | others (cm) |" in text
     for title in ("## GT path", "## R path by segmenter", "## Multi-step prediction"):
         assert title in text
     sections = json.loads(out.with_suffix(".json").read_text())["sections"]
@@ -30,3 +32,23 @@ def test_eval_cli_writes_sections_and_keeps_the_others(
     assert "--sections steps,r" in sections["multistep"]["command"]
     assert main([*common, "--sections", "tables"]) == 2
     assert "--sections: unknown ['tables']" in capsys.readouterr().err
+
+
+def test_ablation_section_lists_every_run(
+    tiny_dataset: Path, bundled_weights: Path, tmp_path: Path
+) -> None:
+    import shutil
+
+    torch.set_num_threads(1)
+    runs = tmp_path / "runs"
+    for name in ("01-base", "02-same"):
+        (runs / name).mkdir(parents=True)
+        for suffix in (".safetensors", ".json"):
+            shutil.copy(bundled_weights / f"dynamics{suffix}", runs / name / f"best{suffix}")
+    out = tmp_path / "EVALUATION.md"
+    assert main(["eval", "--fresh-data", str(tiny_dataset), "--ablation", str(runs), "--out",
+                 str(out), "--sections", "ablation"]) == 0  # fmt: skip
+    rows = json.loads(out.with_suffix(".json").read_text())["sections"]["ablation"]["json"]["rows"]
+    assert [r["run"] for r in rows] == ["01-base", "02-same"]
+    assert rows[0]["position_error"] == rows[1]["position_error"] > 0.0
+    assert "(baseline)" in out.read_text()

@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 from sqpd.models.checkpoints import read_sidecar
 from sqpd.models.evaluation.gt_path import evaluate_gt_path, write_report
 from sqpd.models.repulsion import RepulsionConfig
-from sqpd.models.training.dynamics import DynamicsTrainConfig, train_dynamics
+from sqpd.models.training.dynamics import DynamicsTrainConfig, previous_records, train_dynamics
 from tests.helpers import simulate_dataset
 
 
@@ -85,3 +85,31 @@ def test_bad_training_settings_fail_clearly(tmp_path: Path) -> None:
         DynamicsTrainConfig(data=str(tmp_path), out=str(tmp_path / "x"))
     with pytest.raises(ValueError, match="epochs"):
         DynamicsTrainConfig(data=str(tmp_path), out=str(tmp_path / "x"), epochs=0)
+
+
+def test_previous_records_pair_consecutive_pushes_of_one_scene() -> None:
+    scene = torch.tensor([5, 5, 5, 6, 7, 7])
+    step = torch.tensor([0, 1, 2, 0, 0, 2])  # scene 7's push 1 was not clean
+    assert previous_records(scene, step).tolist() == [-1, 0, 1, -1, -1, -1]
+
+
+def test_contact_noise_and_rollout_training_runs_and_learns(tmp_path: Path) -> None:
+    # Scenes of three pushes, so that the two-step term has pairs to train on.
+    data = simulate_dataset(tmp_path / "seq", seed=4, train=12, val=4, test=0, train_pushes=3,
+                            sizes="fresh", shard_size=12, object_counts=(2, 3))  # fmt: skip
+    config = DynamicsTrainConfig(data=str(data), out=str(tmp_path / "run"), epochs=4,
+                                 batch_size=16, contact_features=True, input_noise=0.001,
+                                 rollout_weight=1.0, rollout_scenes=8)  # fmt: skip
+    train_dynamics(config)
+    curves = _curves(tmp_path / "run")
+    assert curves[-1]["train_loss"] < curves[0]["train_loss"]
+    sidecar = read_sidecar(tmp_path / "run" / "best")
+    assert sidecar["architecture"]["config"]["contact_features"] is True
+    assert sidecar["metrics"]["train"]["rollout_weight"] == 1.0
+
+
+def test_rollout_needs_multi_push_scenes(data: Path, tmp_path: Path) -> None:
+    config = DynamicsTrainConfig(data=str(data), out=str(tmp_path / "x"), epochs=1,
+                                 rollout_weight=1.0)  # fmt: skip
+    with pytest.raises(ValueError, match="--train-pushes"):
+        train_dynamics(config)
