@@ -49,6 +49,12 @@ if TYPE_CHECKING:  # MuJoCo is imported only when a re-simulation runs
 COUNT_GROUPS: tuple[CountGroup, ...] = (2, 3, 4, (5, 6))
 
 
+def present_groups(object_counts: Tensor) -> list[CountGroup]:
+    """The rows of :data:`COUNT_GROUPS` that hold at least one of ``object_counts``."""
+    present = set(object_counts.tolist())
+    return [g for g in COUNT_GROUPS if set(g if isinstance(g, tuple) else (g,)) & present]
+
+
 @dataclass(frozen=True)
 class TestScenes:
     """The test split: before scenes, true after poses, pushes (and, where loaded, the index
@@ -239,8 +245,7 @@ def evaluate_gt_path(
         )
         timings["resimulation"] = time.perf_counter() - start
     present = sorted(set(counts.tolist()))
-    groups = [g for g in COUNT_GROUPS if set(g if isinstance(g, tuple) else (g,)) & set(present)]
-    tables = [aggregate_by_object_count(v, counts, groups) for v in rows.values()]
+    tables = [aggregate_by_object_count(v, counts, present_groups(counts)) for v in rows.values()]
     methods = list(rows)
     return {
         "markdown": to_markdown(tables, methods, DYNAMICS_COLUMNS, bold_best=False),

@@ -107,7 +107,9 @@ def contact_features(x: Tensor, a: Tensor) -> Tensor:
     ego = outline[:, :1].expand(e, m, -1, -1)
     ego_shape, ego_centre, ego_yaw = shape[:, :1].expand(e, m, 3), centre[:, :1], yaw[:, :1]
     # Other objects' points against the ego, and the ego's points against each other object.
-    other_to_ego = _radial_distance(outline, ego_centre.expand(e, m, 2), ego_yaw.expand(e, m), ego_shape)
+    other_to_ego = _radial_distance(
+        outline, ego_centre.expand(e, m, 2), ego_yaw.expand(e, m), ego_shape
+    )
     ego_to_other = _radial_distance(ego, centre, yaw, shape)
     d1, k1 = other_to_ego.min(-1)
     d2, k2 = ego_to_other.min(-1)

@@ -30,7 +30,7 @@ def _run_train(args: argparse.Namespace) -> int:
             stop_after=args.stop_after, orientation_loss=args.orientation_loss,
             orientation_weight=args.orientation_weight, length_scale=args.length_scale,
             contact_features=args.contact_features, input_noise=args.input_noise,
-            rollout_weight=args.rollout_weight,
+            rollout_weight=args.rollout_weight, init=args.init,
         )  # fmt: skip
         best = train_dynamics(config, command=command)
         print(f"best checkpoint: {best}")
@@ -126,6 +126,10 @@ def add_train_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser])
     train.add_argument(
         "--contact-features", action="store_true",
         help="dynamics: feed the network gaps to the ego and the push line (dynamics_contact)",
+    )  # fmt: skip
+    train.add_argument(
+        "--init", default=None, metavar="CHECKPOINT",
+        help="dynamics: start from this checkpoint's weights (fine-tuning; default: fresh)",
     )  # fmt: skip
     train.add_argument(
         "--rollout-weight", type=float, default=0.0,

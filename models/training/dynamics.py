@@ -17,7 +17,7 @@ from torch import Tensor
 
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models import metrics
-from sqpd.models.checkpoints import save_dynamics
+from sqpd.models.checkpoints import load_dynamics, save_dynamics
 from sqpd.models.data import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
 from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
 from sqpd.models.nets.dynamics_contact import contact_features
@@ -69,6 +69,8 @@ class DynamicsTrainConfig:
             predicted state towards the true outcome, so the network learns to correct its own
             errors as in a chained rollout (0: off; needs training scenes of several pushes).
         rollout_scenes: pushes of that term per batch.
+        init: a dynamics checkpoint whose weights start the run (fine-tuning; its architecture
+            must be this run's), or None for a fresh initialisation.
     """
 
     data: str
@@ -88,6 +90,7 @@ class DynamicsTrainConfig:
     input_noise: float = 0.0
     rollout_weight: float = 0.0
     rollout_scenes: int = 64
+    init: str | None = None
 
     def __post_init__(self) -> None:
         check_schedule(self.epochs, self.batch_size, self.lr)
@@ -253,6 +256,14 @@ def train_dynamics(config: DynamicsTrainConfig, command: str | None = None) -> P
     network = DynamicsNetwork(
         DynamicsConfig(length_scale=config.length_scale, contact_features=config.contact_features)
     )
+    if config.init is not None:
+        start = load_dynamics(config.init).network
+        if start.config != network.config:
+            raise ValueError(
+                f"--init {config.init}: its architecture {start.config} is not this run's "
+                f"{network.config}"
+            )
+        network.load_state_dict(start.state_dict())
     network = network.to(config.device)
     optimizer = torch.optim.AdamW(
         network.parameters(), lr=config.lr, weight_decay=config.weight_decay

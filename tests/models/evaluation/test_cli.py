@@ -51,4 +51,5 @@ def test_ablation_section_lists_every_run(
     rows = json.loads(out.with_suffix(".json").read_text())["sections"]["ablation"]["json"]["rows"]
     assert [r["run"] for r in rows] == ["01-base", "02-same"]
     assert rows[0]["position_error"] == rows[1]["position_error"] > 0.0
-    assert "(baseline)" in out.read_text()
+    assert "(first run)" in out.read_text()
+    assert "(same flags)" in out.read_text()

@@ -113,3 +113,20 @@ def test_rollout_needs_multi_push_scenes(data: Path, tmp_path: Path) -> None:
                                  rollout_weight=1.0)  # fmt: skip
     with pytest.raises(ValueError, match="--train-pushes"):
         train_dynamics(config)
+
+
+def test_init_starts_from_a_checkpoint_of_the_same_architecture(
+    data: Path, dynamics_run: Path, tmp_path: Path
+) -> None:
+    best = str(dynamics_run / "best")
+    config = DynamicsTrainConfig(data=str(data), out=str(tmp_path / "tuned"), epochs=1,
+                                 batch_size=32, lr=1e-12, init=best)  # fmt: skip
+    train_dynamics(config)
+    start = load_file(str(dynamics_run / "best.safetensors"))
+    tuned = load_file(str(tmp_path / "tuned" / "last.safetensors"))
+    key = "position_head.layers.0.weight"
+    torch.testing.assert_close(tuned[f"model.{key}"], start[key], atol=1e-6, rtol=0.0)
+    other = DynamicsTrainConfig(data=str(data), out=str(tmp_path / "other"), epochs=1,
+                                contact_features=True, init=best)  # fmt: skip
+    with pytest.raises(ValueError, match="architecture"):
+        train_dynamics(other)
