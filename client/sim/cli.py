@@ -18,10 +18,19 @@ def _counts(text: str) -> tuple[int, ...]:
     return values
 
 
+def _gap_range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected LO,HI in metres, got {text!r}") from exc
+    return lo, hi
+
+
 def _run_generate(args: argparse.Namespace) -> int:
     from sqpd.client.sim.camera import CloudConfig, official_camera
     from sqpd.client.sim.episode import SceneConfig
     from sqpd.client.sim.generate import GenerateConfig, generate
+    from sqpd.client.sim.task import PlacementConfig
 
     if args.points < 1:
         raise ValueError(f"--points must be >= 1, got {args.points}")
@@ -31,8 +40,10 @@ def _run_generate(args: argparse.Namespace) -> int:
         )
     if args.depth_noise < 0 or not 0 <= args.dropout < 1:
         raise ValueError("--depth-noise must be >= 0 and --dropout in [0, 1)")
+    placement = PlacementConfig(contact_gap=args.contact_gap if args.packed else None)
     scene = SceneConfig(
         n_objects=1,
+        placement=placement,
         cloud=CloudConfig(
             n_points=args.points, depth_noise_std=args.depth_noise, dropout=args.dropout
         ),
@@ -118,6 +129,19 @@ def add_data_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         choices=("mujoco", "pybullet"),
         default="mujoco",
         help="physics engine (pybullet: the second-engine test data; needs the 'bullet' extra)",
+    )
+    gen.add_argument(
+        "--packed",
+        action="store_true",
+        help="place the objects in contact (each against one placed before, at a gap drawn "
+        "from --contact-gap) instead of at least 5 mm apart",
+    )
+    gen.add_argument(
+        "--contact-gap",
+        type=_gap_range,
+        default=(0.0, 0.002),
+        metavar="LO,HI",
+        help="gap range of --packed placements, metres (default 0,0.002)",
     )
     gen.add_argument(
         "--seed", type=int, default=0, help="dataset seed (each scene derives its own)"

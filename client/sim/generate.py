@@ -117,6 +117,8 @@ class GenerateConfig:
         for k, default in (("sizes", "thesis"), ("train_pushes", 1), ("engine", "mujoco")):
             if d[k] == default:
                 d.pop(k)
+        if d["scene"]["placement"]["contact_gap"] is None:  # not packed
+            d["scene"]["placement"].pop("contact_gap")
         d["format"], d["version"] = fmt.FORMAT_NAME, fmt.FORMAT_VERSION
         return d
 

@@ -200,17 +200,18 @@ def _cylinder_surface(
 
 
 def footprint_polygon(
-    spec: ObjectSpec, xy: NDArray[np.float64], yaw: float, margin: float = 0.0
+    spec: ObjectSpec, xy: NDArray[np.float64], yaw: float, margin: float = 0.0, sides: int = 24
 ) -> NDArray[np.float64]:
     """Convex polygon (K, 2) around the object's footprint at (xy, yaw), grown by ``margin`` (m).
 
-    A cylinder's circle is replaced by the circumscribed 24-gon (conservative for overlap tests).
+    A cylinder's circle is replaced by the circumscribed ``sides``-gon (conservative for overlap
+    tests; 24 sides add at most 0.9 % of the radius).
     """
     if spec.kind == "box":
         hx, hy = spec.dims[0] / 2.0 + margin, spec.dims[1] / 2.0 + margin
         local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
     else:
-        k = 24
+        k = sides
         rad = (spec.dims[0] + margin) / np.cos(np.pi / k)
         ang = np.arange(k) * 2.0 * np.pi / k
         local = rad * np.stack([np.cos(ang), np.sin(ang)], axis=1)

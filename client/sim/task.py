@@ -33,12 +33,23 @@ class PlacementConfig:
 
     Centres are uniform in a square of side ``square`` (m) around the workspace centre, with
     footprints at least ``gap`` (m) apart and ``border`` (m) inside the workspace.
+
+    ``contact_gap`` = (lo, hi) makes the placement *packed* instead: every object after the first
+    is put against an object already placed, at a gap drawn uniformly in [lo, hi] (m), and
+    stays at least lo from the others (:func:`sample_packed_placement`); ``gap`` is then unused.
     """
 
     square: float = 0.24
     gap: float = 0.005
     border: float = 0.01
     tries: int = 200
+    contact_gap: tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if self.contact_gap is not None:
+            lo, hi = self.contact_gap
+            if not 0.0 <= lo <= hi:
+                raise ValueError(f"contact gap must be 0 <= lo <= hi (m), got {self.contact_gap}")
 
 
 @dataclass(frozen=True)
@@ -82,6 +93,8 @@ def sample_placement(
     Raises:
         RuntimeError: when no placement is found (objects too large for the square).
     """
+    if cfg.contact_gap is not None:
+        return sample_packed_placement(objects, rng, cfg)
     lo, hi = np.array(WORKSPACE_MIN[:2]), np.array(WORKSPACE_MAX[:2])
     centre = np.array(WORKSPACE_CENTRE)
     for _ in range(50):
@@ -105,6 +118,79 @@ def sample_placement(
             pos = np.column_stack([np.array(xys).reshape(-1, 2), z])
             return pos, np.array(yaws)
     raise RuntimeError("could not place the objects without overlap")
+
+
+#: Sides of a cylinder's footprint polygon in packed placements: the circumscribed 96-gon lies at
+#: most 0.05 % of the radius (0.02 mm) outside the circle, so the drawn gaps are the true ones.
+PACKED_SIDES = 96
+
+
+def _inside(poly: NDArray[np.float64], border: float) -> bool:
+    lo, hi = np.array(WORKSPACE_MIN[:2]) + border, np.array(WORKSPACE_MAX[:2]) - border
+    return bool(np.all(poly >= lo) and np.all(poly <= hi))
+
+
+def _contact_distance(
+    anchor: NDArray[np.float64], spec: ObjectSpec, start: NDArray[np.float64],
+    direction: NDArray[np.float64], yaw: float, margin: float, reach: float,
+) -> float:  # fmt: skip
+    """How far from ``start`` along ``direction`` the footprint of ``spec`` (grown by
+    ``margin``) just clears the polygon ``anchor``: bisection, 0.1 µm. The set of distances that
+    overlap is an interval holding 0 (a ray through a convex Minkowski difference)."""
+    inner, outer = 0.0, reach
+    while outer - inner > 1e-7:
+        mid = 0.5 * (inner + outer)
+        poly = footprint_polygon(spec, start + mid * direction, yaw, margin, PACKED_SIDES)
+        inner, outer = (mid, outer) if polygons_overlap(anchor, poly) else (inner, mid)
+    return outer
+
+
+def sample_packed_placement(
+    objects: list[ObjectSpec], rng: np.random.Generator, cfg: PlacementConfig
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Upright poses of objects in contact (``cfg.contact_gap`` = (lo, hi), m).
+
+    The first centre is uniform in the square, as :func:`sample_placement`; each next object
+    gets a uniform yaw and a gap g uniform in [lo, hi], and is slid in from a uniform direction
+    towards a uniformly chosen placed object until its footprint is g from that object's; it is
+    kept when it stays lo from every other object, inside the workspace and with its centre in
+    the square. Returns and raises as :func:`sample_placement`.
+    """
+    assert cfg.contact_gap is not None
+    lo, hi = cfg.contact_gap
+    centre, half = np.array(WORKSPACE_CENTRE), cfg.square / 2.0
+    reach = sum(np.hypot(s.dims[0], s.dims[1]) for s in objects) + 2.0 * hi + 0.01
+    for _ in range(50):
+        xys, yaws = [centre + rng.uniform(-half, half, size=2)], [float(rng.uniform(0, 2 * np.pi))]
+        if not _inside(footprint_polygon(objects[0], xys[0], yaws[0], 0.0, PACKED_SIDES),
+                       cfg.border):  # fmt: skip
+            continue
+        for spec in objects[1:]:
+            for _ in range(cfg.tries):
+                j = int(rng.integers(len(xys)))
+                angle, yaw = rng.uniform(0.0, 2.0 * np.pi, size=2)
+                gap = float(rng.uniform(lo, hi))
+                u = np.array([np.cos(angle), np.sin(angle)])
+                anchor = footprint_polygon(objects[j], xys[j], yaws[j], gap / 2.0, PACKED_SIDES)
+                d = _contact_distance(anchor, spec, xys[j], u, float(yaw), gap / 2.0, reach)
+                xy = xys[j] + d * u
+                poly = footprint_polygon(spec, xy, float(yaw), lo / 2.0, PACKED_SIDES)
+                others = (
+                    footprint_polygon(objects[k], xys[k], yaws[k], lo / 2.0, PACKED_SIDES)
+                    for k in range(len(xys))
+                    if k != j
+                )
+                if (np.all(np.abs(xy - centre) <= half) and _inside(poly, cfg.border)
+                        and not any(polygons_overlap(poly, q) for q in others)):  # fmt: skip
+                    xys.append(xy)
+                    yaws.append(float(yaw))
+                    break
+            else:
+                break
+        if len(xys) == len(objects):
+            z = np.array([TABLE_TOP + s.height / 2.0 for s in objects])
+            return np.column_stack([np.array(xys), z]), np.array(yaws)
+    raise RuntimeError("could not place the objects in contact")
 
 
 def yaw_quaternion(yaw: NDArray[np.float64]) -> NDArray[np.float64]:
