@@ -58,8 +58,8 @@ class SyncOperations:
                 direction (3,) in the table plane; it travels 0.10 m;
             table_z: table-top height, metres (the service's default when None);
             repulsion: repulse the prediction (the service's default, on, when None).
-            segmentation: R path: "euclidean", "learned" or "refined" (the service's
-                default when None).
+            segmentation: R path: "euclidean", "learned", "refined" or "contact" (the
+                service's default when None).
             tolerance: deepest penetration repulsion may leave, metres, in [0.0002, 0.01]
                 (the service's setting when None).
         """

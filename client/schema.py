@@ -284,15 +284,16 @@ TableZ = Annotated[
 ]
 
 #: Segmenters of the R path (:mod:`sqpd.models.segmenters` implements them under these names).
-SEGMENTERS = ("euclidean", "learned", "refined")
-SegmenterName = Literal["euclidean", "learned", "refined"]
+SEGMENTERS = ("euclidean", "learned", "refined", "contact")
+SegmenterName = Literal["euclidean", "learned", "refined", "contact"]
 Segmentation = Annotated[
     SegmenterName | None,
     Field(
         default=None,
         description="R path only: how the point cloud is split into objects. 'euclidean': "
         "clustering of the cloud's radius graph; 'learned': the segmentation network's "
-        "arg-max; 'refined': the clusters, split by the network where objects touch. Null: "
+        "arg-max; 'refined': the clusters, split by the network where objects touch; "
+        "'contact': the clusters, split into upright objects by their top faces. Null: "
         "the service's default (setting SQPD_SEGMENTER). Ignored for objects.",
     ),
 ]

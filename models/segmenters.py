@@ -16,6 +16,8 @@ point count), −1 for points it leaves out (padding, or fragments too small to 
   takes the label most of its neighbours carry. Pieces too small to be an object join the
   neighbour they share the most links with.
 * :class:`LabelSegmenter` ("ground-truth"): given labels (the dataset's), for Table 4.3.
+* :class:`~sqpd.models.contact.ContactSegmenter` ("contact"): the Euclidean clusters split
+  into upright objects by their top faces, for objects that touch (after a push).
 """
 
 from __future__ import annotations
@@ -286,6 +288,10 @@ def make_segmenter(name: str, network: SegmentationNetwork | None) -> Segmenter:
     """The segmenter called ``name`` (one of :data:`SEGMENTERS`)."""
     if name == "euclidean":
         return EuclideanSegmenter()
+    if name == "contact":
+        from sqpd.models.contact import ContactSegmenter  # it builds on this module
+
+        return ContactSegmenter()
     if name not in SEGMENTERS:
         raise ValueError(f"segmenter must be one of {SEGMENTERS}, got {name!r}")
     if network is None:

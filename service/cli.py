@@ -37,7 +37,7 @@ log = logging.getLogger("sqpd.service.cli")  # also when run as __main__
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
 LOG_FORMATS = ("plain", "json")
 #: The segmenters a request may name (``sqpd.client.schema.SegmenterName``).
-SEGMENTERS = ("euclidean", "learned", "refined")
+SEGMENTERS = ("euclidean", "learned", "refined", "contact")
 
 
 class StartError(Exception):

@@ -12,12 +12,16 @@ from typing import TYPE_CHECKING
 from sqpd.models import BUNDLED_WEIGHTS
 
 if TYPE_CHECKING:
+    from sqpd.models.nets.recognition import RecognitionNetwork
+    from sqpd.models.nets.segmentation import SegmentationNetwork
     from sqpd.models.repulsion import RepulsionConfig
 
 #: The models bundled with the package (``models/weights``), found without importing torch.
 
 #: The sections of ``sqpd eval``, in the order they run.
-EVAL_SECTIONS = ("gt", "many", "fresh", "bullet", "ablation", "r", "steps", "figures")
+EVAL_SECTIONS = (
+    "gt", "many", "fresh", "bullet", "ablation", "r", "segmentation", "steps", "figures",
+)  # fmt: skip
 #: GT-path sections: section → (report key, the argument naming its dataset).
 GT_SECTIONS = {
     "gt": ("gt", "data"),
@@ -82,7 +86,7 @@ def _run_eval(args: argparse.Namespace) -> int:
                      ablation["json"], ablation["notes"])],
         )  # fmt: skip
         print(ablation["markdown"])
-    if {"r", "steps", "figures"} & set(sections):
+    if {"r", "segmentation", "steps", "figures"} & set(sections):
         _run_eval_models(args, sections, models, dynamics, repulsion, command, out)
     print(f"wrote {out}")
     return 0
@@ -118,6 +122,8 @@ def _run_eval_models(
         )
         write_sections(out, [section("r_path", command, r["markdown"], r["json"], notes)])
         print(r["markdown"])
+    if "segmentation" in sections:
+        _run_eval_segmentation(args, recognition, segmentation, command, out)
     if "steps" in sections:
         from sqpd.models.evaluation.multistep import evaluate_multistep
 
@@ -151,6 +157,40 @@ def _run_eval_models(
             print(f"wrote {figure.path}")
 
 
+def _run_eval_segmentation(
+    args: argparse.Namespace,
+    recognition: RecognitionNetwork,
+    segmentation: SegmentationNetwork,
+    command: str,
+    out: Path,
+) -> None:
+    from sqpd.models.evaluation.report import section, write_sections
+    from sqpd.models.evaluation.segmentation import evaluate_segmentation
+
+    datasets = [
+        ("Fresh sizes, test split, before the push (placed 5 mm apart)", args.fresh_data,
+         "test", "before"),
+        ("Fresh sizes, test split, after the push", args.fresh_data, "test", "after"),
+        ("Packed placements (gaps 0-2 mm), test split, before the push", args.packed_data,
+         "test", "before"),
+    ]  # fmt: skip
+    names = tuple(s.strip() for s in args.segmentation_segmenters.split(",") if s.strip())
+    result = evaluate_segmentation(datasets, recognition, segmentation, names, args.r_limit)
+    notes = (
+        "Each cloud (2048 points, table removed) segmented, each segment recognised; a true "
+        "object is one with at least 50 points in the cloud (hidden objects are left out). "
+        "Too few: fewer segments than objects (objects merged). Centre error: horizontal, "
+        "over the row's objects, an object matched to no segment counting as infinite. "
+        f"ms / cloud: segmentation only, on {args.threads or 'default'} thread(s), the whole "
+        "dataset's mean. Packed data: `sqpd data generate data/packed --packed --sizes fresh "
+        "--objects 2,3,4,5,6 --train 0 --val 300 --test 600 --seed 3`."
+    )
+    write_sections(
+        out, [section("segmentation", command, result["markdown"], result["json"], notes)]
+    )
+    print(result["markdown"])
+
+
 def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``eval`` to the ``sqpd`` sub-commands."""
     ev = sub.add_parser("eval", help="evaluate the models on the test split (thesis tables)")
@@ -170,6 +210,16 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         help="dataset simulated by PyBullet for the 'bullet' section (sqpd data generate "
         "data/bullet --engine pybullet --sizes fresh --train 0 --val 0 --test 1200 "
         "--objects 1,2,3,4,5,6 --seed 2)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--packed-data", default="data/packed",
+        help="dataset of packed placements (objects in contact) for the 'segmentation' section "
+        "(sqpd data generate data/packed --packed --sizes fresh --objects 2,3,4,5,6 --train 0 "
+        "--val 300 --test 600 --seed 3)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--segmentation-segmenters", default="ground-truth,euclidean,refined,contact",
+        help="segmenters of the 'segmentation' section (its clouds: --r-limit per dataset)",
     )  # fmt: skip
     ev.add_argument(
         "--thesis-dynamics", default=None,
@@ -207,8 +257,8 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     ev.add_argument(
         "--sections", default=",".join(EVAL_SECTIONS),
         help="comma list of gt (thesis test split), many (5 and 6 objects), fresh (fresh "
-        "sizes), bullet (PyBullet), ablation, r (R path), steps (multi-step), figures "
-        "(Figures 4.6 and 4.7)",
+        "sizes), bullet (PyBullet), ablation, r (R path), segmentation (touching objects), "
+        "steps (multi-step), figures (Figures 4.6 and 4.7)",
     )  # fmt: skip
     ev.add_argument(
         "--figures", default=None, metavar="DIR",

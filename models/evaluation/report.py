@@ -24,6 +24,7 @@ SECTIONS = {
     "gt_bullet": "GT path on scenes simulated by PyBullet, the second engine (Table 4.1 layout)",
     "ablation": "Dynamics ablation (validation split of fresh sizes)",
     "r_path": "R path by segmenter (Tables 4.2 and 4.3 layout)",
+    "segmentation": "Segmentation of touching objects (after the push, packed placements)",
     "multistep": "Multi-step prediction (thesis §5.2.2)",
     "figures": "Figures (Figures 4.6 and 4.7 layout)",
 }
