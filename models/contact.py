@@ -21,8 +21,14 @@ cluster:
    points still without a face take their neighbours' vote, or keep their cluster when it has no
    face at all. Pieces below ``min_points`` join the neighbour they share the most links with.
 
-Clouds in the world frame, metres, z up, table removed. Tuned on 150 after-push and 150 packed
-validation clouds (``models/EVALUATION.md``).
+Clouds in the world frame, metres, z up, table removed. Tuned on the first 150 validation
+clouds of each of: fresh sizes after the push / packed placements / fresh sizes before the push,
+where the object count was wrong in (%): Euclidean clustering 28.7 / 86.0 / 12.0; cutting the
+radius graph at concave creases (LCCP's convexity test on the edges, normals as in step 1)
+27.3 / 81.3 / 6.7; model-based splitting of the Euclidean clusters alone (step 3 on all their
+points) 18.7 / 66.7 / 10.7; top faces (steps 1, 2 and 5) 5.3 / 10.7 / 4.0; with step 4
+2.7 / 8.0 / 2.0; with steps 3 and 4 (this segmenter) 2.7 / 6.7 / 2.7. The test splits' table is
+in ``models/EVALUATION.md``.
 """
 
 from __future__ import annotations

@@ -28,6 +28,7 @@ from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
 from sqpd.models.penetration import PenetrationReport
 from sqpd.models.poses import yaw_from_quaternion
+from sqpd.models.prior import PRIOR_REACH
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.scene import SceneBatch, SceneObjects
 from sqpd.models.segmenters import LearnedSegmenter, Segmenter, SubsampledSegmenter, renumber
@@ -388,20 +389,58 @@ class RPipeline:
         chosen = SubsampledSegmenter(segmenter or self.segmenter, self.segmentation_points)
         labels = renumber(chosen(clouds, mask).cpu(), self.min_points)
         labels = labels.masked_fill(~mask.cpu(), -1)
+        return self.objects_from_labels(clouds.detach().to("cpu", torch.float32), labels, table)
+
+    def objects_from_labels(
+        self, clouds: Tensor, labels: Tensor, table: Tensor
+    ) -> tuple[SceneBatch, Tensor]:
+        """Slot k of scene b recognised from the points labelled k ((B, P) labels 0 … S_b−1
+        per scene, −1 none); returns the scene and the (B, S) point counts."""
         per_scene = (labels.max(-1).values + 1).tolist()
-        cpu_clouds = clouds.detach().to("cpu", torch.float32)
         generator = torch.Generator().manual_seed(self.seed)
         samples: list[Tensor] = []
-        counts = torch.zeros(b, max([1, *per_scene]), dtype=torch.long)
+        counts = torch.zeros(len(per_scene), max([1, *per_scene]), dtype=torch.long)
         for scene, k in enumerate(per_scene):
             for slot in range(k):
-                points = cpu_clouds[scene][labels[scene] == slot]
+                points = clouds[scene][labels[scene] == slot]
                 n = len(points)
                 order = torch.randperm(n, generator=generator)
                 samples.append(points[order[torch.arange(self.recognition_points) % n]])
                 counts[scene, slot] = n
         objects = self._recognise(samples, per_scene, table)
         return SceneBatch.from_list(objects, max_objects=counts.shape[1]), counts
+
+    def recognize_with_prior(
+        self,
+        clouds: Tensor,
+        table_z: Tensor | float,
+        prior: SceneBatch,
+        mask: Tensor | None = None,
+        reach: float = PRIOR_REACH,
+    ) -> tuple[SceneBatch, Tensor]:
+        """Recognise B scene clouds with a prior: the objects predicted for them (e.g. the
+        last push's answer), whose identities the result keeps.
+
+        Each point goes to the prior object whose surface is nearest, within ``reach``
+        (:func:`~sqpd.models.prior.claim`); the points no prior object claims are segmented
+        (the pipeline's segmenter), each segment a new object. The claims are then refined on
+        the cloud's radius graph (:func:`~sqpd.models.prior.tidy`: each object keeps its
+        largest connected piece, stray pieces join their neighbours) and each object is
+        recognised from its points (the prior's shapes and poses are not copied). Objects with
+        fewer than ``min_points`` points are dropped.
+
+        Args:
+            clouds, table_z, mask: as :meth:`recognize_with_counts`.
+            prior: B scenes of the objects expected, world frame (any slots, padding masked).
+
+        Returns:
+            The recognised scene (as :meth:`recognize`: upright, on the table; slots in the
+            prior's order, new objects after them) and (B, S) long identities: the prior slot
+            each recognised object continues, −1 for a new object or padding.
+        """
+        from sqpd.models.prior import recognize_with_prior
+
+        return recognize_with_prior(self, clouds, table_z, prior, mask, reach)
 
     def _recognise(
         self, samples: list[Tensor], per_scene: list[int], table: Tensor

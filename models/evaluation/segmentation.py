@@ -213,7 +213,16 @@ def _select(data: SegmentationClouds, part: slice) -> SegmentationClouds:
 
 
 def _rows(tables: list[MetricTable], methods: list[str]) -> list[dict[str, Any]]:
+    """The tables' JSON rows; an infinite centre error (more than half of the row's objects
+    unmatched) is written as null, as an undefined one."""
     import json
 
-    rows: list[dict[str, Any]] = json.loads(to_json(tables, methods))["rows"]
+    finite = [
+        replace(t, rows=tuple(
+            replace(r, values={k: v if math.isfinite(v) else math.nan for k, v in r.values.items()})
+            for r in t.rows
+        ))
+        for t in tables
+    ]  # fmt: skip
+    rows: list[dict[str, Any]] = json.loads(to_json(finite, methods))["rows"]
     return rows
