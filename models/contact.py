@@ -40,14 +40,11 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from sqpd.models.footprints import footprint_cost, split_footprints
-from sqpd.models.segmenters import (
-    _check,
-    _components,
-    _fill_by_vote,
-    _merge_small,
-    neighbour_graph,
-    renumber,
-)
+from sqpd.models.point_graph import check_clouds as _check
+from sqpd.models.point_graph import components as _components
+from sqpd.models.point_graph import fill_by_vote as _fill_by_vote
+from sqpd.models.point_graph import merge_small as _merge_small
+from sqpd.models.point_graph import neighbour_graph, renumber
 
 #: The official camera's position, world frame, metres (``sqpd.client.sim.camera``, which needs
 #: MuJoCo): where the clouds are seen from, for the occlusion test.

@@ -6,24 +6,30 @@ Used by :meth:`sqpd.models.pipeline.RPipeline.recognize_with_prior`. World frame
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from sqpd.models.geometry import normalized_distance
+from sqpd.models.point_graph import fill_by_vote, main_piece_only, neighbour_graph
 from sqpd.models.poses import inverse_transform_points, quaternion_to_matrix
 from sqpd.models.scene import SceneBatch
-from sqpd.models.segmenters import (
-    SubsampledSegmenter,
-    _fill_by_vote,
-    _main_piece_only,
-    neighbour_graph,
-)
+from sqpd.models.segmenters import Segmenter, SubsampledSegmenter
 
-if TYPE_CHECKING:
-    from sqpd.models.pipeline import RPipeline
+
+class Recogniser(Protocol):
+    """What :func:`recognize_with_prior` needs of :class:`sqpd.models.pipeline.RPipeline`."""
+
+    segmenter: Segmenter
+    segmentation_points: int
+    min_points: int
+
+    def objects_from_labels(
+        self, clouds: Tensor, labels: Tensor, table: Tensor
+    ) -> tuple[SceneBatch, Tensor]: ...
+
 
 #: A point farther than this (m) from every prior object's surface is claimed by none: the
 #: prediction's error is about 1 cm, the objects' size 2–19 cm.
@@ -82,13 +88,13 @@ def tidy(clouds: Tensor, labels: Tensor, mask: Tensor, radius_factor: float = 2.
         points = clouds[b][real].numpy()
         rows, cols = neighbour_graph(points, radius_factor)
         keys = labels[b][real].numpy().astype(np.int64)
-        keys = _fill_by_vote(_main_piece_only(keys, rows, cols), rows, cols)
+        keys = fill_by_vote(main_piece_only(keys, rows, cols), rows, cols)
         out[b, real] = torch.from_numpy(keys)
     return out
 
 
 def recognize_with_prior(
-    pipeline: RPipeline,
+    pipeline: Recogniser,
     clouds: Tensor,
     table_z: Tensor | float,
     prior: SceneBatch,
