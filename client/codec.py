@@ -216,10 +216,11 @@ def _decode_array(node: Mapping[str, Any], where: tuple[str | int, ...], limits:
     if (
         not isinstance(shape, list)
         or len(shape) > limits.max_ndim
-        or not all(type(d) is int and d >= 0 for d in shape)
+        or not all(type(d) is int and 0 <= d <= limits.max_length for d in shape)
     ):
         raise CodecError(
-            f"binary array shape must be a list of at most {limits.max_ndim} non-negative integers",
+            f"binary array shape must be a list of at most {limits.max_ndim} integers, each in "
+            f"[0, {limits.max_length}]",
             field,
             "array_shape",
         )
@@ -239,7 +240,12 @@ def _decode_array(node: Mapping[str, Any], where: tuple[str | int, ...], limits:
             field,
             "array_byte_count",
         )
-    array = np.frombuffer(bytes(data), dtype=dtype).reshape(shape)
+    try:
+        array = np.frombuffer(bytes(data), dtype=dtype).reshape(shape)
+    except ValueError as exc:  # numpy's own dimension limits (e.g. a huge zero-size shape)
+        raise CodecError(
+            f"binary array shape {shape} is not allowed: {exc}", field, "array_shape"
+        ) from None
     if dtype.byteorder == "<" and np.little_endian is False:  # pragma: no cover - big-endian
         array = array.astype(dtype.newbyteorder("="))
     return array

@@ -10,7 +10,9 @@ mirrored from the model core so that this module needs no torch):
 
 - superquadric half-lengths ``size`` in [:data:`SIZE_MIN`, :data:`SIZE_MAX`] metres, and at most
   :data:`MAX_TOTAL_VOLUME` m³ of bounding boxes per scene (bounds the voxel work);
-- coordinates within ±:data:`COORDINATE_MAX` metres;
+- coordinates within ±:data:`COORDINATE_MAX` metres in answers; a request's positions, points,
+  push start and ``table_z`` within the workspace, ±:data:`WORKSPACE_MAX` metres (so that a
+  prediction, a rollout included, always stays a valid answer);
 - superquadric exponents in [:data:`EXPONENT_MIN`, :data:`EXPONENT_MAX`];
 - at most :data:`MAX_OBJECTS` objects per scene, :data:`MAX_POINTS` points per cloud and
   :data:`MAX_PUSHES` pushes per rollout;
@@ -30,6 +32,7 @@ number arrays in both encodings.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -41,12 +44,13 @@ from pydantic import (
     Field,
     PlainSerializer,
     PlainValidator,
+    ValidationError,
     ValidationInfo,
     WithJsonSchema,
     field_validator,
     model_validator,
 )
-from pydantic_core import PydanticCustomError
+from pydantic_core import InitErrorDetails, PydanticCustomError
 
 API_VERSION = "v1"
 #: Smallest superquadric exponent e1, e2 the models accept (the one definition; sqpd.models
@@ -62,8 +66,13 @@ SIZE_MIN = 1e-3
 #: Largest sum over a scene's objects of their bounding-box volumes 8·a1·a2·a3, m³ (50 litres;
 #: 16 of the largest training boxes make 46): it bounds the voxels one request costs.
 MAX_TOTAL_VOLUME = 0.05
-#: Largest absolute coordinate, metres (1 km): well inside float32, far beyond any workspace.
+#: Largest absolute coordinate of an answer, metres (1 km): well inside float32, far beyond any
+#: workspace.
 COORDINATE_MAX = 1e3
+#: Largest absolute coordinate of a request's positions, points, push start and table height,
+#: metres: a tabletop scene lies well within it, and a rollout of :data:`MAX_PUSHES` pushes plus
+#: repulsion cannot carry a prediction from it to :data:`COORDINATE_MAX`.
+WORKSPACE_MAX = 100.0
 #: Most objects in one scene.
 MAX_OBJECTS = 16
 #: Most points in one point cloud.
@@ -86,6 +95,15 @@ def _plain_sequence(value: Any) -> Any:
 
 
 Finite = Annotated[float, Field(ge=-COORDINATE_MAX, le=COORDINATE_MAX, allow_inf_nan=False)]
+WorkspaceMetres = Annotated[
+    float,
+    Field(
+        ge=-WORKSPACE_MAX,
+        le=WORKSPACE_MAX,
+        allow_inf_nan=False,
+        description=f"metres, within ±{WORKSPACE_MAX:g}",
+    ),
+]
 Metres = Annotated[
     float,
     Field(ge=-COORDINATE_MAX, le=COORDINATE_MAX, allow_inf_nan=False, description="metres"),
@@ -96,6 +114,9 @@ HalfLength = Annotated[
 ]
 Exponent = Annotated[float, Field(ge=EXPONENT_MIN, le=EXPONENT_MAX, allow_inf_nan=False)]
 Vector3 = Annotated[tuple[Finite, Finite, Finite], BeforeValidator(_plain_sequence)]
+WorkspaceVector3 = Annotated[
+    tuple[WorkspaceMetres, WorkspaceMetres, WorkspaceMetres], BeforeValidator(_plain_sequence)
+]
 Quaternion = Annotated[tuple[Finite, Finite, Finite, Finite], BeforeValidator(_plain_sequence)]
 Size3 = Annotated[tuple[HalfLength, HalfLength, HalfLength], BeforeValidator(_plain_sequence)]
 Exponents2 = Annotated[tuple[Exponent, Exponent], BeforeValidator(_plain_sequence)]
@@ -141,6 +162,12 @@ def _validate_points(value: Any, info: ValidationInfo) -> NDArray[np.float32]:
                  "points must hold at most {cap} points, got {count}")  # fmt: skip
     if not bool(np.isfinite(array).all()):
         raise PydanticCustomError("finite_number", "points must be finite (no NaN or inf)")
+    if float(np.abs(array).max()) > WORKSPACE_MAX:
+        raise PydanticCustomError(
+            "points_out_of_workspace",
+            "points must lie within ±{cap} m of the origin in every coordinate",
+            {"cap": WORKSPACE_MAX},
+        )
     return array
 
 
@@ -232,7 +259,9 @@ class Push(WireModel):
     """A straight push: the pusher starts at ``start`` and travels ``PUSH_DISTANCE`` (0.10 m)
     along ``direction``."""
 
-    start: Vector3 = Field(description="pusher start position x, y, z, metres")
+    start: WorkspaceVector3 = Field(
+        description=f"pusher start position x, y, z, metres, each within ±{WORKSPACE_MAX:g}"
+    )
     direction: Vector3 = Field(
         description="push direction dx, dy, dz in the table plane (|dz| at most 1 % of its "
         "length); any non-zero length; normalised on validation with dz set to 0. The push "
@@ -258,18 +287,47 @@ class Push(WireModel):
         return (dx / planar, dy / planar, 0.0)
 
 
+def _workspace_errors(value: list[SceneObject]) -> list[InitErrorDetails]:
+    """An error for every object position coordinate outside ±WORKSPACE_MAX (located at
+    ``<index>.pose.position.<axis>`` under the field)."""
+    return [
+        InitErrorDetails(
+            type=PydanticCustomError(
+                "position_out_of_workspace",
+                "a request's object positions must lie within ±{cap} m",
+                {"cap": WORKSPACE_MAX},
+            ),
+            loc=(i, "pose", "position", axis),
+            input=c,
+        )
+        for i, o in enumerate(value)
+        for axis, c in enumerate(o.pose.position)
+        if abs(c) > WORKSPACE_MAX
+    ]
+
+
+def check_total_volume(sizes: Sequence[tuple[float, float, float]]) -> None:
+    """Raise ``objects_too_large`` when the bounding boxes 8·a1·a2·a3 of ``sizes`` (half-lengths,
+    metres) add up to more than :data:`MAX_TOTAL_VOLUME` m³ (the service checks recognised
+    objects with it too)."""
+    total = sum(8 * math.prod(size) for size in sizes)
+    if total > MAX_TOTAL_VOLUME:
+        raise PydanticCustomError(
+            "objects_too_large",
+            f"the objects' bounding boxes add up to {total:.4f} m³, more than "
+            f"{MAX_TOTAL_VOLUME} m³",
+        )
+
+
 def _check_objects(value: list[SceneObject] | None, info: ValidationInfo) -> None:
     if value is None:
         return
     _check_count(len(value), info, "max_objects", MAX_OBJECTS, "too_many_objects",
                  "at most {cap} objects per scene, got {count}")  # fmt: skip
-    total = sum(8 * math.prod(o.shape.size) for o in value)
-    if total > MAX_TOTAL_VOLUME:
-        raise PydanticCustomError(
-            "objects_too_large",
-            "the objects' bounding boxes add up to {total:.4f} m³, more than {cap} m³",
-            {"total": total, "cap": MAX_TOTAL_VOLUME},
-        )
+    errors = _workspace_errors(value)
+    if errors:
+        raise ValidationError.from_exception_data("objects", errors)
+    check_total_volume([o.shape.size for o in value])
 
 
 Objects = Annotated[list[SceneObject], Field(min_length=1, max_length=MAX_OBJECTS)]
@@ -277,9 +335,11 @@ TableZ = Annotated[
     float | None,
     Field(
         default=None,
+        ge=-WORKSPACE_MAX,
+        le=WORKSPACE_MAX,
         allow_inf_nan=False,
-        description="height of the table top in the request's frame, metres; the service's "
-        "default (settings) when omitted",
+        description="height of the table top in the request's frame, metres, within "
+        f"±{WORKSPACE_MAX:g}; the service's default (settings) when omitted",
     ),
 ]
 

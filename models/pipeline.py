@@ -377,6 +377,24 @@ class RPipeline:
             (B, S) long, the points segmented to each kept object (0 for padding). Objects are
             upright (yaw only) and rest on the table (see the class docstring).
         """
+        labels = self.segment(clouds, mask, segmenter)
+        return self.recognize_segments(clouds, labels, table_z)
+
+    def segment(
+        self, clouds: Tensor, mask: Tensor | None = None, segmenter: Segmenter | None = None
+    ) -> Tensor:
+        """The first half of :meth:`recognize_with_counts`: each point's object.
+
+        Args:
+            clouds: (B, P, 3) scene points, world frame, metres.
+            mask: optional (B, P) bool, True for real points.
+            segmenter: this call's segmenter instead of the pipeline's.
+
+        Returns:
+            (B, P) long CPU labels: 0..k-1 for the k kept segments of a scene (those with at
+            least ``min_points`` points, by decreasing size), -1 for dropped points and padding.
+            ``labels.max(-1).values + 1`` is each scene's object count.
+        """
         if clouds.ndim != 3 or clouds.shape[-1] != 3:
             raise ValueError(f"clouds must have shape (B, P, 3), got {tuple(clouds.shape)}")
         b, p = clouds.shape[:2]
@@ -384,11 +402,20 @@ class RPipeline:
             mask = torch.ones(b, p, dtype=torch.bool, device=clouds.device)
         elif mask.shape != (b, p) or mask.dtype != torch.bool:
             raise ValueError(f"mask must be a bool tensor of shape ({b}, {p})")
-        table = torch.as_tensor(table_z, dtype=torch.float64).cpu().reshape(-1).expand(b)
         chosen = SubsampledSegmenter(segmenter or self.segmenter, self.segmentation_points)
         labels = renumber(chosen(clouds, mask).cpu(), self.min_points)
-        labels = labels.masked_fill(~mask.cpu(), -1)
-        per_scene = (labels.max(-1).values + 1).tolist()
+        return labels.masked_fill(~mask.cpu(), -1)
+
+    def recognize_segments(
+        self, clouds: Tensor, labels: Tensor, table_z: Tensor | float
+    ) -> tuple[SceneBatch, Tensor]:
+        """The second half of :meth:`recognize_with_counts`: one superquadric per segment of
+        :meth:`segment`'s ``labels`` ((B, P) long), for (B, P, 3) ``clouds`` (metres) on tables
+        at ``table_z`` ((B,) or one height, metres). Returns what
+        :meth:`recognize_with_counts` returns."""
+        b = clouds.shape[0]
+        table = torch.as_tensor(table_z, dtype=torch.float64).cpu().reshape(-1).expand(b)
+        per_scene = (labels.max(-1).values + 1).clamp(min=0).tolist()
         cpu_clouds = clouds.detach().to("cpu", torch.float32)
         generator = torch.Generator().manual_seed(self.seed)
         samples: list[Tensor] = []

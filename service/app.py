@@ -16,7 +16,6 @@ within ``request_timeout_s`` of its arrival (the engine's deadline) gets 504 ``t
 from __future__ import annotations
 
 import asyncio
-import hmac
 import logging
 import time
 from collections.abc import AsyncIterator, Callable
@@ -47,6 +46,7 @@ from sqpd.client.schema import (
     ModelsResponse,
     WireModel,
 )
+from sqpd.service.auth import token_matches
 from sqpd.service.engine import CoreFactory, Engine, RequestError, error_body
 from sqpd.service.settings import Settings
 
@@ -132,7 +132,7 @@ def _check_auth(request: Request, settings: Settings) -> None:
     header = request.headers.get("authorization", "")
     scheme, _, token = header.partition(" ")
     expected = settings.auth_token.get_secret_value()
-    if scheme.lower() != "bearer" or not hmac.compare_digest(token.strip(), expected):
+    if scheme.lower() != "bearer" or not token_matches(token.strip(), expected):
         raise RequestError(401, "unauthorized", "a valid 'Authorization: Bearer <token>' is needed")
 
 

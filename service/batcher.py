@@ -81,9 +81,15 @@ class BatchObserver(Protocol):
 
     def depth(self, depth: int) -> None: ...
 
+    def isolated(self, operation: str, size: int) -> None:
+        """A group of ``size`` requests failed as a whole and was rerun one by one (the
+        handler answers wrong input per request, so only an internal error gets here)."""
+
 
 #: handler(operation, payloads) → one result per payload; a result may be an exception, which
-#: is raised to that request's caller. Raising fails the whole group.
+#: is raised to that request's caller. Raising fails the whole group: its requests are then rerun
+#: one by one (so that one request's internal error cannot fail the others), which is why a
+#: handler should return a request's refusal in its place rather than raise it.
 Handler = Callable[[str, Sequence[Any]], Sequence[Any]]
 
 
@@ -275,6 +281,8 @@ class MicroBatcher:
                     )
             except Exception as exc:
                 # One bad request must not fail its batch-mates: retry each alone.
+                if len(jobs) > 1 and self._observer is not None:
+                    self._observer.isolated(operation, len(jobs))
                 results = [exc] if len(jobs) == 1 else [self._alone(operation, j) for j in jobs]
             compute = time.perf_counter() - start
             self.batches += 1

@@ -16,7 +16,8 @@ segmentation and recognition networks. A core built without them is a real state
 from __future__ import annotations
 
 import logging
-from collections.abc import Mapping, Sequence
+import math
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +27,9 @@ from torch import Tensor
 
 from sqpd import __version__
 from sqpd.client.schema import (
+    COORDINATE_MAX,
     MAX_OBJECTS,
+    MIN_NORM,
     SEGMENTERS,
     ModelInfo,
     PenetrationStats,
@@ -55,11 +58,13 @@ from sqpd.models.measurement import MEASUREMENT, PenetrationMeasure
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
 from sqpd.models.penetration import PenetrationReport
-from sqpd.models.pipeline import GTPipeline, GTPrediction, PushDynamics, RPipeline, pad_clouds
+from sqpd.models.pipeline import GTPipeline, GTPrediction, PushDynamics, RPipeline
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch, SceneObjects
 from sqpd.models.segmenters import Segmenter, make_segmenter
+from sqpd.service.errors import RequestError, invalid
 from sqpd.service.loading import find_models
+from sqpd.service.r_path import CloudJob, Recognised, recognise
 
 log = logging.getLogger(__name__)
 
@@ -101,9 +106,17 @@ def wire_scene(scenes: Sequence[Sequence[SceneObject]]) -> SceneBatch:
 
 
 def _wire_poses(positions: Tensor, quaternions: Tensor, counts: Sequence[int]) -> list[list[Pose]]:
-    """(B, N, 3) and (B, N, 4) tensors → the first ``counts[b]`` poses of each scene."""
-    q = torch.nn.functional.normalize(quaternions.detach(), dim=-1).tolist()
-    p = positions.detach().tolist()
+    """(B, N, 3) and (B, N, 4) tensors → the first ``counts[b]`` poses of each scene.
+
+    Values no answer may hold (non-finite, beyond ±COORDINATE_MAX, a zero quaternion) are
+    replaced so that conversion never fails; :func:`_out_of_range` finds the scenes holding
+    them, whose answers are refused instead."""
+    bound = COORDINATE_MAX
+    p = positions.detach().nan_to_num(0.0, bound, -bound).clamp(-bound, bound).tolist()
+    quat = quaternions.detach().nan_to_num(0.0, 0.0, 0.0)
+    unit = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=quat.dtype)
+    quat = torch.where(quat.norm(dim=-1, keepdim=True) < MIN_NORM, unit, quat)
+    q = torch.nn.functional.normalize(quat, dim=-1).tolist()
     return [
         [Pose(position=tuple(p[s][i]), orientation=tuple(q[s][i])) for i in range(c)]
         for s, c in enumerate(counts)
@@ -132,12 +145,36 @@ def _wire_stats(report: PenetrationReport, counts: Sequence[int]) -> list[list[P
     return [
         [
             PenetrationStats(
-                ratio=min(100.0, max(0.0, 100.0 * ratio[s][i])), max_depth=max(0.0, depth[s][i])
+                ratio=min(100.0, max(0.0, 100.0 * ratio[s][i])),
+                max_depth=depth[s][i] if math.isfinite(depth[s][i]) and depth[s][i] > 0 else 0.0,
             )
             for i in range(c)
         ]
         for s, c in enumerate(counts)
     ]
+
+
+def _out_of_range(*scenes: SceneBatch | None) -> Tensor:
+    """(B,) bool: a real object of the scene has a pose in one of ``scenes`` that no answer may
+    hold (non-finite, beyond ±COORDINATE_MAX, a zero quaternion)."""
+    bad: Tensor | None = None
+    for scene in scenes:
+        if scene is None:
+            continue
+        pos, quat = scene.positions.detach(), scene.quaternions.detach()
+        wrong = (~torch.isfinite(pos) | (pos.abs() > COORDINATE_MAX)).any(-1)
+        wrong |= ~torch.isfinite(quat).all(-1) | (quat.norm(dim=-1) < MIN_NORM)
+        per_scene = (wrong & scene.mask).any(-1)
+        bad = per_scene if bad is None else bad | per_scene
+    assert bad is not None
+    return bad
+
+
+def _prediction_out_of_range(field: str) -> RequestError:
+    return invalid(
+        field, "prediction_out_of_range",
+        f"the predicted poses leave the answer's range (finite, within ±{COORDINATE_MAX:g} m)",
+    )  # fmt: skip
 
 
 def _push_tensors(pushes: Sequence[Push]) -> tuple[Tensor, Tensor]:
@@ -201,6 +238,8 @@ class ModelCore:
         infos: the ``/v1/models`` entries of the loaded models.
         missing: why each absent model is absent (model name → reason).
         segmenter: the R path's segmenter for requests that name none.
+        max_objects: most segments a request's cloud may split into (422 beyond, before
+            recognition).
     """
 
     def __init__(
@@ -215,7 +254,9 @@ class ModelCore:
         infos: Sequence[ModelInfo] = (),
         missing: Mapping[str, str] | None = None,
         segmenter: str = "euclidean",
+        max_objects: int = MAX_OBJECTS,
     ) -> None:
+        self.max_objects = max_objects
         self.repulsion_config = repulsion or RepulsionConfig()
         self.gt = GTPipeline(dynamics, self.repulsion_config, measurement)
         self.r: RPipeline | None = None
@@ -238,6 +279,7 @@ class ModelCore:
         measurement: PenetrationMeasure = MEASUREMENT,
         table_z: float = 0.0,
         segmenter: str = "euclidean",
+        max_objects: int = MAX_OBJECTS,
     ) -> ModelCore:
         """The core with whatever models ``models_dir`` (or the bundled folder) provides
         (:func:`sqpd.service.loading.find_models`)."""
@@ -252,6 +294,7 @@ class ModelCore:
             infos=found.infos,
             missing=found.missing,
             segmenter=segmenter,
+            max_objects=max_objects,
         )
 
     # --------------------------------------------------------------------------- info
@@ -329,17 +372,19 @@ class ModelCore:
         self.warmed = True
 
     def run(self, operation: str, requests: Sequence[Any]) -> Sequence[Any]:
-        """The batcher's handler: dispatch one operation group."""
+        """The batcher's handler: dispatch one operation group. Every refusal is returned in
+        its request's place (a missing model for all of them), never raised for the group."""
         # No inference_mode here: repulsion descends a gradient (autograd inside).
-        if operation == "repulse":
-            return self.repulse(requests)
-        if operation == "predict":
-            return self.predict(requests)
-        if operation == "recognize":
-            return self.recognize(requests)
-        if operation == "rollout":
-            return self.rollout(requests)
-        raise ValueError(f"unknown operation {operation!r}")
+        handlers: dict[str, Callable[[Sequence[Any]], Sequence[Any]]] = {
+            "repulse": self.repulse, "predict": self.predict,
+            "recognize": self.recognize, "rollout": self.rollout,
+        }  # fmt: skip
+        if operation not in handlers:
+            raise ValueError(f"unknown operation {operation!r}")
+        try:
+            return handlers[operation](requests)
+        except ModelNotLoaded as exc:
+            return [exc] * len(requests)
 
     # ------------------------------------------------------------------------ repulse
 
@@ -385,42 +430,45 @@ class ModelCore:
         return self.table_z if request.table_z is None else request.table_z
 
     def _recognize(
-        self, operation: str, requests: Sequence[PredictRequest | RolloutRequest | RecognizeRequest]
-    ) -> tuple[list[SceneObjects], list[list[int]]]:
-        """The objects found in each request's cloud (one pipeline call per segmenter asked
-        for), in request order, and the points segmented to each object."""
+        self,
+        operation: str,
+        requests: Sequence[PredictRequest | RolloutRequest | RecognizeRequest],
+        bound_volume: bool,
+    ) -> list[Recognised | RequestError]:
+        """Each request's recognised scene (:func:`sqpd.service.r_path.recognise`) or its 422,
+        in request order."""
         r_path = self._need_recognition(operation)
-        names = [self.segmenter if r.segmentation is None else r.segmentation for r in requests]
-        objects: list[SceneObjects | None] = [None] * len(requests)
-        points: list[list[int]] = [[] for _ in requests]
-        for name in dict.fromkeys(names):
-            index = [i for i, n in enumerate(names) if n == name]
-            clouds, mask = pad_clouds([_cloud(requests[i]) for i in index])
-            table = torch.tensor([self._table(requests[i]) for i in index], dtype=torch.float64)
-            scene, counts = r_path.recognize_with_counts(clouds, table, mask, self.segmenters[name])
-            for k, (i, found) in enumerate(zip(index, scene.to(DTYPE).to_list(), strict=True)):
-                objects[i] = found
-                points[i] = counts[k][scene.mask[k]].tolist()
-        return [o for o in objects if o is not None], points
+        jobs = [
+            CloudJob(
+                _cloud(r),
+                self._table(r),
+                self.segmenter if r.segmentation is None else r.segmentation,
+            )
+            for r in requests
+        ]
+        return recognise(
+            r_path, self.segmenters, jobs, max_objects=self.max_objects, bound_volume=bound_volume
+        )
 
     def recognize(
         self, requests: Sequence[RecognizeRequest]
     ) -> list[RecognizeResponse | BaseException]:
         """Objects found in each request's point cloud."""
-        found, points = self._recognize("recognize", requests)
-        wire = _wire_objects(SceneBatch.from_list(found, dtype=DTYPE))
+        results = self._recognize("recognize", requests, bound_volume=False)
+        found = [r for r in results if isinstance(r, Recognised)]
+        wire = iter(_wire_objects(SceneBatch.from_list([r.objects for r in found], dtype=DTYPE)))
         versions = self.versions
         return [
-            _too_many(len(objects)) if len(objects) > MAX_OBJECTS
+            result if isinstance(result, RequestError)
             else RecognizeResponse(
                 objects=[
                     RecognizedObject(shape=o.shape, pose=o.pose, num_points=n)
-                    for o, n in zip(objects, counts, strict=True)
+                    for o, n in zip(next(wire), result.points, strict=True)
                 ],
                 models=versions,
                 timing_ms=_NO_TIMING,
             )
-            for objects, counts in zip(wire, points, strict=True)
+            for result in results
         ]  # fmt: skip
 
     def _initial(
@@ -433,18 +481,25 @@ class ModelCore:
         echo: list[list[SceneObject]] = [list(r.objects or []) for r in requests]
         lists = [_scene_objects(objects) for objects in echo]
         clouds = [i for i, r in enumerate(requests) if r.point_cloud is not None]
-        if clouds:
-            try:
-                found, _ = self._recognize(operation, [requests[i] for i in clouds])
-            except ModelNotLoaded as exc:
-                found = []
-                for i in clouds:
-                    errors[i] = exc
-            wire = _wire_objects(SceneBatch.from_list(found, dtype=DTYPE)) if found else []
-            for i, objects, shown in zip(clouds, found, wire, strict=False):
-                lists[i], echo[i] = objects, shown
-                if len(shown) > MAX_OBJECTS:
-                    errors[i] = _too_many(len(shown))
+        if not clouds:
+            return SceneBatch.from_list(lists, dtype=DTYPE), echo, errors
+        try:
+            results: list[Recognised | RequestError] | None = self._recognize(
+                operation, [requests[i] for i in clouds], bound_volume=True
+            )
+        except ModelNotLoaded as exc:
+            results = None
+            for i in clouds:
+                errors[i] = exc
+        found = [(i, r) for i, r in zip(clouds, results or [], strict=False)]
+        for i, result in found:
+            if isinstance(result, RequestError):
+                errors[i] = result
+        ok = [(i, r) for i, r in found if isinstance(r, Recognised)]
+        if ok:
+            shown = _wire_objects(SceneBatch.from_list([r.objects for _, r in ok], dtype=DTYPE))
+            for (i, result), objects in zip(ok, shown, strict=True):
+                lists[i], echo[i] = result.objects, objects
         return SceneBatch.from_list(lists, dtype=DTYPE), echo, errors
 
     def _pending(
@@ -474,8 +529,12 @@ class ModelCore:
         answers, infos = _predicted_objects(step, echo)
         assert step.overlapping_before is not None
         overlapping = step.overlapping_before.tolist()
+        bad = _out_of_range(step.predicted, step.repulsed).tolist()
         versions = self.versions
         for k, i in enumerate(ok):
+            if bad[k]:
+                out[i] = _prediction_out_of_range("push")
+                continue
             out[i] = PredictResponse(
                 objects=answers[k],
                 repulsion=infos[k],
@@ -505,8 +564,11 @@ class ModelCore:
         )  # fmt: skip
         answers: dict[int, list[RolloutStep]] = {i: [] for i in ok}
         current = dict(zip(ok, echo, strict=True))
+        bad: set[int] = set()
         for k, step in enumerate(steps):
             active = [ok[j] for j in step.scenes.tolist()]
+            wrong = _out_of_range(step.predicted, step.repulsed).tolist()
+            bad.update(i for i, w in zip(active, wrong, strict=True) if w)
             objects, infos = _predicted_objects(step, [current[i] for i in active])
             finals = _wire_poses(step.final.positions, step.final.quaternions,
                                  [len(current[i]) for i in active])  # fmt: skip
@@ -522,6 +584,9 @@ class ModelCore:
         overlapping = steps[0].overlapping_before.tolist()
         versions = self.versions
         for j, i in enumerate(ok):
+            if i in bad:
+                out[i] = _prediction_out_of_range("pushes")
+                continue
             out[i] = RolloutResponse(
                 steps=answers[i],
                 overlapping_before=overlapping[j],
@@ -537,10 +602,6 @@ _PENDING: Any = object()
 def _cloud(request: PredictRequest | RolloutRequest | RecognizeRequest) -> Tensor:
     assert request.point_cloud is not None
     return torch.as_tensor(np.asarray(request.point_cloud.points, dtype=np.float32))
-
-
-def _too_many(count: int) -> RuntimeError:
-    return RuntimeError(f"recognition found {count} objects, more than {MAX_OBJECTS}")
 
 
 __all__ = ["DTYPE", "ModelCore", "ModelNotLoaded", "wire_scene"]

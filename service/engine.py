@@ -28,9 +28,7 @@ from sqpd.client import codec
 from sqpd.client.schema import (
     REQUEST_MODELS,
     ErrorBody,
-    ErrorCode,
     ErrorDetail,
-    ErrorInfo,
     Timing,
     WireModel,
     error_details,
@@ -44,41 +42,12 @@ from sqpd.service.batcher import (
     QueueFull,
 )
 from sqpd.service.core import ModelCore, ModelNotLoaded
+from sqpd.service.errors import RequestError as RequestError
 from sqpd.service.settings import Settings
 
 log = logging.getLogger(__name__)
 
 CoreFactory = Callable[[Settings], ModelCore]
-
-
-class RequestError(Exception):
-    """A request the service refuses, with its HTTP status and error body."""
-
-    def __init__(
-        self,
-        status: int,
-        code: ErrorCode,
-        message: str,
-        details: Sequence[ErrorDetail] = (),
-        model: str | None = None,
-    ) -> None:
-        super().__init__(message)
-        self.status = status
-        self.code: ErrorCode = code
-        self.message = message
-        self.details = list(details)
-        self.model = model
-
-    def body(self) -> ErrorBody:
-        return ErrorBody(
-            error=ErrorInfo(
-                status=self.status,
-                code=self.code,
-                message=self.message,
-                details=self.details,
-                model=self.model,
-            )
-        )
 
 
 class NotReady(RuntimeError):  # noqa: N818 - the name the API documents
@@ -154,6 +123,11 @@ class Metrics:
             "sqpd_expired_requests", "Requests dropped unrun: their deadline passed in the queue",
             ["operation"], registry=r,
         )  # fmt: skip
+        self.isolated_groups = Counter(
+            "sqpd_isolated_batches", "Model calls that failed as a whole, their requests then "
+            "rerun one by one (an internal error; wrong input fails alone)", ["operation"],
+            registry=r,
+        )  # fmt: skip
         self.queue_depth = Gauge("sqpd_queue_depth", "Requests waiting", registry=r)
         self.ready = Gauge("sqpd_ready", "1 when the models are loaded and warm", registry=r)
 
@@ -172,6 +146,9 @@ class Metrics:
     def depth(self, depth: int) -> None:
         self.queue_depth.set(depth)
 
+    def isolated(self, operation: str, size: int) -> None:
+        self.isolated_groups.labels(operation).inc()
+
     def answered(self, transport: str, operation: str, status: int, seconds: float) -> None:
         self.requests.labels(transport, operation, str(status)).inc()
         self.latency.labels(transport, operation).observe(seconds)
@@ -185,6 +162,7 @@ def default_core(settings: Settings) -> ModelCore:
         measurement=settings.measurement,
         table_z=settings.table_z,
         segmenter=settings.segmenter,
+        max_objects=settings.max_objects,
     )
 
 

@@ -19,7 +19,13 @@ from typing import Literal
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from sqpd.client.schema import MAX_OBJECTS, MAX_POINTS, MAX_PUSHES, SegmenterName
+from sqpd.client.schema import (
+    MAX_OBJECTS,
+    MAX_POINTS,
+    MAX_PUSHES,
+    WORKSPACE_MAX,
+    SegmenterName,
+)
 from sqpd.models.measurement import PenetrationMeasure
 from sqpd.models.repulsion import RepulsionConfig
 
@@ -71,7 +77,11 @@ class Settings(BaseSettings):
         default=MAX_PUSHES, ge=1, le=MAX_PUSHES, description="pushes per rollout"
     )
     table_z: float = Field(
-        default=0.0, allow_inf_nan=False, description="table-top height when a request omits it, m"
+        default=0.0,
+        ge=-WORKSPACE_MAX,
+        le=WORKSPACE_MAX,
+        allow_inf_nan=False,
+        description="table-top height when a request omits it, m",
     )
     repulsion: RepulsionConfig = Field(
         default_factory=RepulsionConfig,

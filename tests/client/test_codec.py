@@ -80,6 +80,18 @@ def test_decode_errors_name_the_field_and_rule() -> None:
         codec.encode({"x": math.nan}, codec.JSON)
 
 
+@pytest.mark.parametrize(
+    "shape", [[0, 2**63], [0, 1_000_001], [0] + [1_000_000] * 7], ids=["2**63", "1e6+1", "7x1e6"]
+)
+def test_zero_size_arrays_of_absurd_shapes_are_codec_errors(shape: list[int]) -> None:
+    # Zero elements and zero bytes, so only the dimensions are wrong (numpy's reshape used to
+    # raise its own ValueError here).
+    payload = codec.encode({"p": {"dtype": "float32", "shape": shape, "data": b""}}, codec.MSGPACK)
+    with pytest.raises(codec.CodecError) as info:
+        codec.decode(payload)
+    assert (info.value.field, info.value.rule) == ("p", "array_shape")
+
+
 def test_accept_negotiation() -> None:
     assert codec.negotiate(None) == codec.JSON
     assert codec.negotiate("application/msgpack") == codec.MSGPACK

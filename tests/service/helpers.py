@@ -145,8 +145,11 @@ class ServiceProcess:
         self.settings = settings
         self.url = f"http://127.0.0.1:{settings.port}"
         ctx = mp.get_context("spawn")
+        data = json.loads(settings.model_dump_json())
+        if settings.auth_token is not None:  # dumped masked: hand the process the real one
+            data["auth_token"] = settings.auth_token.get_secret_value()
         self.process = ctx.Process(
-            target=run_service, args=(settings.model_dump_json(), factory), daemon=True
+            target=run_service, args=(json.dumps(data), factory), daemon=True
         )
 
     def start(self) -> ServiceProcess:
@@ -205,10 +208,13 @@ def zenoh_session(mode: str, endpoints: list[str]) -> Any:
     return zenoh.open(conf)
 
 
-def zenoh_call(session: Any, key: str, payload: Any, timeout: float = 20.0) -> tuple[bool, Any]:
-    """One query; (True, response) for a reply, (False, error body) for an error reply."""
+def zenoh_call(
+    session: Any, key: str, payload: Any, timeout: float = 20.0, token: str | None = None
+) -> tuple[bool, Any]:
+    """One query (carrying ``token`` as its attachment when given); (True, response) for a
+    reply, (False, error body) for an error reply."""
     data = payload if isinstance(payload, bytes) else codec.encode(payload, codec.MSGPACK)
-    replies = list(session.get(key, payload=data, timeout=timeout))
+    replies = list(session.get(key, payload=data, timeout=timeout, attachment=token))
     assert len(replies) == 1, f"{key}: {len(replies)} replies"
     reply = replies[0]
     if reply.ok is not None:

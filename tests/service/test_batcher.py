@@ -11,6 +11,7 @@ from typing import Any
 import pytest
 
 from sqpd.service.batcher import BatcherClosed, DeadlineTimer, MicroBatcher, QueueFull
+from tests.service.test_deadlines import Recorder
 
 
 def _echo(calls: list[int]) -> Any:
@@ -115,7 +116,10 @@ def test_a_request_that_breaks_the_batch_does_not_fail_its_batch_mates() -> None
             raise ValueError("poisoned batch")
         return list(payloads)
 
-    batcher = MicroBatcher(handler, max_batch_size=8, queue_size=16, max_delay_s=0.2)
+    recorder = Recorder()
+    batcher = MicroBatcher(
+        handler, max_batch_size=8, queue_size=16, max_delay_s=0.2, observer=recorder
+    )
     batcher.start()
     futures = [batcher.submit("a", p) for p in ("x", "poison", "y")]
     assert futures[0].result(5).value == "x"
@@ -124,6 +128,29 @@ def test_a_request_that_breaks_the_batch_does_not_fail_its_batch_mates() -> None
         futures[1].result(5)
     assert calls[0] == 3  # one batch first, then each request alone
     assert calls[1:] == [1, 1, 1]
+    assert recorder.isolations == [("a", 3)]  # reported (the service's metric counts it)
+    batcher.stop()
+
+
+def test_a_refusal_returned_in_place_fails_alone_without_reruns() -> None:
+    """A handler that returns a request's error in its place (as the model core does for wrong
+    input): one call for the batch, no reruns, the others answered."""
+    calls: list[int] = []
+
+    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+        calls.append(len(payloads))
+        return [ValueError("refused") if p == "bad" else p for p in payloads]
+
+    recorder = Recorder()
+    batcher = MicroBatcher(handler, max_batch_size=8, max_delay_s=0.2, observer=recorder)
+    batcher.start()
+    futures = [batcher.submit("a", p) for p in ("x", "bad", "y")]
+    assert [futures[i].result(5).value for i in (0, 2)] == ["x", "y"]
+    assert futures[0].result().batch_size == 3
+    with pytest.raises(ValueError, match="refused"):
+        futures[1].result(5)
+    assert calls == [3]
+    assert recorder.isolations == []
     batcher.stop()
 
 

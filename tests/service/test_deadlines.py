@@ -42,6 +42,7 @@ class Recorder:
     def __init__(self) -> None:
         self.batches: list[tuple[str, int]] = []
         self.dropped: list[tuple[str, float]] = []
+        self.isolations: list[tuple[str, int]] = []
 
     def batch(self, operation: str, size: int, compute_s: float) -> None:
         self.batches.append((operation, size))
@@ -54,6 +55,9 @@ class Recorder:
 
     def depth(self, depth: int) -> None:
         pass
+
+    def isolated(self, operation: str, size: int) -> None:
+        self.isolations.append((operation, size))
 
 
 class SlowCore(ModelCore):

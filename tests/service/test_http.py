@@ -261,9 +261,9 @@ def test_validation_rules_name_field_and_rule(
          "'int32', 'int64', 'int8', 'uint16', 'uint32', 'uint8'] (little-endian), "
          "got 'complex64'"),
         ({"dtype": "float32", "shape": [-1, 3], "data": b"\0" * 12}, "array_shape",
-         "binary array shape must be a list of at most 8 non-negative integers"),
+         "binary array shape must be a list of at most 8 integers, each in [0, 1000000]"),
         ({"dtype": "float32", "shape": "1,3", "data": b"\0" * 12}, "array_shape",
-         "binary array shape must be a list of at most 8 non-negative integers"),
+         "binary array shape must be a list of at most 8 integers, each in [0, 1000000]"),
     ],
     ids=["byte-count", "dtype", "negative-shape", "string-shape"],
 )  # fmt: skip
