@@ -12,8 +12,15 @@ Nothing is ever unpickled. The sidecar (format version 1) holds::
       "metrics": {...},                          # validation metrics
       "tensors": {"file": "NAME.safetensors", "sha256": "...", "count": 49,
                   "parameters": 972356, "shapes": {"ego.layers.0.weight": [64, 13], ...}},
-      "extra": {...}                             # free-form provenance (e.g. an import's source)
+      "extra": {...},                            # free-form provenance (e.g. an import's source)
+      "pair_id": "..."                           # also in the tensors file's header metadata
     }
+
+Saving is atomic for the pair (:func:`sqpd.models.file_pairs.write_pair`: both files written
+and fsynced in a pending folder, then renamed); reading checks the pair id of the two files
+(:func:`sqpd.models.file_pairs.read_pair_sidecar`), so an interrupted save gives the previous
+checkpoint, the new one, or a clear error, never a mix. Checkpoints written before pair ids
+(no id on either side) load as before.
 
 Loading verifies the file's sha256 (a truncated or altered file is reported as corrupted), reads
 it with safetensors, and compares the tensor names, shapes and dtypes with the model before
@@ -25,7 +32,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypedDict, TypeVar, Unpack
@@ -35,6 +41,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
+from sqpd.models.file_pairs import PAIR_ID, read_pair_sidecar, write_pair
 from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsModel, DynamicsNetwork
 from sqpd.models.nets.dynamics_encoding import FrameAdapter
 from sqpd.models.nets.recognition import RecognitionConfig, RecognitionNetwork
@@ -75,12 +82,6 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
-
-
 class Provenance(TypedDict, total=False):
     """Where a checkpoint comes from, as its sidecar records it (every entry optional).
 
@@ -107,7 +108,7 @@ def save_checkpoint(
     frame_adapter: Mapping[str, Any] | None = None,
     **provenance: Unpack[Provenance],
 ) -> tuple[Path, Path]:
-    """Write ``NAME.safetensors`` and its ``NAME.json`` sidecar (both atomically).
+    """Write ``NAME.safetensors`` and its ``NAME.json`` sidecar, as one atomic pair.
 
     Args:
         path: ``NAME`` (with or without a suffix); its folder is created.
@@ -122,32 +123,33 @@ def save_checkpoint(
         The two paths written.
     """
     tensor_path, sidecar_path = checkpoint_paths(path)
-    tensor_path.parent.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in state_dict.items()}
-    tmp = tensor_path.with_name(tensor_path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={"format": FORMAT, "kind": kind})
-    os.chmod(tmp, 0o644)  # safetensors creates 0600 files
-    os.replace(tmp, tensor_path)
     metrics, extra = provenance.get("metrics"), provenance.get("extra")
-    sidecar = {
-        "format": FORMAT,
-        "format_version": FORMAT_VERSION,
-        "kind": kind,
-        "architecture": dict(architecture),
-        "frame_adapter": dict(frame_adapter) if frame_adapter else None,
-        "data": {"seed": provenance.get("data_seed"), "hash": provenance.get("data_hash")},
-        "training": {"command": provenance.get("command")},
-        "metrics": dict(metrics) if metrics else {},
-        "tensors": {
-            "file": tensor_path.name,
-            "sha256": _sha256(tensor_path),
-            "count": len(tensors),
-            "parameters": sum(t.numel() for t in tensors.values()),
-            "shapes": {k: list(v.shape) for k, v in sorted(tensors.items())},
-        },
-        "extra": dict(extra) if extra else {},
-    }
-    _atomic_write(sidecar_path, (json.dumps(sidecar, indent=2) + "\n").encode())
+
+    def write_tensors(target: Path, pair_id: str) -> None:
+        save_file(tensors, str(target), metadata={"format": FORMAT, "kind": kind, PAIR_ID: pair_id})
+
+    def sidecar(written: Path, pair_id: str) -> dict[str, Any]:
+        return {
+            "format": FORMAT,
+            "format_version": FORMAT_VERSION,
+            "kind": kind,
+            "architecture": dict(architecture),
+            "frame_adapter": dict(frame_adapter) if frame_adapter else None,
+            "data": {"seed": provenance.get("data_seed"), "hash": provenance.get("data_hash")},
+            "training": {"command": provenance.get("command")},
+            "metrics": dict(metrics) if metrics else {},
+            "tensors": {
+                "file": tensor_path.name,
+                "sha256": _sha256(written),
+                "count": len(tensors),
+                "parameters": sum(t.numel() for t in tensors.values()),
+                "shapes": {k: list(v.shape) for k, v in sorted(tensors.items())},
+            },
+            "extra": dict(extra) if extra else {},
+        }
+
+    write_pair(tensor_path, sidecar_path, write_tensors, sidecar)
     return tensor_path, sidecar_path
 
 
@@ -156,11 +158,18 @@ def read_sidecar(path: str | Path) -> dict[str, Any]:
 
     Raises:
         FileNotFoundError: no sidecar.
-        ValueError: not valid JSON, not an sqpd checkpoint, or a newer format version.
+        ValueError: not valid JSON, not an sqpd checkpoint, or a newer format version;
+            :class:`~sqpd.models.file_pairs.MixedPairError` when the tensors file is of
+            another save (see the module docstring).
     """
-    _, sidecar_path = checkpoint_paths(path)
+    tensor_path, sidecar_path = checkpoint_paths(path)
     if not sidecar_path.is_file():
         raise FileNotFoundError(f"checkpoint sidecar {sidecar_path} not found")
+    return read_pair_sidecar(tensor_path, sidecar_path, _parse_sidecar)
+
+
+def _parse_sidecar(sidecar_path: Path) -> dict[str, Any]:
+    """One sidecar file, checked for format and version (see :func:`read_sidecar`)."""
     try:
         sidecar = json.loads(sidecar_path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:

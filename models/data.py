@@ -15,6 +15,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from sqpd.client.dataset_integrity import read_verified_shard
 from sqpd.client.sim import dataset_format as fmt
 from sqpd.models.scene import SceneBatch
 
@@ -34,14 +35,16 @@ def load_split_arrays(
 ) -> dict[str, Tensor]:
     """All clean (status ok) records of a split, or all of them, stacked per field, as tensors.
 
-    Reads the shards directly (they are memory-mapped).
+    Reads the shards directly (they are memory-mapped), each checked first: inside the
+    dataset folder, and (once per process, unless ``SQPD_VERIFY_SHARDS=0``) of the sha256 the
+    manifest lists (:func:`sqpd.client.dataset_integrity.read_verified_shard`).
     """
     manifest = fmt.read_manifest(Path(root))
     if split not in manifest["splits"]:
         raise ValueError(f"split {split!r} not in {root} (has {sorted(manifest['splits'])})")
     chunks: dict[str, list[np.ndarray[Any, Any]]] = {f: [] for f in (*fields, "n_objects")}
     for shard in manifest["splits"][split]["shards"]:
-        arrays = fmt.read_shard(Path(root) / shard["file"])
+        arrays = read_verified_shard(Path(root), shard)
         ok = np.asarray(arrays["status"]) == 0 if clean_only else slice(None)
         for name in chunks:
             chunks[name].append(np.asarray(arrays[name])[ok])

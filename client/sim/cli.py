@@ -79,7 +79,9 @@ def _run_inspect(args: argparse.Namespace) -> int:
 
 
 def add_data_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    """Add ``data generate`` and ``data inspect`` to the ``sqpd`` parser."""
+    """Add ``data generate``, ``data inspect`` and ``data verify`` to the ``sqpd`` parser."""
+    from sqpd.client.dataset_integrity import add_verify_command
+
     data = sub.add_parser("data", help="make and inspect the simulated pushing dataset")
     cmds = data.add_subparsers(dest="data_command", required=True)
     gen = cmds.add_parser("generate", help="simulate pushes and write a sharded dataset")
@@ -137,3 +139,4 @@ def add_data_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     ins.add_argument("--split", default=None, help="split shown on the sheet (default: the first)")
     ins.add_argument("--scenes", type=int, default=8, help="rows of the sheet")
     ins.set_defaults(handler=_run_inspect)
+    add_verify_command(cmds)

@@ -3,14 +3,16 @@ point-network trainers' settings and the epoch loop of every network trainer (:f
 
 The resumable state is written like checkpoints, as safetensors + JSON (nothing is pickled):
 the model's tensors, the optimiser's per-parameter tensors, and a JSON file with the epoch, the
-best validation metric, the optimiser's hyper-parameters and the RNG state.
+best validation metric, the optimiser's hyper-parameters and the RNG state, the tensors file's
+sha256, and the run's dataset hash and configuration. The two are one atomic pair
+(:func:`sqpd.models.file_pairs.write_pair`); a resume refuses a mixed or altered pair, and a
+dataset or configuration other than the run was started with (:func:`check_resume`).
 """
 
 from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import Field, asdict, dataclass
@@ -25,6 +27,7 @@ from tqdm import tqdm
 from sqpd.client.sim import dataset_format as fmt
 from sqpd.models.checkpoints import Provenance
 from sqpd.models.data import dataset_hash, dataset_seed
+from sqpd.models.file_pairs import PAIR_ID, read_pair_sidecar, write_pair
 
 STATE_VERSION = 1
 
@@ -48,15 +51,23 @@ class TrainingState:
     best_epoch: int = -1
 
 
+#: Configuration entries a resumed invocation may change: where it runs and how long this
+#: invocation lasts (the data is compared by its content hash, not its path).
+RESUMABLE_CHANGES = frozenset({"out", "device", "stop_after", "data"})
+
+
 def save_training_state(
     folder: Path,
     model: nn.Module,
     optimizer: torch.optim.Optimizer,
     state: TrainingState,
     generator: torch.Generator,
+    run: Mapping[str, Any] | None = None,
 ) -> None:
-    """Write ``folder/last.safetensors`` and ``folder/last.json`` (atomically)."""
-    folder.mkdir(parents=True, exist_ok=True)
+    """Write ``folder/last.safetensors`` and ``folder/last.json`` as one atomic pair.
+
+    ``run`` (``{"data_hash": ..., "config": {...}}``) is recorded for :func:`check_resume`.
+    """
     tensors: dict[str, Tensor] = {
         f"model.{k}": v.detach().cpu().contiguous().clone() for k, v in model.state_dict().items()
     }
@@ -77,24 +88,81 @@ def save_training_state(
             for i, e in opt["state"].items()
         },
     }
-    tmp = folder / "last.safetensors.tmp"
-    save_file(tensors, str(tmp))
-    os.replace(tmp, folder / "last.safetensors")
-    tmp_json = folder / "last.json.tmp"
-    tmp_json.write_text(json.dumps(meta, indent=1))
-    os.replace(tmp_json, folder / "last.json")
+    if run is not None:
+        meta["run"] = {"data_hash": run.get("data_hash"), "config": dict(run.get("config") or {})}
+
+    def write_tensors(target: Path, pair_id: str) -> None:
+        save_file(tensors, str(target), metadata={PAIR_ID: pair_id})
+
+    def sidecar(written: Path, pair_id: str) -> dict[str, Any]:
+        return {**meta, "tensors_sha256": fmt.file_sha256(written)}
+
+    write_pair(folder / "last.safetensors", folder / "last.json", write_tensors, sidecar)
+
+
+def _parse_state(path: Path) -> dict[str, Any]:
+    try:
+        meta: dict[str, Any] = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: corrupted training state (not JSON: {exc})") from exc
+    if meta.get("version") != STATE_VERSION:
+        raise ValueError(f"{path}: unsupported training state version {meta.get('version')}")
+    return meta
+
+
+def check_resume(meta: Mapping[str, Any], run: Mapping[str, Any], where: Path) -> None:
+    """Refuse to resume a run on another dataset or configuration than it was started with.
+
+    ``meta`` is the saved state's JSON, ``run`` this invocation's ``{"data_hash", "config"}``.
+    States saved before runs were recorded carry no ``run`` and are not checked.
+
+    Raises:
+        ValueError: naming the dataset hashes or every configuration entry that differs.
+    """
+    saved = meta.get("run")
+    if not isinstance(saved, Mapping):
+        return
+    if saved.get("data_hash") != run.get("data_hash"):
+        raise ValueError(
+            f"{where}: the run was started on dataset {str(saved.get('data_hash'))[:12]}…, "
+            f"this data is {str(run.get('data_hash'))[:12]}…: resume on the same data or "
+            "use another --out"
+        )
+    before, now = dict(saved.get("config") or {}), dict(run.get("config") or {})
+    keys = sorted((set(before) | set(now)) - RESUMABLE_CHANGES)
+    changed = [f"{k}: {before.get(k)!r} -> {now.get(k)!r}" for k in keys
+               if before.get(k) != now.get(k)]  # fmt: skip
+    if changed:
+        raise ValueError(
+            f"{where}: the run was started with another configuration ({'; '.join(changed)}): "
+            "resume with the same settings or use another --out"
+        )
 
 
 def load_training_state(
-    folder: Path, model: nn.Module, optimizer: torch.optim.Optimizer, generator: torch.Generator
+    folder: Path,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    generator: torch.Generator,
+    run: Mapping[str, Any] | None = None,
 ) -> TrainingState | None:
-    """Restore a run saved by :func:`save_training_state`; None when there is none."""
+    """Restore a run saved by :func:`save_training_state`; None when there is none.
+
+    Raises:
+        ValueError: the pair is mixed or its tensors altered (sha256), or (with ``run``) the
+            run was started on another dataset or configuration (:func:`check_resume`).
+    """
     tensor_path, meta_path = folder / "last.safetensors", folder / "last.json"
     if not (tensor_path.exists() and meta_path.exists()):
         return None
-    meta = json.loads(meta_path.read_text())
-    if meta.get("version") != STATE_VERSION:
-        raise ValueError(f"{meta_path}: unsupported training state version {meta.get('version')}")
+    meta = read_pair_sidecar(tensor_path, meta_path, _parse_state)
+    expected = meta.get("tensors_sha256")
+    if expected is not None and expected != fmt.file_sha256(tensor_path):
+        raise ValueError(
+            f"{tensor_path}: corrupted training state: sha256 differs from {meta_path}"
+        )
+    if run is not None:
+        check_resume(meta, run, meta_path)
     tensors = load_file(str(tensor_path))
     model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
     state: dict[int, dict[str, Any]] = {}
@@ -293,14 +361,15 @@ def fit(
     new best).
     """
     out = Path(config.out)
-    state = load_training_state(out, network, optimizer, generator) or TrainingState()
+    origin, settings = data_provenance(config.data, command), asdict(config)
+    run = {"data_hash": origin.get("data_hash"), "config": json.loads(json.dumps(settings))}
+    state = load_training_state(out, network, optimizer, generator, run) or TrainingState()
     if state.epoch:
         print(
             f"resuming after epoch {state.epoch} "
             f"(best {monitor.best_format.format(state.best_metric)} at epoch {state.best_epoch})",
             flush=True,
         )
-    origin, settings = data_provenance(config.data, command), asdict(config)
     steps = math.ceil(samples / config.batch_size)
     for epoch in epoch_range(state.epoch, config.epochs, config.stop_after):
         lr = cosine_lr(config.lr, epoch, config.epochs)
@@ -327,7 +396,7 @@ def fit(
             metrics = {"val": figures, "epoch": epoch + 1, "train": settings}
             save_best(out / "best", {**origin, "metrics": metrics})
             network.to(config.device)
-        save_training_state(out, network, optimizer, state, generator)
+        save_training_state(out, network, optimizer, state, generator, run)
         row: dict[str, Any] = {
             "epoch": epoch + 1,
             "lr": lr,
