@@ -31,7 +31,9 @@ W = TypeVar("W", bound=WireModel)
 
 #: Error codes worth retrying: the service is overloaded or still warming up. A 503
 #: ``model_not_loaded`` is not retried (the model will not appear by waiting).
-RETRY_CODES: frozenset[str] = frozenset({"queue_full", "not_ready", "connection_error"})
+RETRY_CODES: frozenset[str] = frozenset(
+    {"queue_full", "overloaded", "not_ready", "connection_error"}
+)
 
 
 class SqpdError(Exception):

@@ -636,6 +636,7 @@ ErrorCode = Literal[
     "not_found",
     "method_not_allowed",
     "queue_full",
+    "overloaded",
     "not_ready",
     "model_not_loaded",
     "timeout",

@@ -10,6 +10,13 @@
   ``<prefix>/scenes/<robot>``; :meth:`ZenohClient.subscribe_predictions` receives the answers
   (``PredictResponse`` or the error) from ``<prefix>/predictions/<robot>``.
 
+Authentication: with ``token``, every query and published scene carries it as its attachment,
+and only answers signed with it are accepted (:mod:`sqpd.client.zenoh_auth`): a reply that is
+not is skipped (none left: ``SqpdError`` ``bad_response``), a stream sample that is not, or that
+cannot be read, is counted and reported (:attr:`Subscription.malformed`, ``on_malformed``)
+instead of reaching the callback; the subscription's thread survives both, and a callback that
+raises.
+
 Sessions: peer mode on loopback by default (multicast and gossip scouting off, explicit
 ``connect`` endpoints, no listener), client mode against a ``zenohd`` router with
 ``mode="client"``. Units: metres, radians, quaternions (x, y, z, w), the request's frame.
@@ -18,6 +25,7 @@ Sessions: peer mode on loopback by default (multicast and gossip scouting off, e
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import threading
 import time
@@ -44,12 +52,16 @@ from sqpd.client.schema import (
     PredictResponse,
     WireModel,
 )
+from sqpd.client.zenoh_auth import token_bytes, verify
 
 __all__ = ["DEFAULT_PREFIX", "Subscription", "ZenohClient", "open_session"]
 
 DEFAULT_PREFIX = "sqpd/v1"
 R = TypeVar("R", bound=WireModel)
 PredictionCallback = Callable[[str, "PredictResponse | SqpdError"], None]
+#: ``on_malformed(robot, error)``: a stream sample that was not a (signed) answer.
+MalformedCallback = Callable[[str, SqpdError], None]
+log = logging.getLogger(__name__)
 
 
 def open_session(
@@ -75,13 +87,23 @@ def open_session(
 
 class Subscription:
     """A live subscription; the callback runs on the subscription's own worker thread, in
-    arrival order (never on a Zenoh thread, so it may block or call Zenoh). ``close()`` it."""
+    arrival order (never on a Zenoh thread, so it may block or call Zenoh). ``close()`` it.
+
+    Attributes:
+        received: samples taken from the key.
+        malformed: samples that were not answers (undecodable, invalid, unsigned or wrongly
+            signed when the client has a token); they never reach the callback.
+        callback_errors: times the callback raised (logged; the thread goes on).
+    """
 
     def __init__(self, subscriber: Any, worker: threading.Thread, inbox: queue.Queue[Any]):
         self._subscriber = subscriber
         self._worker = worker
         self._inbox = inbox
         self._closed = False
+        self.received = 0
+        self.malformed = 0
+        self.callback_errors = 0
 
     def close(self) -> None:
         """Undeclare the subscriber and stop the worker (idempotent)."""
@@ -115,7 +137,9 @@ class ZenohClient(SyncOperations):
             queries no queryable answered (``connection_error``).
         validate: validate requests here before sending (default).
         http_url: the service's HTTP URL, used by :meth:`models` only.
-        token: bearer token for the HTTP fallback of :meth:`models`.
+        token: the service's bearer token: sent as every query's and scene's attachment, and
+            required of every answer's signature (see the module docstring); also the HTTP
+            fallback's bearer token in :meth:`models`.
         session: an open Zenoh session to use instead (not closed by :meth:`close`).
         config_file: a Zenoh JSON5 configuration (TLS, access control) read first.
         sleep: how to wait between attempts (``time.sleep``; inject for tests).
@@ -166,11 +190,23 @@ class ZenohClient(SyncOperations):
 
     # ------------------------------------------------------------------- queries
 
+    def _attachment(self) -> bytes | None:
+        return None if self.token is None else token_bytes(self.token)
+
+    def _signed(self, sample: Any) -> bool:
+        """Whether an answer comes from a peer holding the token (always, without one)."""
+        if self.token is None:
+            return True
+        attachment = sample.attachment
+        raw = None if attachment is None else bytes(attachment.to_bytes())
+        return verify(self.token, str(sample.key_expr), bytes(sample.payload.to_bytes()), raw)
+
     def _query_once(self, key: str, payload: bytes, model: type[R], attempt: int) -> R:
         start = time.monotonic()
         replies = list(
-            self.session.get(key, payload=payload, encoding=codec.MSGPACK, timeout=self.timeout)
-        )
+            self.session.get(key, payload=payload, encoding=codec.MSGPACK, timeout=self.timeout,
+                             attachment=self._attachment())
+        )  # fmt: skip
         if not replies:
             waited = time.monotonic() - start
             if waited < 0.9 * self.timeout:
@@ -179,12 +215,18 @@ class ZenohClient(SyncOperations):
                                 attempts=attempt + 1)  # fmt: skip
             raise SqpdError(None, "timeout", f"no reply on {key!r} within {self.timeout} s",
                             attempts=attempt + 1)  # fmt: skip
-        reply = replies[0]
-        if reply.ok is not None:
-            return parse_response(model, bytes(reply.ok.payload.to_bytes()), codec.MSGPACK,
+        oks = [r.ok for r in replies if r.ok is not None]
+        signed = [ok for ok in oks if self._signed(ok)]
+        if signed:
+            return parse_response(model, bytes(signed[0].payload.to_bytes()), codec.MSGPACK,
                                   attempt + 1)  # fmt: skip
-        data = bytes(reply.err.payload.to_bytes())
-        raise SqpdError.from_payload(None, data, codec.MSGPACK, attempt + 1)
+        errors = [r.err for r in replies if r.err is not None]
+        if errors:
+            data = bytes(errors[0].payload.to_bytes())
+            raise SqpdError.from_payload(None, data, codec.MSGPACK, attempt + 1)
+        raise SqpdError(None, "bad_response",
+                        f"no reply on {key!r} carries the service's signature (a peer without "
+                        "the token answered)", attempts=attempt + 1)  # fmt: skip
 
     def _query(self, operation: Operation, payload: bytes, model: type[R]) -> R:
         key = f"{self.prefix}/{operation}"
@@ -230,44 +272,74 @@ class ZenohClient(SyncOperations):
         if not robot or "/" in robot or "*" in robot:
             raise ValueError(f"robot must be one key chunk without '/' or '*', got {robot!r}")
         body = request_body("predict", request, fields, self.validate, codec.MSGPACK)
-        self.session.put(f"{self.prefix}/scenes/{robot}", body, encoding=codec.MSGPACK)
+        self.session.put(f"{self.prefix}/scenes/{robot}", body, encoding=codec.MSGPACK,
+                         attachment=self._attachment())  # fmt: skip
 
-    def subscribe_predictions(self, robot: str, callback: PredictionCallback) -> Subscription:
+    def subscribe_predictions(
+        self,
+        robot: str,
+        callback: PredictionCallback,
+        on_malformed: MalformedCallback | None = None,
+    ) -> Subscription:
         """Call ``callback(robot, answer)`` for every answer published for ``robot`` (``"*"``
         for every robot): a :class:`PredictResponse`, or a :class:`SqpdError` carrying the
-        service's error body. The callback runs on the subscription's worker thread."""
+        service's error body. The callback runs on the subscription's worker thread.
+
+        A sample that is no answer (undecodable, invalid, or, with a token, not signed by the
+        service) is counted in :attr:`Subscription.malformed` and handed to ``on_malformed``
+        (a ``bad_response`` :class:`SqpdError`), never to ``callback``."""
         inbox: queue.Queue[Any] = queue.Queue()
 
         def on_sample(sample: Any) -> None:  # a Zenoh thread: hand off only
-            inbox.put((str(sample.key_expr), bytes(sample.payload.to_bytes())))
+            try:
+                inbox.put((str(sample.key_expr), bytes(sample.payload.to_bytes()),
+                           self._signed(sample)))  # fmt: skip
+            except Exception:  # pragma: no cover - a sample Zenoh itself cannot read
+                log.debug("unreadable sample", exc_info=True)
 
         def work() -> None:
             while (item := inbox.get()) is not None:
-                key, payload = item
-                callback(key.rsplit("/", 1)[-1], _prediction(payload))
+                key, payload, signed = item
+                sub.received += 1
+                answer, bad = _prediction(payload, signed)
+                name = key.rsplit("/", 1)[-1]
+                target: Callable[[str, Any], None] | None = callback
+                if bad:
+                    sub.malformed += 1
+                    target = on_malformed
+                try:
+                    if target is not None:
+                        target(name, answer)
+                except Exception:
+                    sub.callback_errors += 1
+                    log.exception("a prediction callback raised (the subscription goes on)")
 
         worker = threading.Thread(target=work, name=f"sqpd-zenoh-sub-{robot}", daemon=True)
-        worker.start()
         subscriber = self.session.declare_subscriber(
             f"{self.prefix}/predictions/{robot}", on_sample
         )
         sub = Subscription(subscriber, worker, inbox)
+        worker.start()
         self._subscriptions.append(sub)
         return sub
 
 
-def _prediction(payload: bytes) -> PredictResponse | SqpdError:
-    """A stream answer: the PredictResponse, or the error (told apart by an ``error`` key)."""
+def _prediction(payload: bytes, signed: bool = True) -> tuple[PredictResponse | SqpdError, bool]:
+    """A stream answer: the PredictResponse, or the error (told apart by an ``error`` key), and
+    whether the sample was malformed (no answer of the service: then a ``bad_response``)."""
+    if not signed:
+        return SqpdError(None, "bad_response", "a stream sample without the service's "
+                         "signature (a peer without the token published it)"), True  # fmt: skip
     try:
         data = codec.decode(payload, codec.MSGPACK)
     except codec.CodecError as exc:
-        return SqpdError(None, "bad_response", f"cannot decode a stream answer: {exc}")
+        return SqpdError(None, "bad_response", f"cannot decode a stream answer: {exc}"), True
     if isinstance(data, dict) and "error" in data:
         try:
-            return SqpdError.from_body(ErrorBody.model_validate(data))
+            return SqpdError.from_body(ErrorBody.model_validate(data)), False
         except ValueError as exc:
-            return SqpdError(None, "bad_response", f"unreadable error answer: {exc}")
+            return SqpdError(None, "bad_response", f"unreadable error answer: {exc}"), True
     try:
-        return PredictResponse.model_validate(data)
+        return PredictResponse.model_validate(data), False
     except ValueError as exc:
-        return SqpdError(None, "bad_response", f"unreadable PredictResponse: {exc}")
+        return SqpdError(None, "bad_response", f"unreadable PredictResponse: {exc}"), True

@@ -257,8 +257,9 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     _setting(http, "--host", "host", "HTTP bind address", "127.0.0.1", metavar="ADDRESS")
     _setting(http, "--port", "port", "HTTP port; 0: any free one", "8000", type=int)
     _setting(
-        http, "--token", "auth_token", "bearer token required on /v1/* (prefer the variable: "
-        "a flag shows in the process list)", "none, no authentication", metavar="TOKEN",
+        http, "--token", "auth_token", "bearer token required on /v1/* and as every Zenoh "
+        "query's attachment (prefer the variable: a flag shows in the process list)",
+        "none, no authentication", metavar="TOKEN",
     )  # fmt: skip
     _setting(http, "--max-body-bytes", "max_body_bytes", "request body cap, bytes; beyond: 413",
              "16777216", type=int)  # fmt: skip
@@ -313,6 +314,10 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
              "access control), applied first", "none", type=Path, metavar="FILE")  # fmt: skip
     _setting(zenoh, "--zenoh-workers", "zenoh_workers", "threads decoding and answering "
              "queries", "4", type=int)  # fmt: skip
+    _setting(zenoh, "--zenoh-queue-size", "zenoh_queue_size", "Zenoh requests in flight; "
+             "beyond: 'overloaded'", "64", type=int)  # fmt: skip
+    _setting(zenoh, "--zenoh-queue-bytes", "zenoh_queue_bytes", "payload bytes of the Zenoh "
+             "requests in flight; beyond: 'overloaded'", "67108864", type=int)  # fmt: skip
     logs = serve.add_argument_group("logging")
     logs.add_argument(
         "--log-level", default="info", choices=LOG_LEVELS,

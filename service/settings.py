@@ -5,6 +5,10 @@ Examples: ``SQPD_PORT=8080``, ``SQPD_MAX_DELAY_MS=2``, ``SQPD_ZENOH_MODE=client`
 ``SQPD_MEASUREMENT__VOXEL_SIZE=0.002``,
 ``SQPD_AUTH_TOKEN=...``. Units: metres, seconds or milliseconds as named.
 
+On Zenoh, ``auth_token`` is carried as the query's attachment (see
+:mod:`sqpd.client.zenoh_auth`); the session's ``transport/link/rx/max_message_size`` is set from
+``max_body_bytes``, and ``zenoh_queue_size`` / ``zenoh_queue_bytes`` bound what waits.
+
 Zenoh TLS and access control are session/router configuration, not settings of this service:
 point ``zenoh_config_file`` at a Zenoh JSON5 configuration (``transport/link/tls``,
 ``access_control``) and use ``tls/`` endpoints; the explicit endpoint settings are applied on
@@ -41,7 +45,9 @@ class Settings(BaseSettings):
     host: str = Field(default="127.0.0.1", description="HTTP bind address")
     port: int = Field(default=8000, ge=0, le=65535, description="HTTP port")
     auth_token: SecretStr | None = Field(
-        default=None, description="bearer token required on /v1/* when set (HTTP)"
+        default=None,
+        description="bearer token required on /v1/* (HTTP) and on every Zenoh query and "
+        "stream scene (its attachment) when set",
     )
     max_body_bytes: int = Field(
         default=16 * 1024 * 1024, gt=0, description="request body cap, bytes (413 beyond it)"
@@ -118,4 +124,16 @@ class Settings(BaseSettings):
     )
     zenoh_workers: int = Field(
         default=4, ge=1, description="threads decoding and replying to queries"
+    )
+    zenoh_queue_size: int = Field(
+        default=64,
+        ge=1,
+        description="Zenoh queries and stream scenes in flight (arrived, not yet answered); "
+        "beyond it an 'overloaded' error reply (503)",
+    )
+    zenoh_queue_bytes: int = Field(
+        default=64 * 1024 * 1024,
+        gt=0,
+        description="payload bytes of the Zenoh queries and scenes in flight; beyond it an "
+        "'overloaded' error reply (503)",
     )

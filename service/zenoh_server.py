@@ -8,114 +8,63 @@
   ``ErrorBody``; tell them apart by the top-level ``error`` key) on
   ``<prefix>/predictions/<robot>``.
 
-Zenoh callbacks only hand the query or sample to a worker pool (no blocking work or Zenoh calls
-inside them); workers decode and validate, submit to the micro-batcher, and the batcher's
-completion hands the reply back to the pool. Every query gets exactly one reply, then it is
+Zenoh callbacks only check the payload's size and the token and offer the query or sample to
+the bounded :class:`~sqpd.service.zenoh_intake.Intake` (no blocking work or Zenoh calls inside
+them); its workers decode and validate, submit to the micro-batcher, and the batcher's
+completion hands the reply back to them. Every query gets exactly one reply, then it is
 dropped (a query is answered when its object is dropped).
+
+Authentication (``auth_token`` set): a query or stream scene carries the token as its
+attachment (:mod:`sqpd.client.zenoh_auth`); a query without it, or with another, gets the 401
+``unauthorized`` error reply, and such a scene is dropped. Answers (replies and published
+predictions) then carry an HMAC of their key and payload as attachment, so that clients can
+refuse spoofed ones.
+
+Bounded intake: the session's ``transport/link/rx/max_message_size`` is the body cap (plus
+64 KiB of headroom); a payload over the cap still gets the 413 ``payload_too_large`` error
+reply (measured with eclipse-zenoh 1.10.2: the session dropped every 40 MB message over a 16 MB
+cap, but let some messages a few MB over a 1 MB cap through).
+At most ``zenoh_queue_size`` queries and scenes, ``zenoh_queue_bytes`` payload bytes, are in
+flight; beyond, the 503 ``overloaded`` error reply (or, for a scene, the error published).
 
 Deadlines: the engine's, as on HTTP, counted from the callback (time spent waiting for a worker
 counts). A query not answered within ``request_timeout_s`` gets an error reply with the 504
 ``timeout`` body (a request still queued then is dropped unrun); a stream sample publishes it.
 
-Sessions: peer mode on loopback by default (multicast scouting off, explicit
-``tcp/127.0.0.1`` endpoints); client mode against a ``zenohd`` router via ``zenoh_mode`` and
-``zenoh_connect``. TLS and access control are Zenoh configuration: pass a JSON5 file as
-``zenoh_config_file`` (``transport/link/tls``, ``access_control``) and use ``tls/`` endpoints.
-:func:`open_session` opens the session (``sqpd serve`` calls it before it starts and hands the
-session to the app) and turns Zenoh's errors into a one-line :class:`ZenohStartError`.
+Sessions: :mod:`sqpd.service.zenoh_session` (peer mode on loopback by default; client mode
+against a router; TLS and access control from ``zenoh_config_file``); :func:`open_session`
+opens it (``sqpd serve`` calls it before it starts and hands the session to the app) and turns
+Zenoh's errors into a one-line :class:`ZenohStartError`.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
 import logging
-import re
 import time
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future
 from typing import Any
-
-import zenoh
 
 from sqpd.client import codec
 from sqpd.client.schema import OPERATIONS, WireModel
+from sqpd.client.zenoh_auth import sign
+from sqpd.service.auth import token_matches
 from sqpd.service.engine import Engine, RequestError, error_body
 from sqpd.service.settings import Settings
+from sqpd.service.zenoh_intake import Intake
+from sqpd.service.zenoh_session import ZenohStartError, open_session, zenoh_config
 
 log = logging.getLogger(__name__)
 
 ENCODING = codec.MSGPACK
 
 
-def zenoh_config(settings: Settings) -> Any:
-    """A ``zenoh.Config`` from the settings (file first, explicit settings on top)."""
-    conf = (
-        zenoh.Config.from_file(str(settings.zenoh_config_file))
-        if settings.zenoh_config_file is not None
-        else zenoh.Config()
-    )
-    conf.insert_json5("mode", json.dumps(settings.zenoh_mode))
-    if settings.zenoh_mode == "peer":
-        conf.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
-    conf.insert_json5("connect/endpoints", json.dumps(settings.zenoh_connect))
-    multicast = json.dumps(settings.zenoh_multicast_scouting)
-    conf.insert_json5("scouting/multicast/enabled", multicast)
-    conf.insert_json5("scouting/gossip/enabled", multicast)
-    return conf
+def _zbytes(value: Any) -> bytes | None:
+    return None if value is None else bytes(value.to_bytes())
 
 
-class ZenohStartError(RuntimeError):
-    """The Zenoh session cannot open; the message (one line) names the endpoint, the cause and
-    the flags that change them."""
-
-
-_RUST_LOCATION = re.compile(r"\s*at /\S+\.rs:\d+\.?")
-_CONFIG_MESSAGE = re.compile(r'msg: "(.+?)"')
-_LISTEN_FAILED = re.compile(r"bound to (?P<endpoint>\S+?): \[\S+: (?P<reason>[^(\]]+)")
-
-
-def _start_error(settings: Settings, exc: Exception) -> ZenohStartError:
-    """A one-line :class:`ZenohStartError` from Zenoh's error text (Rust source locations cut)."""
-    text = " ".join(_RUST_LOCATION.sub("", str(exc)).split())
-    listen = _LISTEN_FAILED.search(text)
-    if listen is not None:
-        reason = listen["reason"].strip().lower().replace("already in use", "in use")
-        return ZenohStartError(
-            f"Zenoh cannot listen on {listen['endpoint']} ({reason}); "
-            "pass --zenoh-listen ENDPOINT or --no-zenoh"
-        )
-    if text.startswith("Unable to connect"):
-        where = ", ".join(settings.zenoh_connect) or "any scouted router"
-        return ZenohStartError(
-            f"Zenoh cannot connect to {where} (is the router up?); "
-            "pass --zenoh-connect ENDPOINT or --no-zenoh"
-        )
-    config = _CONFIG_MESSAGE.search(text)
-    if config is not None:
-        return ZenohStartError(f"invalid Zenoh configuration: {config[1]}; pass --no-zenoh")
-    return ZenohStartError(f"the Zenoh session cannot open: {text}; pass --no-zenoh")
-
-
-def open_session(settings: Settings) -> Any:
-    """Open the service's Zenoh session; in client mode retry while the router is not up yet
-    (10 s).
-
-    Raises:
-        ZenohStartError: the session cannot open (a listen endpoint in use or not on this
-            machine, no router reachable, an invalid configuration).
-    """
-    attempts = 20 if settings.zenoh_mode == "client" else 1
-    for attempt in range(attempts):
-        try:
-            return zenoh.open(zenoh_config(settings))
-        except Exception as exc:
-            error = _start_error(settings, exc)
-            if attempt == attempts - 1 or "cannot connect" not in str(error):
-                raise error from None
-            level = logging.INFO if attempt == 0 else logging.DEBUG
-            log.log(level, "zenoh router not reachable yet, retrying for %.0f s", attempts / 2)
-            time.sleep(0.5)
-    raise AssertionError("unreachable")  # pragma: no cover
+def _size(carrier: Any) -> int:
+    payload = carrier.payload
+    return 0 if payload is None else len(payload)
 
 
 class ZenohServer:
@@ -125,16 +74,21 @@ class ZenohServer:
         self.engine = engine
         self.settings = settings
         self.prefix = settings.zenoh_prefix.rstrip("/")
+        self._token = (
+            settings.auth_token.get_secret_value() if settings.auth_token is not None else None
+        )
         self._session: Any = None
         self._declared: list[Any] = []
-        self._pool: ThreadPoolExecutor | None = None
+        self._intake: Intake | None = None
         self._closing = False
 
     def start(self, session: Any = None) -> None:
         """Declare the queryables and the stream subscriber on ``session`` (this server closes
         it at :meth:`stop`), or on a session it opens (:func:`open_session`) when None."""
         self._session = session if session is not None else open_session(self.settings)
-        self._pool = ThreadPoolExecutor(self.settings.zenoh_workers, thread_name_prefix="sqpd-zn")
+        s = self.settings
+        self._intake = Intake(s.zenoh_workers, s.zenoh_queue_size, s.zenoh_queue_bytes,
+                              reject_bytes=2 * s.max_body_bytes)  # fmt: skip
         for operation in OPERATIONS:
             self._declared.append(
                 self._session.declare_queryable(
@@ -144,11 +98,11 @@ class ZenohServer:
         self._declared.append(
             self._session.declare_subscriber(f"{self.prefix}/scenes/*", self._on_sample)
         )
-        s = self.settings
         where = s.zenoh_listen if s.zenoh_mode == "peer" else s.zenoh_connect
         log.info(
-            "zenoh %s session on %s serving %s/*",
+            "zenoh %s session on %s serving %s/*%s",
             s.zenoh_mode, ", ".join(where) or "scouted peers", self.prefix,
+            "" if self._token else " (no token: any peer may query)",
         )  # fmt: skip
 
     def stop(self) -> None:
@@ -159,30 +113,72 @@ class ZenohServer:
             except Exception:  # pragma: no cover - best effort at shutdown
                 log.debug("undeclare failed", exc_info=True)
         self._declared.clear()
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=False)
+        if self._intake is not None:
+            self._intake.close()
         if self._session is not None:
             self._session.close()
             self._session = None
 
     # -------------------------------------------------------------------- callbacks
 
-    def _hand_off(self, fn: Any, *args: Any) -> None:
-        pool = self._pool
-        if pool is None or self._closing:
-            return
-        with contextlib.suppress(RuntimeError):  # the pool is shutting down
-            pool.submit(fn, *args)
+    def _refusal(self, size: int, attachment: Any) -> RequestError | None:
+        """Why a query or scene is refused before any work (size, token), or None."""
+        cap = self.settings.max_body_bytes
+        if size > cap:
+            return RequestError(
+                413, "payload_too_large", f"payload of {size} bytes exceeds the cap of {cap} bytes"
+            )
+        if self._token is not None and not token_matches(_zbytes(attachment), self._token):
+            return RequestError(
+                401, "unauthorized", "a valid token is needed as the query's attachment"
+            )
+        return None
+
+    def _overloaded(self) -> RequestError:
+        s = self.settings
+        return RequestError(
+            503, "overloaded",
+            f"overloaded, retry later: {s.zenoh_queue_size} Zenoh requests or "
+            f"{s.zenoh_queue_bytes} payload bytes in flight",
+        )  # fmt: skip
 
     def _query_callback(self, operation: str) -> Any:
         def callback(query: Any) -> None:
-            # Only a hand-off here: no blocking work, no Zenoh calls in a callback.
-            self._hand_off(self._serve_query, operation, query, time.perf_counter())
+            # Only checks and a hand-off here: no blocking work, no Zenoh calls in a callback.
+            start = time.perf_counter()
+            intake = self._intake
+            if intake is None or self._closing:
+                return
+            size = _size(query)
+            refusal = self._refusal(size, query.attachment)
+            if refusal is None and intake.admit(size):
+                intake.run(lambda: self._serve_query(operation, query, start, size))
+                return
+            error = refusal or self._overloaded()
+            intake.refuse(lambda: self._reply(query, operation, start, error), size)
 
         return callback
 
     def _on_sample(self, sample: Any) -> None:
-        self._hand_off(self._serve_sample, sample, time.perf_counter())
+        start = time.perf_counter()
+        intake = self._intake
+        if intake is None or self._closing:
+            return
+        size = _size(sample)
+        refusal = self._refusal(size, sample.attachment)
+        if refusal is not None:  # not answered: an unauthenticated peer may not publish
+            self.engine.metrics.answered("zenoh-stream", "predict", refusal.status, 0.0)
+            return
+        out_key = self._out_key(sample)
+        if intake.admit(size):
+            intake.run(lambda: self._serve_sample(sample, out_key, start, size))
+            return
+        error = self._overloaded()
+        intake.refuse(lambda: self._publish(out_key, start, error), size)
+
+    def _hand_off(self, work: Any) -> None:
+        if self._intake is not None:
+            self._intake.run(work)
 
     # ---------------------------------------------------------------------- workers
 
@@ -190,29 +186,38 @@ class ZenohServer:
         payload = carrier.payload
         return b"" if payload is None else bytes(payload.to_bytes())
 
-    def _serve_query(self, operation: str, query: Any, start: float) -> None:
-        """Parse and submit one query that arrived at ``start`` (the deadline counts from it)."""
+    def _serve_query(self, operation: str, query: Any, start: float, size: int) -> None:
+        """Parse and submit one admitted query that arrived at ``start`` (the deadline counts
+        from it); its ``size`` bytes of budget are released once it is answered."""
         try:
             request = self.engine.parse(operation, self._payload(query), ENCODING)
             future = self.engine.submit(operation, request, since=start)
         except Exception as exc:
-            self._reply(query, operation, start, exc)
+            self._reply(query, operation, start, exc, size)
             return
         future.add_done_callback(
-            lambda f: self._hand_off(self._reply_future, query, operation, start, f)
+            lambda f: self._hand_off(lambda: self._reply_future(query, operation, start, f, size))
         )
 
     def _reply_future(
-        self, query: Any, operation: str, start: float, future: Future[WireModel]
+        self, query: Any, operation: str, start: float, future: Future[WireModel], size: int
     ) -> None:
         try:
             result: WireModel | BaseException = future.result(timeout=0)
         except BaseException as exc:
             result = exc
-        self._reply(query, operation, start, result)
+        self._reply(query, operation, start, result, size)
+
+    def _signature(self, key: str, payload: bytes) -> bytes | None:
+        return None if self._token is None else sign(self._token, key, payload)
 
     def _reply(
-        self, query: Any, operation: str, start: float, result: WireModel | BaseException
+        self,
+        query: Any,
+        operation: str,
+        start: float,
+        result: WireModel | BaseException,
+        admitted: int | None = None,
     ) -> None:
         status = 200
         try:
@@ -220,7 +225,10 @@ class ZenohServer:
                 status, body = error_body(result)
                 query.reply_err(codec.encode(body, ENCODING), encoding=ENCODING)
             else:
-                query.reply(query.key_expr, codec.encode(result, ENCODING), encoding=ENCODING)
+                payload = codec.encode(result, ENCODING)
+                key = str(query.key_expr)
+                query.reply(query.key_expr, payload, encoding=ENCODING,
+                            attachment=self._signature(key, payload))  # fmt: skip
         except Exception as exc:
             status = 500
             log.warning("zenoh reply failed", exc_info=exc)
@@ -231,29 +239,36 @@ class ZenohServer:
                 log.debug("zenoh error reply failed", exc_info=True)
         finally:
             query.drop()
+            if admitted is not None and self._intake is not None:
+                self._intake.release(admitted)
             self.engine.metrics.answered("zenoh", operation, status, time.perf_counter() - start)
 
-    def _serve_sample(self, sample: Any, start: float) -> None:
-        """Parse and submit one stream sample that arrived at ``start``."""
-        key = str(sample.key_expr)
-        robot = key.rsplit("/", 1)[-1]
-        out_key = f"{self.prefix}/predictions/{robot}"
+    def _out_key(self, sample: Any) -> str:
+        robot = str(sample.key_expr).rsplit("/", 1)[-1]
+        return f"{self.prefix}/predictions/{robot}"
+
+    def _serve_sample(self, sample: Any, out_key: str, start: float, size: int) -> None:
+        """Parse and submit one admitted stream sample that arrived at ``start``."""
         try:
             request = self.engine.parse("predict", self._payload(sample), ENCODING)
             future = self.engine.submit("predict", request, since=start)
         except Exception as exc:
-            self._publish(out_key, start, exc)
+            self._publish(out_key, start, exc, size)
             return
-        future.add_done_callback(lambda f: self._hand_off(self._publish_future, out_key, start, f))
+        future.add_done_callback(
+            lambda f: self._hand_off(lambda: self._publish_future(out_key, start, f, size))
+        )
 
-    def _publish_future(self, key: str, start: float, future: Future[WireModel]) -> None:
+    def _publish_future(self, key: str, start: float, future: Future[WireModel], size: int) -> None:
         try:
             result: WireModel | BaseException = future.result(timeout=0)
         except BaseException as exc:
             result = exc
-        self._publish(key, start, result)
+        self._publish(key, start, result, size)
 
-    def _publish(self, key: str, start: float, result: WireModel | BaseException) -> None:
+    def _publish(
+        self, key: str, start: float, result: WireModel | BaseException, admitted: int | None = None
+    ) -> None:
         status = 200
         if isinstance(result, BaseException):
             status, body = error_body(result)
@@ -263,10 +278,14 @@ class ZenohServer:
         session = self._session
         try:
             if session is not None:
-                session.put(key, payload, encoding=ENCODING)
+                session.put(key, payload, encoding=ENCODING,
+                            attachment=self._signature(key, payload))  # fmt: skip
         except Exception:
             status = 500
             log.warning("zenoh publish on %s failed", key, exc_info=True)
+        finally:
+            if admitted is not None and self._intake is not None:
+                self._intake.release(admitted)
         self.engine.metrics.answered("zenoh-stream", "predict", status, time.perf_counter() - start)
 
 

@@ -11,9 +11,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from pydantic import SecretStr
 
 from sqpd.service.settings import Settings
 from tests.service.helpers import ServiceProcess, free_port, run_router, zenoh_session
+from tests.service.hostile import TOKEN
 
 
 @dataclass
@@ -78,5 +80,44 @@ def zenoh_a(services: Services) -> Iterator[Any]:
 @pytest.fixture(scope="session")
 def zenoh_router(services: Services) -> Iterator[Any]:
     session = zenoh_session("client", [services.router])
+    yield session
+    session.close()
+
+
+@dataclass
+class Secured:
+    """A service on the bundled models with a bearer token (HTTP and Zenoh peer), a 100 ms
+    batching delay (batch-mates meet) and room for 8 Zenoh requests in flight."""
+
+    process: ServiceProcess
+    zenoh: str
+    token: str = TOKEN
+
+    @property
+    def url(self) -> str:
+        return self.process.url
+
+
+@pytest.fixture(scope="session")
+def secured() -> Iterator[Secured]:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    process = ServiceProcess(
+        Settings(
+            port=free_port(),
+            zenoh_listen=[endpoint],
+            auth_token=SecretStr(TOKEN),
+            max_delay_ms=100.0,
+            zenoh_queue_size=8,
+        )
+    ).start()
+    try:
+        yield Secured(process.wait(), endpoint)
+    finally:
+        process.stop()
+
+
+@pytest.fixture(scope="session")
+def zenoh_secured(secured: Secured) -> Iterator[Any]:
+    session = zenoh_session("peer", [secured.zenoh])
     yield session
     session.close()

@@ -5,7 +5,6 @@ failing request fails alone, its batch-mates answered in the same model call."""
 from __future__ import annotations
 
 import concurrent.futures
-from collections.abc import Iterator
 from typing import Any
 
 import httpx
@@ -14,10 +13,9 @@ import pytest
 
 from sqpd.client import codec
 from sqpd.service.core import ModelCore
-from sqpd.service.settings import Settings
 from tests.helpers import BUNDLED_WEIGHTS
-from tests.service.helpers import ServiceProcess, free_port, metric, scene_objects, zenoh_call
-from tests.service.helpers import zenoh_session as open_test_session
+from tests.service.conftest import Secured
+from tests.service.helpers import metric, scene_objects, zenoh_call
 from tests.service.hostile import (
     HOSTILE,
     TOKEN,
@@ -36,30 +34,6 @@ pytestmark = [
 AUTH = {"authorization": f"Bearer {TOKEN}"}
 
 
-@pytest.fixture(scope="module")
-def service() -> Iterator[tuple[ServiceProcess, str]]:
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    process = ServiceProcess(
-        Settings(
-            port=free_port(),
-            zenoh_listen=[endpoint],
-            auth_token=TOKEN,  # type: ignore[arg-type]
-            max_delay_ms=100.0,
-        )
-    ).start()
-    try:
-        yield process.wait(), endpoint
-    finally:
-        process.stop()
-
-
-@pytest.fixture(scope="module")
-def zenoh(service: tuple[ServiceProcess, str]) -> Iterator[Any]:
-    session = open_test_session("peer", [service[1]])
-    yield session
-    session.close()
-
-
 def _post(client: httpx.Client, url: str, body: Any) -> tuple[int, Any]:
     response = client.post(
         url,
@@ -75,15 +49,15 @@ def _rules(answer: Any) -> set[tuple[str, str]]:
 
 @pytest.mark.parametrize("case", HOSTILE, ids=[c.name for c in HOSTILE])
 def test_wrong_input_is_a_4xx_naming_field_and_rule_on_http_and_zenoh(
-    service: tuple[ServiceProcess, str], zenoh: Any, case: Any
+    secured: Secured, zenoh_secured: Any, case: Any
 ) -> None:
-    process, _ = service
+    process = secured.process
     with httpx.Client(timeout=60) as client:
         status, answer = _post(client, f"{process.url}/v1/{case.operation}", case.body)
         assert status == case.status, answer
         assert case.detail in _rules(answer), answer
         ok, zanswer = zenoh_call(
-            zenoh, f"sqpd/v1/{case.operation}", case.body, timeout=60, token=TOKEN
+            zenoh_secured, f"sqpd/v1/{case.operation}", case.body, timeout=60, token=TOKEN
         )
         assert not ok
         assert zanswer["error"]["status"] == case.status
@@ -92,23 +66,23 @@ def test_wrong_input_is_a_4xx_naming_field_and_rule_on_http_and_zenoh(
 
 
 def test_a_prediction_near_the_workspace_edge_stays_a_valid_answer(
-    service: tuple[ServiceProcess, str],
+    secured: Secured,
 ) -> None:
     with httpx.Client(timeout=60) as client:
-        status, answer = _post(client, f"{service[0].url}/v1/predict", far_object_predict(99.95))
+        status, answer = _post(client, f"{secured.url}/v1/predict", far_object_predict(99.95))
     assert status == 200, answer
     assert all(abs(o["pose_predicted"]["position"][0]) < 1e3 for o in answer["objects"])
 
 
 def test_clouds_of_wide_clusters_that_recognise_within_bounds_are_answered(
-    service: tuple[ServiceProcess, str],
+    secured: Secured,
 ) -> None:
     # One 0.55 m cluster recognises as half-lengths below 0.3 m: a valid recognize answer (the
     # volume cap applies where voxel work follows: predict and rollout).
     with httpx.Client(timeout=60) as client:
         status, answer = _post(
             client,
-            f"{service[0].url}/v1/recognize",
+            f"{secured.url}/v1/recognize",
             {"point_cloud": {"points": wide_clusters(0.55, 1)}},
         )
     assert status == 200, answer
@@ -116,8 +90,8 @@ def test_clouds_of_wide_clusters_that_recognise_within_bounds_are_answered(
 
 
 @pytest.mark.parametrize("path", ["/v1/repulse", "/v1/models"])
-def test_a_non_ascii_bearer_token_is_401(service: tuple[ServiceProcess, str], path: str) -> None:
-    url = f"{service[0].url}{path}"
+def test_a_non_ascii_bearer_token_is_401(secured: Secured, path: str) -> None:
+    url = f"{secured.url}{path}"
     headers = {b"authorization": "Bearer s3crét✓".encode()}
     with httpx.Client(timeout=30) as client:
         if path == "/v1/models":
@@ -127,12 +101,12 @@ def test_a_non_ascii_bearer_token_is_401(service: tuple[ServiceProcess, str], pa
             response = client.post(url, json=body, headers=headers)
         assert response.status_code == 401, response.text
         assert response.json()["error"]["code"] == "unauthorized"
-        assert client.get(url if path == "/v1/models" else f"{service[0].url}/v1/models",
+        assert client.get(url if path == "/v1/models" else f"{secured.url}/v1/models",
                           headers=AUTH).status_code == 200  # fmt: skip
 
 
-def test_a_failing_request_fails_alone_in_its_batch(service: tuple[ServiceProcess, str]) -> None:
-    process, _ = service
+def test_a_failing_request_fails_alone_in_its_batch(secured: Secured) -> None:
+    process = secured.process
     good = [
         {"objects": scene_objects(2, seed=40 + i, penetrating=False),
          "push": {"start": [-0.3, 0.0, 0.02], "direction": [1.0, 0.0, 0.0]}}
