@@ -3,7 +3,13 @@
 # switches it to client mode against an eclipse/zenoh router). CPU-only torch.
 #
 #   docker build -t sqpd .
-#   docker run --rm -p 8000:8000 -p 7447:7447 sqpd
+#   docker run --rm -e SQPD_AUTH_TOKEN=<a long random secret> -p 8000:8000 -p 7447:7447 sqpd
+#
+# The CMD binds all interfaces, so the service refuses to start without SQPD_AUTH_TOKEN (one
+# line on stderr, exit 2); run with --insecure only on an isolated network. The base image is
+# pinned by tag; to pin it by digest, pass --build-arg
+# PYTHON_IMAGE=python:3.11-slim-bookworm@sha256:<digest> (docker buildx imagetools inspect
+# python:3.11-slim-bookworm shows it; not done here: built offline).
 #
 # Settings are SQPD_* environment variables (service/settings.py); list settings take JSON, e.g.
 # SQPD_ZENOH_CONNECT='["tcp/router:7447"]'. Command-line flags in CMD win over the environment,

@@ -1,24 +1,45 @@
-# sqpd behind a Zenoh router:  docker compose up --build
+# sqpd behind a Zenoh router:  export SQPD_AUTH_TOKEN=<a long random secret>; docker compose up --build
 #
-#   zenoh  eclipse/zenoh router (zenohd): Zenoh on 7447, REST plugin on 8000 (host port 8001)
+#   zenoh  eclipse/zenoh router (zenohd): Zenoh on 7447 (published: robots connect here); its
+#          REST plugin on 8000 serves the healthcheck inside the compose network only
 #   sqpd   the service in Zenoh client mode, connected to the router; HTTP on host port 8000
 #   demo   a one-shot client: one repulse request over HTTP, the same over Zenoh via the router
+#
+# The bearer token comes from the environment (compose refuses to start without it): HTTP wants
+# "Authorization: Bearer <token>", every Zenoh query carries it as its attachment, and the
+# service refuses to serve beyond loopback without one. Every container runs read-only, with no
+# capabilities, no privilege escalation, and memory and process limits (x-hardening below).
+#
+# Images are pinned by tag. To pin them by digest (not done here: this repository is built
+# offline), look the digest up once and append it to the tag:
+#   docker buildx imagetools inspect eclipse/zenoh:1.10.2   # "Digest: sha256:..."
+#   image: eclipse/zenoh:1.10.2@sha256:<digest>
+# and likewise PYTHON_IMAGE in the Dockerfile (python:3.11-slim-bookworm@sha256:<digest>).
 #
 # Startup order: zenoh healthy (REST answers) -> sqpd healthy (/readyz: models loaded and warm,
 # the image's HEALTHCHECK) -> demo. List settings are JSON in the environment (pydantic-settings).
 name: sqpd
 
+x-hardening: &hardening
+  read_only: true
+  cap_drop: [ALL]
+  security_opt: ["no-new-privileges:true"]
+  tmpfs: [/tmp]
+  pids_limit: 256
+
 services:
   zenoh:
-    # Pinned to the Zenoh release of the Python wheel the service is tested with (1.10.x).
+    <<: *hardening
+    # Pinned to the Zenoh release of the Python wheel the service is tested with (1.10.x);
+    # by tag, see the header for the digest.
     image: eclipse/zenoh:1.10.2
     init: true
     command: ["--listen", "tcp/0.0.0.0:7447", "--rest-http-port", "8000"]
     environment:
       RUST_LOG: info
+    mem_limit: 512m
     ports:
-      - "7447:7447"
-      - "8001:8000"
+      - "7447:7447"  # the REST port (8000) is not published
     healthcheck:
       # Alpine image: busybox wget, no curl. Any admin-space GET answers 200 once zenohd is up.
       test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/*/router"]
@@ -29,12 +50,15 @@ services:
     restart: unless-stopped
 
   sqpd:
+    <<: *hardening
     build:
       context: .
       dockerfile: Dockerfile
     image: sqpd:0.1.0
     init: true
+    mem_limit: 3g
     environment:
+      SQPD_AUTH_TOKEN: ${SQPD_AUTH_TOKEN:?set SQPD_AUTH_TOKEN to a long random secret}
       SQPD_ZENOH_MODE: client
       SQPD_ZENOH_CONNECT: '["tcp/zenoh:7447"]'
       SQPD_ZENOH_PREFIX: sqpd/v1
@@ -59,11 +83,14 @@ services:
     restart: unless-stopped
 
   demo:
+    <<: *hardening
     image: sqpd:0.1.0
+    mem_limit: 1g
     depends_on:
       sqpd:
         condition: service_healthy
     environment:
+      SQPD_DEMO_TOKEN: ${SQPD_AUTH_TOKEN:?set SQPD_AUTH_TOKEN to a long random secret}
       SQPD_DEMO_URL: http://sqpd:8000
       SQPD_DEMO_ZENOH_MODE: client
       SQPD_DEMO_ZENOH_CONNECT: '["tcp/zenoh:7447"]'
@@ -90,7 +117,9 @@ services:
                 after = 1e3 * o["penetration"]["repulsed"]["max_depth"]
                 print(f"{transport}: object {i}: depth {before:.1f} mm -> {after:.1f} mm")
         url = os.environ["SQPD_DEMO_URL"]
-        r = httpx.post(url + "/v1/repulse", json=request, timeout=30.0)
+        token = os.environ.get("SQPD_DEMO_TOKEN") or None
+        headers = {"authorization": "Bearer " + token} if token else {}
+        r = httpx.post(url + "/v1/repulse", json=request, headers=headers, timeout=30.0)
         r.raise_for_status()
         report("http", r.json())
         conf = zenoh.Config()
@@ -99,7 +128,8 @@ services:
         conf.insert_json5("scouting/multicast/enabled", "false")
         key = os.environ["SQPD_DEMO_PREFIX"] + "/repulse"
         with zenoh.open(conf) as session:
-            replies = list(session.get(key, payload=codec.encode(request, codec.MSGPACK), timeout=30.0))
+            payload = codec.encode(request, codec.MSGPACK)
+            replies = list(session.get(key, payload=payload, attachment=token, timeout=30.0))
             if len(replies) != 1 or replies[0].ok is None:
                 raise SystemExit(f"zenoh {key}: no answer ({len(replies)} replies)")
             report("zenoh", codec.decode(replies[0].ok.payload.to_bytes()))

@@ -151,6 +151,16 @@ def check_models_dir(folder: Path | None) -> None:
         raise StartError(f"models folder {folder} holds no checkpoint; {fix}")
 
 
+def check_exposure(settings: Settings) -> None:
+    """Raise :class:`StartError` when the service would be reachable beyond loopback without a
+    token and without ``--insecure`` (:func:`sqpd.service.exposure.refusal`)."""
+    from sqpd.service.exposure import refusal
+
+    reason = refusal(settings)
+    if reason is not None:
+        raise StartError(reason)
+
+
 def bind_http(host: str, port: int) -> socket.socket:
     """The HTTP socket, bound and listening, so that a taken port fails before anything starts.
 
@@ -202,6 +212,7 @@ def open_zenoh(settings: Settings) -> Any:
 def _run_serve(args: argparse.Namespace) -> int:
     configure_logging(args.log_level, args.log_format)
     settings = serve_settings(args)
+    check_exposure(settings)
     check_models_dir(settings.models_dir)
     sock = bind_http(settings.host, settings.port)
     session = None
@@ -261,6 +272,8 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "query's attachment (prefer the variable: a flag shows in the process list)",
         "none, no authentication", metavar="TOKEN",
     )  # fmt: skip
+    _setting(http, "--insecure", "insecure", "serve beyond loopback without a token "
+             "(refused otherwise)", "off", action="store_const", const=True)  # fmt: skip
     _setting(http, "--max-body-bytes", "max_body_bytes", "request body cap, bytes; beyond: 413",
              "16777216", type=int)  # fmt: skip
     models = serve.add_argument_group("models")

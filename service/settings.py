@@ -49,6 +49,11 @@ class Settings(BaseSettings):
         description="bearer token required on /v1/* (HTTP) and on every Zenoh query and "
         "stream scene (its attachment) when set",
     )
+    insecure: bool = Field(
+        default=False,
+        description="serve beyond loopback (HTTP bind address, Zenoh endpoints) without a "
+        "token; sqpd serve refuses that otherwise",
+    )
     max_body_bytes: int = Field(
         default=16 * 1024 * 1024, gt=0, description="request body cap, bytes (413 beyond it)"
     )

@@ -170,14 +170,21 @@ def compose() -> dict[str, Any]:
     return data
 
 
+#: How compose takes the token: from the environment, refusing to start without it.
+TOKEN_FROM_ENV = "${SQPD_AUTH_TOKEN:?"
+
+
 def test_compose_wiring(monkeypatch: pytest.MonkeyPatch) -> None:
     """Router healthy before the service, service healthy before the demo; the service's
-    environment is valid ``Settings`` (lists as JSON) in client mode against the router."""
+    environment is valid ``Settings`` (lists as JSON) in client mode against the router, with
+    the token from the environment."""
     services = compose()["services"]
     router, service, demo = services["zenoh"], services["sqpd"], services["demo"]
     assert router["image"].startswith("eclipse/zenoh")
     assert "healthcheck" in router
-    assert any(str(p).endswith(":8000") and not str(p).startswith("8000") for p in router["ports"])
+    assert [str(p).split("#")[0].strip() for p in router["ports"]] == ["7447:7447"]  # no REST
+    assert str(service["environment"]["SQPD_AUTH_TOKEN"]).startswith(TOKEN_FROM_ENV)
+    assert str(demo["environment"]["SQPD_DEMO_TOKEN"]).startswith(TOKEN_FROM_ENV)
     assert service["depends_on"]["zenoh"]["condition"] == "service_healthy"
     assert demo["depends_on"]["sqpd"]["condition"] == "service_healthy"
     assert demo["image"] == service["image"]
@@ -185,11 +192,40 @@ def test_compose_wiring(monkeypatch: pytest.MonkeyPatch) -> None:
         if key.startswith("SQPD_"):
             monkeypatch.delenv(key)
     for key, value in service["environment"].items():
-        monkeypatch.setenv(key, str(value))
+        text = str(value)
+        monkeypatch.setenv(key, "t0ken" if text.startswith(TOKEN_FROM_ENV) else text)
     settings = Settings()
+    assert settings.auth_token is not None
     assert settings.zenoh_mode == "client"
     assert settings.zenoh_connect == ["tcp/zenoh:7447"]
     assert "--rest-http-port" in router["command"]
+
+
+@pytest.mark.parametrize("name", ["zenoh", "sqpd", "demo"])
+def test_every_compose_service_is_hardened(name: str) -> None:
+    service = compose()["services"][name]
+    assert service["read_only"] is True
+    assert service["cap_drop"] == ["ALL"]
+    assert "no-new-privileges:true" in service["security_opt"]
+    assert service["pids_limit"] > 0
+    assert str(service["mem_limit"])[-1] in "mg"
+    assert "/tmp" in service["tmpfs"]  # the only writable place (matplotlib's config)
+
+
+def test_the_image_command_refuses_to_serve_beyond_loopback_without_a_token(
+    final_stage: Stage,
+) -> None:
+    """The CMD binds all interfaces: without SQPD_AUTH_TOKEN it stops at once with one line."""
+    cmd = substitute(exec_form(final_stage.last("CMD")), {"--port": str(free_port())})
+    env = {k: v for k, v in os.environ.items() if not k.startswith("SQPD_")}
+    run = subprocess.run([tool("sqpd"), *cmd[1:]], env=env, capture_output=True, text=True,
+                         timeout=60, check=False)  # fmt: skip
+    assert run.returncode == 2
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1, run.stderr
+    assert "refusing to serve beyond loopback without a token" in lines[0]
+    assert "HTTP on 0.0.0.0" in lines[0]
+    assert "Zenoh listen tcp/0.0.0.0:7447" in lines[0]
 
 
 # ------------------------------------------------------------------- what the image runs
@@ -227,6 +263,7 @@ def test_image_command_serves_and_turns_healthy(final_stage: Stage, tmp_path: Pa
     sqpd = tool("sqpd")
     env = {k: v for k, v in os.environ.items() if not k.startswith("SQPD_")}
     env.update({k: v for k, v in final_stage.env().items() if k.startswith("SQPD_")})
+    env["SQPD_AUTH_TOKEN"] = token = "deploy-test-s3cret"
     log = (tmp_path / "serve.log").open("w")
     server = subprocess.Popen(
         [sqpd, *argv[1:]], stdout=log, stderr=subprocess.STDOUT, env=env, cwd=tmp_path
@@ -247,6 +284,9 @@ def test_image_command_serves_and_turns_healthy(final_stage: Stage, tmp_path: Pa
             try:
                 body = {"objects": compose_demo_objects()}
                 ok, answer = zenoh_call(session, "sqpd/v1/repulse", body)
+                assert not ok  # the token guards Zenoh too
+                assert answer["error"]["code"] == "unauthorized"
+                ok, answer = zenoh_call(session, "sqpd/v1/repulse", body, token=token)
                 assert ok, answer
                 assert len(answer["objects"]) == 2
             finally:
@@ -257,6 +297,7 @@ def test_image_command_serves_and_turns_healthy(final_stage: Stage, tmp_path: Pa
                 "SQPD_DEMO_ZENOH_MODE": "peer",
                 "SQPD_DEMO_ZENOH_CONNECT": json.dumps([f"tcp/127.0.0.1:{zport}"]),
                 "SQPD_DEMO_PREFIX": "sqpd/v1",
+                "SQPD_DEMO_TOKEN": token,
             }
             demo = compose()["services"]["demo"]["command"]
             assert demo[0] == "python"
