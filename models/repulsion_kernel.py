@@ -87,9 +87,11 @@ _F = TypeVar("_F", bound=Callable[..., Any])
 
 
 def _jit(parallel: bool = False) -> Callable[[_F], _F]:
-    """``numba.njit(cache=True)``, typed so that mypy keeps the decorated function's signature."""
+    """``numba.njit(cache=True, nogil=True)``, typed so that mypy keeps the decorated function's
+    signature. ``nogil``: a kernel releases the GIL while it runs, so that the service's event
+    loop (probes, other requests' parsing) goes on while the model worker computes."""
     # A numba Dispatcher is called like the function it compiles.
-    return cast(Callable[[_F], _F], numba.njit(cache=True, parallel=parallel))
+    return cast(Callable[[_F], _F], numba.njit(cache=True, parallel=parallel, nogil=True))
 
 
 class _Objects(NamedTuple):

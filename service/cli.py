@@ -310,6 +310,8 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     _setting(limits, "--max-points", "max_points", "points per cloud", "200000", type=int)
     _setting(limits, "--max-objects", "max_objects", "objects per scene", "16", type=int)
     _setting(limits, "--max-pushes", "max_pushes", "pushes per rollout", "32", type=int)
+    _setting(limits, "--max-work", "max_work", "work budget of one request, voxel pairs; "
+             "beyond: 422", "400000000.0", type=float, metavar="W")  # fmt: skip
     zenoh = serve.add_argument_group("Zenoh")
     _setting(zenoh, "--no-zenoh", "zenoh_enabled", "HTTP only: no Zenoh session", "Zenoh on",
              action="store_const", const=False)  # fmt: skip

@@ -62,6 +62,8 @@ from sqpd.models.pipeline import GTPipeline, GTPrediction, PushDynamics, RPipeli
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch, SceneObjects
 from sqpd.models.segmenters import Segmenter, make_segmenter
+from sqpd.service import budget
+from sqpd.service.budget import DEFAULT_MAX_WORK
 from sqpd.service.errors import RequestError, invalid
 from sqpd.service.loading import find_models
 from sqpd.service.r_path import CloudJob, Recognised, recognise
@@ -240,6 +242,8 @@ class ModelCore:
         segmenter: the R path's segmenter for requests that name none.
         max_objects: most segments a request's cloud may split into (422 beyond, before
             recognition).
+        max_work: the work budget (:mod:`sqpd.service.budget`) of an R-path request, checked
+            on its recognised objects before the dynamics run.
     """
 
     def __init__(
@@ -255,8 +259,10 @@ class ModelCore:
         missing: Mapping[str, str] | None = None,
         segmenter: str = "euclidean",
         max_objects: int = MAX_OBJECTS,
+        max_work: float = DEFAULT_MAX_WORK,
     ) -> None:
         self.max_objects = max_objects
+        self.max_work = max_work
         self.repulsion_config = repulsion or RepulsionConfig()
         self.gt = GTPipeline(dynamics, self.repulsion_config, measurement)
         self.r: RPipeline | None = None
@@ -280,6 +286,7 @@ class ModelCore:
         table_z: float = 0.0,
         segmenter: str = "euclidean",
         max_objects: int = MAX_OBJECTS,
+        max_work: float = DEFAULT_MAX_WORK,
     ) -> ModelCore:
         """The core with whatever models ``models_dir`` (or the bundled folder) provides
         (:func:`sqpd.service.loading.find_models`)."""
@@ -295,6 +302,7 @@ class ModelCore:
             missing=found.missing,
             segmenter=segmenter,
             max_objects=max_objects,
+            max_work=max_work,
         )
 
     # --------------------------------------------------------------------------- info
@@ -495,12 +503,23 @@ class ModelCore:
         for i, result in found:
             if isinstance(result, RequestError):
                 errors[i] = result
-        ok = [(i, r) for i, r in found if isinstance(r, Recognised)]
+        for i, result in found:
+            if isinstance(result, Recognised):
+                errors[i] = self._over_budget(requests[i], result)
+        ok = [(i, r) for i, r in found if isinstance(r, Recognised) and errors[i] is None]
         if ok:
             shown = _wire_objects(SceneBatch.from_list([r.objects for _, r in ok], dtype=DTYPE))
             for (i, result), objects in zip(ok, shown, strict=True):
                 lists[i], echo[i] = result.objects, objects
         return SceneBatch.from_list(lists, dtype=DTYPE), echo, errors
+
+    def _over_budget(
+        self, request: PredictRequest | RolloutRequest, found: Recognised
+    ) -> RequestError | None:
+        steps = len(request.pushes) if isinstance(request, RolloutRequest) else 1
+        voxel = self.gt.measurement.voxel_size
+        sizes = found.objects.sizes.tolist()
+        return budget.check(sizes, steps, voxel, self.max_work, "point_cloud.points")
 
     def _pending(
         self, operation: str, requests: Sequence[PredictRequest | RolloutRequest]

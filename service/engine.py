@@ -33,6 +33,7 @@ from sqpd.client.schema import (
     WireModel,
     error_details,
 )
+from sqpd.service import budget
 from sqpd.service.batcher import (
     BatcherClosed,
     Completed,
@@ -163,6 +164,7 @@ def default_core(settings: Settings) -> ModelCore:
         table_z=settings.table_z,
         segmenter=settings.segmenter,
         max_objects=settings.max_objects,
+        max_work=settings.max_work,
     )
 
 
@@ -270,7 +272,7 @@ class Engine:
         if model is None:
             raise RequestError(404, "not_found", f"unknown operation {operation!r}")
         try:
-            return model.model_validate(data, context=self._context)
+            request = model.model_validate(data, context=self._context)
         except ValidationError as exc:
             errors = exc.errors(include_url=False, include_context=False, include_input=False)
             details = error_details(list(errors))
@@ -278,6 +280,22 @@ class Engine:
             raise RequestError(
                 422, "validation_error", f"invalid request: {summary}", details
             ) from None
+        over = self.over_budget(request)
+        if over is not None:
+            raise over
+        return request
+
+    def over_budget(self, request: WireModel) -> RequestError | None:
+        """The 422 ``work_budget`` of a GT-path request over ``max_work`` (the R path is
+        checked by the core once its objects are recognised)."""
+        objects = getattr(request, "objects", None)
+        if not objects:
+            return None
+        pushes = getattr(request, "pushes", None)
+        steps, field = (len(pushes), "pushes") if pushes is not None else (1, "objects")
+        sizes = [o.shape.size for o in objects]
+        voxel = self.settings.measurement.voxel_size
+        return budget.check(sizes, steps, voxel, self.settings.max_work, field)
 
     def parse(self, operation: str, body: bytes, media: str) -> WireModel:
         return self.validate(operation, self.decode(body, media))

@@ -87,6 +87,13 @@ class Settings(BaseSettings):
     max_pushes: int = Field(
         default=MAX_PUSHES, ge=1, le=MAX_PUSHES, description="pushes per rollout"
     )
+    max_work: float = Field(
+        default=4e8,
+        gt=0,
+        description="work budget of one request, voxel pairs: steps × Σ object voxels at the "
+        "measurement's voxel size × (objects − 1) (sqpd.service.budget); beyond it 422 "
+        "work_budget, before the model runs",
+    )
     table_z: float = Field(
         default=0.0,
         ge=-WORKSPACE_MAX,

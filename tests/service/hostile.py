@@ -38,6 +38,28 @@ def wide_clusters(width: float, count: int, seed: int = 0) -> np.ndarray:
     return np.concatenate(parts).astype(np.float32)
 
 
+def cluster_grid(count: int, width: float, seed: int = 0) -> np.ndarray:
+    """``count`` separate clusters of 600 points, ``width`` metres wide and tall, 0.25 m apart
+    on a grid of four columns on a table at z = 0 (metres, float32)."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for i in range(count):
+        centre = np.array([(i % 4) * 0.25, (i // 4) * 0.25, width / 2])
+        parts.append(centre + rng.uniform(-width / 2, width / 2, size=(600, 3)))
+    return np.concatenate(parts).astype(np.float32)
+
+
+def pile(count: int, half: float) -> list[dict[str, Any]]:
+    """``count`` cubes of half-length ``half`` piled into each other (1 mm apart), on the table."""
+    return [
+        {
+            "shape": {"size": [half] * 3, "exponents": [0.2, 0.2]},
+            "pose": {"position": [0.001 * i, 0.0, half], "orientation": [0.0, 0.0, 0.0, 1.0]},
+        }
+        for i in range(count)
+    ]
+
+
 def far_object_predict(x: float) -> dict[str, Any]:
     """One 6 cm cube at ``x`` metres pushed outward (+x) from 0.1 m behind it."""
     cube = {
@@ -86,4 +108,13 @@ HOSTILE = (
     Hostile("2_m_clusters_predict", "predict",
             {"point_cloud": {"points": wide_clusters(2.0, 2)}, "push": PUSH},
             422, ("point_cloud.points", "recognised_size_out_of_range")),
+    Hostile("16_piled_objects_6_pushes", "rollout",
+            {"objects": pile(16, 0.07), "pushes": [PUSH] * 6},
+            422, ("pushes", "work_budget")),
+    Hostile("16_piled_objects_32_pushes", "rollout",
+            {"objects": pile(16, 0.05), "pushes": [PUSH] * 32},
+            422, ("pushes", "work_budget")),
+    Hostile("16_clusters_32_pushes", "rollout",
+            {"point_cloud": {"points": cluster_grid(16, 0.12)}, "pushes": [PUSH] * 32},
+            422, ("point_cloud.points", "work_budget")),
 )  # fmt: skip

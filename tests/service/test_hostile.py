@@ -5,6 +5,7 @@ failing request fails alone, its batch-mates answered in the same model call."""
 from __future__ import annotations
 
 import concurrent.futures
+import time
 from typing import Any
 
 import httpx
@@ -18,9 +19,11 @@ from tests.service.conftest import Secured
 from tests.service.helpers import metric, scene_objects, zenoh_call
 from tests.service.hostile import (
     HOSTILE,
+    PUSH,
     TOKEN,
     cluster_cloud,
     far_object_predict,
+    pile,
     wide_clusters,
 )
 
@@ -157,3 +160,38 @@ def test_the_cluster_builders_make_what_the_cases_say() -> None:
     assert gaps.min() > 0.1
     wide = wide_clusters(2.0, 2)
     assert np.ptp(wide[: len(wide) // 2, 0]) > 1.9
+
+
+def test_a_rollout_of_32_pushes_on_16_tabletop_objects_is_within_the_budget(
+    secured: Secured,
+) -> None:
+    objects = [
+        {"shape": {"size": [0.03] * 3, "exponents": [0.2, 0.2]},
+         "pose": {"position": [0.08 * (i % 4), 0.08 * (i // 4), 0.03], "orientation": [0, 0, 0, 1]}}
+        for i in range(16)
+    ]  # fmt: skip
+    with httpx.Client(timeout=120) as client:
+        status, answer = _post(client, f"{secured.url}/v1/rollout",
+                               {"objects": objects, "pushes": [PUSH] * 32})  # fmt: skip
+    assert status == 200, answer
+    assert len(answer["steps"]) == 32
+
+
+def test_probes_answer_while_the_worker_is_busy(secured: Secured) -> None:
+    """16 large objects piled into each other, one push: within the budget, seconds of voxel
+    work on the worker; /readyz and /livez keep answering within a second meanwhile."""
+    body = {"objects": pile(16, 0.07), "pushes": [PUSH]}
+    with httpx.Client(timeout=120) as client, concurrent.futures.ThreadPoolExecutor(1) as pool:
+        busy = pool.submit(_post, client, f"{secured.url}/v1/rollout", body)
+        slowest, probes = 0.0, 0
+        while not busy.done():
+            for path in ("/readyz", "/livez"):
+                started = time.perf_counter()
+                assert client.get(f"{secured.url}{path}", timeout=5).status_code == 200
+                slowest = max(slowest, time.perf_counter() - started)
+                probes += 1
+            time.sleep(0.05)
+        status, answer = busy.result()
+    assert status == 200, answer
+    assert probes >= 10  # the worker was busy long enough to be probed
+    assert slowest < 1.0
