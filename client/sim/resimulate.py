@@ -166,7 +166,11 @@ def resimulate(
         raise ValueError(f"records lack the fields {missing}")
     total = len(records["n_objects"])
     tasks = [
-        ({name: np.asarray(records[name])[k : k + chunk] for name in RESIMULATION_FIELDS}, config, k)
+        (
+            {name: np.asarray(records[name])[k : k + chunk] for name in RESIMULATION_FIELDS},
+            config,
+            k,
+        )
         for k in range(0, total, chunk)
     ]
     if config.workers == 1 or len(tasks) <= 1:

@@ -21,6 +21,9 @@ sqpd data generate data/many --train 0 --val 0 --test 400 --objects 5,6 --seed 0
 # 2. The ablation: one change at a time on the first 24 000 training records, 20 epochs each,
 #    two runs at a time on one thread each (runs/ablation/00-thesis-protocol is a copy of
 #    models/weights/thesis/dynamics.*, trained by the thesis protocol on data/push).
+mkdir -p runs/ablation/00-thesis-protocol
+cp models/weights/thesis/dynamics.safetensors runs/ablation/00-thesis-protocol/best.safetensors
+cp models/weights/thesis/dynamics.json runs/ablation/00-thesis-protocol/best.json
 ablation() {
     sqpd train dynamics --data data/fresh --out "runs/ablation/$1" --max-train 24000 \
         --epochs 20 --threads 1 "${@:2}"
@@ -32,11 +35,18 @@ ablation 03-noise --contact-features --input-noise 0.001 &
 ablation 04-rollout --contact-features --rollout-weight 1.0 &
 wait
 
-# 3. The final run on every training record, with the changes that helped (contact features
-#    and the two-step term; input noise made no difference and is left out).
-sqpd train dynamics --data data/fresh --out runs/dynamics_fresh --epochs 30 --threads 2 \
-    --contact-features --rollout-weight 1.0
-sqpd models copy runs/dynamics_fresh/best models/weights/dynamics
+# 3. The final runs on every training record (61 611 clean pushes): contact features (input
+#    noise made no difference and is left out), 30 epochs, then 8 epochs of fine-tuning with the
+#    two-step term, which cut the error after 5 chained pushes by a quarter in the ablation.
+sqpd train dynamics --data data/fresh --out runs/dynamics_fresh --epochs 30 --threads 1 \
+    --contact-features
+sqpd train dynamics --data data/fresh --out runs/dynamics_fresh_rollout \
+    --init runs/dynamics_fresh/best --epochs 8 --lr 3e-4 --threads 2 --contact-features \
+    --rollout-weight 1.0
+mkdir -p runs/ablation/05-full-data runs/ablation/06-rollout-finetune
+cp runs/dynamics_fresh/best.* runs/ablation/05-full-data/
+cp runs/dynamics_fresh_rollout/best.* runs/ablation/06-rollout-finetune/
+sqpd models copy runs/dynamics_fresh_rollout/best models/weights/dynamics
 
 # 4. The evaluation (models/EVALUATION.md).
 sqpd eval --sections gt,many,fresh,bullet,ablation,steps --official runs/official/dynamics \
