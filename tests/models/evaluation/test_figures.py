@@ -35,16 +35,18 @@ from tests.helpers import assert_png, simulate_dataset
 @pytest.fixture(scope="module")
 def data(tmp_path_factory: pytest.TempPathFactory) -> Path:
     # Not the shared tiny dataset: the choice of Figure 4.6's scenes is tested only where some
-    # predictions penetrate. Seed 0: two of the four 3-object predictions penetrate (3.8 % and
-    # 2.8 %).
+    # predictions penetrate. Seed 0: two of the four 3-object predictions of the thesis-protocol
+    # network penetrate (3.8 % and 2.8 %).
     return simulate_dataset(tmp_path_factory.mktemp("push_figures"), seed=0, train=0, val=0,
                             test=12, shard_size=12, object_counts=(2, 3, 4))  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def gt(bundled_weights: Path) -> GTPipeline:
+    # The thesis-protocol network: its predictions penetrate more often than the default one's
+    # (0.75 % against 0.20 % on the test split), which the choice test needs.
     repulsion = load_repulsion_config(bundled_weights / "repulsion")
-    return GTPipeline(load_dynamics(bundled_weights / "dynamics"), repulsion)
+    return GTPipeline(load_dynamics(bundled_weights / "thesis" / "dynamics"), repulsion)
 
 
 @pytest.fixture(scope="module")
