@@ -788,16 +788,18 @@ def test_non_finite_pushes_name_the_argument() -> None:
     assert torch.isfinite(encode_push(scene, big, direction, 0.0, dtype=F64).a).any()
 
 
-def test_predict_dispatches_few_operators() -> None:
+@pytest.mark.parametrize(("weights", "limit"), [("thesis/dynamics", 1000), ("dynamics", 1500)])
+def test_predict_dispatches_few_operators(weights: str, limit: int) -> None:
     """One 4-object prediction: 1 896 ATen calls before the vectorised encoding and network
-    (torch 2.13, nested calls included), about 700 after."""
+    (torch 2.13, nested calls included), about 700 after; the contact features of the default
+    network add about 630."""
     from torch.profiler import ProfilerActivity, profile
 
-    model = load_dynamics(BUNDLED_WEIGHTS / "dynamics")
+    model = load_dynamics(BUNDLED_WEIGHTS / weights)
     scene = random_scenes(1, SceneSpec(min_objects=4, max_objects=4, penetration=None), 0)
     start, direction = _push_at_first_object(scene, torch.tensor([0.5]), 0.0)
     model.predict(scene, start, direction, torch.zeros(1))
     with profile(activities=[ProfilerActivity.CPU]) as prof:
         model.predict(scene, start, direction, torch.zeros(1))
     calls = sum(e.count for e in prof.key_averages() if e.key.startswith("aten::"))
-    assert calls < 1000, calls
+    assert calls < limit, calls

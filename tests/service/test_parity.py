@@ -85,7 +85,7 @@ def served(request: pytest.FixtureRequest) -> Iterator[tuple[str, GTPipeline]]:
         yield server.url, pipeline
 
 
-SCENES = [(2, 11, 0.0), (3, 11, 1.2), (4, 13, -2.0)]  # seeds where repulsion runs
+SCENES = [(2, 3, 0.0), (3, 11, 1.2), (4, 13, -2.0)]  # seeds where repulsion runs (bundled network)
 
 
 @pytest.mark.parametrize(("count", "seed", "angle"), SCENES)
