@@ -26,8 +26,8 @@ class Recogniser(Protocol):
     segmentation_points: int
     min_points: int
 
-    def objects_from_labels(
-        self, clouds: Tensor, labels: Tensor, table: Tensor
+    def recognize_segments(
+        self, clouds: Tensor, labels: Tensor, table_z: Tensor | float
     ) -> tuple[SceneBatch, Tensor]: ...
 
 
@@ -114,7 +114,7 @@ def recognize_with_prior(
     segmented = segmenter(clouds, mask).cpu()
     labels = torch.where((labels < 0) & (segmented >= 0), n + segmented, labels)
     labels, kept = compact(tidy(cpu_clouds, labels, mask), pipeline.min_points)
-    scene, _ = pipeline.objects_from_labels(cpu_clouds, labels, table)
+    scene, _ = pipeline.recognize_segments(cpu_clouds, labels, table)
     identities = torch.full(scene.mask.shape, -1, dtype=torch.long)
     for k, old in enumerate(kept):
         ids = torch.tensor(old, dtype=torch.long)

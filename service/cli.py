@@ -151,6 +151,16 @@ def check_models_dir(folder: Path | None) -> None:
         raise StartError(f"models folder {folder} holds no checkpoint; {fix}")
 
 
+def check_exposure(settings: Settings) -> None:
+    """Raise :class:`StartError` when the service would be reachable beyond loopback without a
+    token and without ``--insecure`` (:func:`sqpd.service.exposure.refusal`)."""
+    from sqpd.service.exposure import refusal
+
+    reason = refusal(settings)
+    if reason is not None:
+        raise StartError(reason)
+
+
 def bind_http(host: str, port: int) -> socket.socket:
     """The HTTP socket, bound and listening, so that a taken port fails before anything starts.
 
@@ -202,6 +212,7 @@ def open_zenoh(settings: Settings) -> Any:
 def _run_serve(args: argparse.Namespace) -> int:
     configure_logging(args.log_level, args.log_format)
     settings = serve_settings(args)
+    check_exposure(settings)
     check_models_dir(settings.models_dir)
     sock = bind_http(settings.host, settings.port)
     session = None
@@ -257,9 +268,12 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     _setting(http, "--host", "host", "HTTP bind address", "127.0.0.1", metavar="ADDRESS")
     _setting(http, "--port", "port", "HTTP port; 0: any free one", "8000", type=int)
     _setting(
-        http, "--token", "auth_token", "bearer token required on /v1/* (prefer the variable: "
-        "a flag shows in the process list)", "none, no authentication", metavar="TOKEN",
+        http, "--token", "auth_token", "bearer token required on /v1/* and as every Zenoh "
+        "query's attachment (prefer the variable: a flag shows in the process list)",
+        "none, no authentication", metavar="TOKEN",
     )  # fmt: skip
+    _setting(http, "--insecure", "insecure", "serve beyond loopback without a token "
+             "(refused otherwise)", "off", action="store_const", const=True)  # fmt: skip
     _setting(http, "--max-body-bytes", "max_body_bytes", "request body cap, bytes; beyond: 413",
              "16777216", type=int)  # fmt: skip
     models = serve.add_argument_group("models")
@@ -296,6 +310,8 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     _setting(limits, "--max-points", "max_points", "points per cloud", "200000", type=int)
     _setting(limits, "--max-objects", "max_objects", "objects per scene", "16", type=int)
     _setting(limits, "--max-pushes", "max_pushes", "pushes per rollout", "32", type=int)
+    _setting(limits, "--max-work", "max_work", "work budget of one request, voxel pairs; "
+             "beyond: 422", "400000000.0", type=float, metavar="W")  # fmt: skip
     zenoh = serve.add_argument_group("Zenoh")
     _setting(zenoh, "--no-zenoh", "zenoh_enabled", "HTTP only: no Zenoh session", "Zenoh on",
              action="store_const", const=False)  # fmt: skip
@@ -313,6 +329,10 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
              "access control), applied first", "none", type=Path, metavar="FILE")  # fmt: skip
     _setting(zenoh, "--zenoh-workers", "zenoh_workers", "threads decoding and answering "
              "queries", "4", type=int)  # fmt: skip
+    _setting(zenoh, "--zenoh-queue-size", "zenoh_queue_size", "Zenoh requests in flight; "
+             "beyond: 'overloaded'", "64", type=int)  # fmt: skip
+    _setting(zenoh, "--zenoh-queue-bytes", "zenoh_queue_bytes", "payload bytes of the Zenoh "
+             "requests in flight; beyond: 'overloaded'", "67108864", type=int)  # fmt: skip
     logs = serve.add_argument_group("logging")
     logs.add_argument(
         "--log-level", default="info", choices=LOG_LEVELS,

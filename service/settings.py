@@ -5,6 +5,10 @@ Examples: ``SQPD_PORT=8080``, ``SQPD_MAX_DELAY_MS=2``, ``SQPD_ZENOH_MODE=client`
 ``SQPD_MEASUREMENT__VOXEL_SIZE=0.002``,
 ``SQPD_AUTH_TOKEN=...``. Units: metres, seconds or milliseconds as named.
 
+On Zenoh, ``auth_token`` is carried as the query's attachment (see
+:mod:`sqpd.client.zenoh_auth`); the session's ``transport/link/rx/max_message_size`` is set from
+``max_body_bytes``, and ``zenoh_queue_size`` / ``zenoh_queue_bytes`` bound what waits.
+
 Zenoh TLS and access control are session/router configuration, not settings of this service:
 point ``zenoh_config_file`` at a Zenoh JSON5 configuration (``transport/link/tls``,
 ``access_control``) and use ``tls/`` endpoints; the explicit endpoint settings are applied on
@@ -19,7 +23,13 @@ from typing import Literal
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from sqpd.client.schema import MAX_OBJECTS, MAX_POINTS, MAX_PUSHES, SegmenterName
+from sqpd.client.schema import (
+    MAX_OBJECTS,
+    MAX_POINTS,
+    MAX_PUSHES,
+    WORKSPACE_MAX,
+    SegmenterName,
+)
 from sqpd.models.measurement import PenetrationMeasure
 from sqpd.models.repulsion import RepulsionConfig
 
@@ -35,7 +45,14 @@ class Settings(BaseSettings):
     host: str = Field(default="127.0.0.1", description="HTTP bind address")
     port: int = Field(default=8000, ge=0, le=65535, description="HTTP port")
     auth_token: SecretStr | None = Field(
-        default=None, description="bearer token required on /v1/* when set (HTTP)"
+        default=None,
+        description="bearer token required on /v1/* (HTTP) and on every Zenoh query and "
+        "stream scene (its attachment) when set",
+    )
+    insecure: bool = Field(
+        default=False,
+        description="serve beyond loopback (HTTP bind address, Zenoh endpoints) without a "
+        "token; sqpd serve refuses that otherwise",
     )
     max_body_bytes: int = Field(
         default=16 * 1024 * 1024, gt=0, description="request body cap, bytes (413 beyond it)"
@@ -70,8 +87,19 @@ class Settings(BaseSettings):
     max_pushes: int = Field(
         default=MAX_PUSHES, ge=1, le=MAX_PUSHES, description="pushes per rollout"
     )
+    max_work: float = Field(
+        default=4e8,
+        gt=0,
+        description="work budget of one request, voxel pairs: steps × Σ object voxels at the "
+        "measurement's voxel size × (objects − 1) (sqpd.service.budget); beyond it 422 "
+        "work_budget, before the model runs",
+    )
     table_z: float = Field(
-        default=0.0, allow_inf_nan=False, description="table-top height when a request omits it, m"
+        default=0.0,
+        ge=-WORKSPACE_MAX,
+        le=WORKSPACE_MAX,
+        allow_inf_nan=False,
+        description="table-top height when a request omits it, m",
     )
     repulsion: RepulsionConfig = Field(
         default_factory=RepulsionConfig,
@@ -108,4 +136,16 @@ class Settings(BaseSettings):
     )
     zenoh_workers: int = Field(
         default=4, ge=1, description="threads decoding and replying to queries"
+    )
+    zenoh_queue_size: int = Field(
+        default=64,
+        ge=1,
+        description="Zenoh queries and stream scenes in flight (arrived, not yet answered); "
+        "beyond it an 'overloaded' error reply (503)",
+    )
+    zenoh_queue_bytes: int = Field(
+        default=64 * 1024 * 1024,
+        gt=0,
+        description="payload bytes of the Zenoh queries and scenes in flight; beyond it an "
+        "'overloaded' error reply (503)",
     )
