@@ -496,9 +496,14 @@ def _he_network(seed: int) -> DynamicsNetwork:
     return network.eval()
 
 
+#: The float32 checkpoint the regression reference was written with: the thesis-protocol network
+#: (the bundled default until 2026-12-15), kept so that the reference keeps being checked.
+REFERENCE_WEIGHTS = BUNDLED_WEIGHTS / "thesis" / "dynamics"
+
+
 def _regression_model(kind: str) -> DynamicsModel:
     if kind == "float32":
-        return load_dynamics(BUNDLED_WEIGHTS / "dynamics")
+        return load_dynamics(REFERENCE_WEIGHTS)
     return DynamicsModel(_he_network(0).double(), FrameAdapter(OFFICIAL_TABLE_Z))
 
 
@@ -551,7 +556,7 @@ def _regression_cases() -> dict[str, tuple[SceneBatch, Tensor, Tensor, Tensor]]:
 def _write_regression(path: Path = REGRESSION) -> None:
     """Write :data:`REGRESSION` with the current implementation. Only for a change that is
     meant to change the model's outputs; the file holds the outputs of commit f1487a7."""
-    tensors = BUNDLED_WEIGHTS / "dynamics.safetensors"
+    tensors = REFERENCE_WEIGHTS.with_suffix(".safetensors")
     data: dict[str, Any] = {
         "about": "Inputs and outputs of the dynamics model before the vectorised encoding and "
         "network (commit f1487a7), written by _write_regression in tests/models/test_dynamics.py. "
@@ -602,7 +607,7 @@ def test_outputs_match_the_previous_implementation(
     regression: dict[str, Any], kind: str, name: str
 ) -> None:
     if kind == "float32":
-        tensors = (BUNDLED_WEIGHTS / "dynamics.safetensors").read_bytes()
+        tensors = REFERENCE_WEIGHTS.with_suffix(".safetensors").read_bytes()
         if hashlib.sha256(tensors).hexdigest() != regression["float32_checkpoint_sha256"]:
             pytest.skip("the bundled dynamics checkpoint changed since the reference was written")
     model, dtype = _regression_model(kind), getattr(torch, kind)
