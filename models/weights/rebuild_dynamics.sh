@@ -41,7 +41,7 @@ wait
 sqpd train dynamics --data data/fresh --out runs/dynamics_fresh --epochs 30 --threads 1 \
     --contact-features
 sqpd train dynamics --data data/fresh --out runs/dynamics_fresh_rollout \
-    --init runs/dynamics_fresh/best --epochs 8 --lr 3e-4 --threads 2 --contact-features \
+    --init runs/dynamics_fresh/best --epochs 8 --lr 3e-4 --threads 1 --contact-features \
     --rollout-weight 1.0
 mkdir -p runs/ablation/05-full-data runs/ablation/06-rollout-finetune
 cp runs/dynamics_fresh/best.* runs/ablation/05-full-data/
