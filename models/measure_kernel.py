@@ -49,9 +49,10 @@ over every voxel inside.
 The packing (``repulsion_kernel._pack``), the column layout, the culls and the per-voxel
 arithmetic are those of :mod:`sqpd.models.repulsion_kernel`: :func:`lay_out` is its
 ``_lay_out`` computed on one quadrant of the symmetric grid (bit for bit the same layers, a
-quarter of the work), and :func:`footprint_columns`, :func:`column_base`, :func:`column_terms`,
-:func:`voxel_log_f` and :func:`voxel_depth` are its inner loop (``_pair``) factored into
-functions, operation by operation, so that both kernels can share one implementation.
+quarter of the work), :func:`~sqpd.models.repulsion_kernel.footprint_columns` is the column
+range both kernels share, and :func:`column_base`, :func:`column_terms`, :func:`voxel_log_f`
+and :func:`voxel_depth` are its inner loop (``_pair``) factored into functions, operation by
+operation.
 """
 
 from __future__ import annotations
@@ -75,6 +76,7 @@ from sqpd.models.repulsion_kernel import (
     _logaddexp,
     _Objects,
     _pack,
+    footprint_columns,
 )
 from sqpd.models.scene import SceneBatch
 
@@ -144,45 +146,6 @@ def lay_out(m: int, objects: _Objects, d: float) -> int:
                 layers[high + iy] = layers[high + mirror] = 1
                 total += 1
     return 8 * total
-
-
-@_jit()
-def footprint_columns(
-    ri: F64, rj: F64, vx: float, vy: float, reach: F64, hx: int, hy: int, d: float
-) -> tuple[int, int, int, int]:
-    """The columns of i centred in the bounding rectangle, in i's frame, of j's inflated
-    footprint (the cull of ``columns.upright_candidates``): ix ∈ [fx, lx], iy ∈ [fy, ly].
-
-    Args:
-        ri, rj: (3, 3) rotations of i and j. vx, vy: t_j − t_i in the world's xy, metres.
-        reach: (3,) j's inflated half-lengths, metres. hx, hy: i's column half-counts.
-        d: the voxel edge, metres.
-
-    Returns:
-        (fx, lx, fy, ly); the range is empty where lx < fx or ly < fy.
-    """
-    centre_x = ri[0, 0] * vx + ri[1, 0] * vy
-    centre_y = ri[0, 1] * vx + ri[1, 1] * vy
-    width_x = (
-        abs(ri[0, 0] * rj[0, 0] + ri[1, 0] * rj[1, 0]) * reach[0]
-        + abs(ri[0, 0] * rj[0, 1] + ri[1, 0] * rj[1, 1]) * reach[1]
-    )
-    width_y = (
-        abs(ri[0, 1] * rj[0, 0] + ri[1, 1] * rj[1, 0]) * reach[0]
-        + abs(ri[0, 1] * rj[0, 1] + ri[1, 1] * rj[1, 1]) * reach[1]
-    )
-    off_x, off_y = hx - 0.5, hy - 0.5
-    fx = max(np.ceil((centre_x - width_x) / d + off_x), 0.0)
-    lx = min(np.floor((centre_x + width_x) / d + off_x), 2.0 * hx - 1)
-    fy = max(np.ceil((centre_y - width_y) / d + off_y), 0.0)
-    ly = min(np.floor((centre_y + width_y) / d + off_y), 2.0 * hy - 1)
-    # Far outside the grid the floats may exceed int64: clip to one past the grid first.
-    return (
-        int(fx) if fx <= 2 * hx else 2 * hx,
-        int(lx) if lx >= -1 else -1,
-        int(fy) if fy <= 2 * hy else 2 * hy,
-        int(ly) if ly >= -1 else -1,
-    )
 
 
 @_jit()

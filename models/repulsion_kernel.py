@@ -247,6 +247,45 @@ def _lay_out(m: int, objects: _Objects, d: float) -> None:
 
 
 @_jit()
+def footprint_columns(
+    ri: F64, rj: F64, vx: float, vy: float, reach: F64, hx: int, hy: int, d: float
+) -> tuple[int, int, int, int]:
+    """The columns of i centred in the bounding rectangle, in i's frame, of j's inflated
+    footprint (the cull of ``columns.upright_candidates``): ix ∈ [fx, lx], iy ∈ [fy, ly].
+
+    Args:
+        ri, rj: (3, 3) rotations of i and j. vx, vy: t_j − t_i in the world's xy, metres.
+        reach: (3,) j's inflated half-lengths, metres. hx, hy: i's column half-counts.
+        d: the voxel edge, metres.
+
+    Returns:
+        (fx, lx, fy, ly); the range is empty where lx < fx or ly < fy.
+    """
+    centre_x = ri[0, 0] * vx + ri[1, 0] * vy
+    centre_y = ri[0, 1] * vx + ri[1, 1] * vy
+    width_x = (
+        abs(ri[0, 0] * rj[0, 0] + ri[1, 0] * rj[1, 0]) * reach[0]
+        + abs(ri[0, 0] * rj[0, 1] + ri[1, 0] * rj[1, 1]) * reach[1]
+    )
+    width_y = (
+        abs(ri[0, 1] * rj[0, 0] + ri[1, 1] * rj[1, 0]) * reach[0]
+        + abs(ri[0, 1] * rj[0, 1] + ri[1, 1] * rj[1, 1]) * reach[1]
+    )
+    off_x, off_y = hx - 0.5, hy - 0.5
+    fx = max(np.ceil((centre_x - width_x) / d + off_x), 0.0)
+    lx = min(np.floor((centre_x + width_x) / d + off_x), 2.0 * hx - 1)
+    fy = max(np.ceil((centre_y - width_y) / d + off_y), 0.0)
+    ly = min(np.floor((centre_y + width_y) / d + off_y), 2.0 * hy - 1)
+    # Far outside the grid the floats may exceed int64: clip to one past the grid first.
+    return (
+        int(fx) if fx <= 2 * hx else 2 * hx,
+        int(lx) if lx >= -1 else -1,
+        int(fy) if fy <= 2 * hy else 2 * hy,
+        int(ly) if ly >= -1 else -1,
+    )
+
+
+@_jit()
 def _pair(
     i: int,
     j: int,
@@ -273,24 +312,11 @@ def _pair(
     ratio, half_e1 = shape[_RATIO], shape[_HALF_E1]
     reach = objects.reach[j]
 
-    # The bounding rectangle, in i's frame, of j's inflated footprint: columns ix ∈ [fx, lx] …
+    # The columns of i in the bounding rectangle, in i's frame, of j's inflated footprint.
     vx, vy = origin[j, 0] - origin[i, 0], origin[j, 1] - origin[i, 1]
-    centre_x = ri[0, 0] * vx + ri[1, 0] * vy
-    centre_y = ri[0, 1] * vx + ri[1, 1] * vy
-    width_x = (
-        abs(ri[0, 0] * rj[0, 0] + ri[1, 0] * rj[1, 0]) * reach[0]
-        + abs(ri[0, 0] * rj[0, 1] + ri[1, 0] * rj[1, 1]) * reach[1]
-    )
-    width_y = (
-        abs(ri[0, 1] * rj[0, 0] + ri[1, 1] * rj[1, 0]) * reach[0]
-        + abs(ri[0, 1] * rj[0, 1] + ri[1, 1] * rj[1, 1]) * reach[1]
-    )
     hx, hy = objects.half[i, 0], objects.half[i, 1]
     off_x, off_y = hx - 0.5, hy - 0.5
-    fx = max(np.ceil((centre_x - width_x) / d + off_x), 0.0)
-    lx = min(np.floor((centre_x + width_x) / d + off_x), 2.0 * hx - 1)
-    fy = max(np.ceil((centre_y - width_y) / d + off_y), 0.0)
-    ly = min(np.floor((centre_y + width_y) / d + off_y), 2.0 * hy - 1)
+    fx, lx, fy, ly = footprint_columns(ri, rj, vx, vy, reach, hx, hy, d)
 
     for ix in range(int(fx), int(lx) + 1):
         for iy in range(int(fy), int(ly) + 1):

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 Kind = Literal["box", "cylinder"]
 SizeSet = Literal["known", "unknown", "fresh"]
 
-KIND_CODES: dict[str, int] = {"box": 1, "cylinder": 2}
+KIND_CODES: dict[Kind, int] = {"box": 1, "cylinder": 2}
 """Integer codes stored in the dataset (0 = no object / padding)."""
 
 # Official size lists (cm): box full extents, cylinder (radius, height). Training uses "known",

@@ -43,8 +43,7 @@ RESIMULATION_FIELDS = (
     "push_speed",
 )
 
-_KINDS: dict[int, Kind] = {1: "box", 2: "cylinder"}
-assert all(KIND_CODES[kind] == code for code, kind in _KINDS.items())
+_KINDS: dict[int, Kind] = {code: kind for kind, code in KIND_CODES.items()}
 
 
 @dataclass(frozen=True)

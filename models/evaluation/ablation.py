@@ -9,7 +9,6 @@ training options that differ from the previous run's (one change at a time), and
 
 from __future__ import annotations
 
-import json
 import math
 import shlex
 from pathlib import Path
@@ -97,7 +96,7 @@ def evaluate_ablation(data: str | Path, runs: Path, limit: int | None = None) ->
         lines.append(
             f"| {folder.name} | `{change}` | " + " | ".join(f"{v:.3f}" for v in values) + " |"
         )
-        epoch = json.loads(json.dumps(sidecar.get("metrics", {}))).get("epoch")
+        epoch = sidecar.get("metrics", {}).get("epoch")
         rows.append(
             {"run": folder.name, "flags": flags, "epoch": epoch}
             | {key: total.values[key] for key, _ in ABLATION_COLUMNS}

@@ -57,17 +57,16 @@ def _run_eval(args: argparse.Namespace) -> int:
     thesis = args.thesis_dynamics
     if thesis is None and (BUNDLED_WEIGHTS / "thesis" / "dynamics.json").exists():
         thesis = str(BUNDLED_WEIGHTS / "thesis" / "dynamics")
+    resimulation = None
+    if args.resim_draws > 0 and set(GT_SECTIONS) & set(sections):
+        from sqpd.client.sim.resimulate import ResimulationConfig
+
+        resimulation = ResimulationConfig(draws=args.resim_draws, workers=args.resim_workers)
     for name, (key, data_arg) in GT_SECTIONS.items():
         if name not in sections:
             continue
-        from sqpd.client.sim.resimulate import ResimulationConfig
         from sqpd.models.evaluation.gt_path import evaluate_gt_path
 
-        resimulation = (
-            ResimulationConfig(draws=args.resim_draws, workers=args.resim_workers)
-            if args.resim_draws > 0
-            else None
-        )
         result = evaluate_gt_path(
             getattr(args, data_arg), dynamics, repulsion, args.official, args.limit,
             thesis=thesis if thesis != dynamics else None, resimulation=resimulation,

@@ -174,14 +174,15 @@ def min_translation_rows(predicted: SceneBatch) -> SceneBatch:
 
 
 def resimulated_scenes(
-    data: str | Path, test: TestScenes, limit: int | None, config: ResimulationConfig
+    arrays: dict[str, Tensor], test: TestScenes, config: ResimulationConfig
 ) -> SceneBatch:
-    """The test pushes re-simulated in MuJoCo with the friction drawn anew (the mean of
+    """The test pushes (``arrays``, the records ``test`` was made of, with the
+    re-simulation's fields) re-simulated in MuJoCo with the friction drawn anew (the mean of
     ``config.draws`` outcomes per push), as a scene batch in the test scenes' slots."""
     from sqpd.client.sim.resimulate import RESIMULATION_FIELDS, resimulate
 
-    arrays = multi_object_arrays(data, "test", RESIMULATION_FIELDS, limit)
-    positions, quaternions = resimulate({k: v.numpy() for k, v in arrays.items()}, config)
+    records = {k: arrays[k].numpy() for k in RESIMULATION_FIELDS}
+    positions, quaternions = resimulate(records, config)
     return test.before.with_poses(torch.from_numpy(positions), torch.from_numpy(quaternions))
 
 
@@ -206,7 +207,13 @@ def evaluate_gt_path(
     network trained by the thesis's protocol) and ``official`` add rows for those networks;
     ``resimulation`` adds the row of MuJoCo re-simulating every push with unknown friction.
     """
-    test = load_test_scenes(data, limit=limit)
+    fields: tuple[str, ...] = (*SCENE_FIELDS, "push_object")
+    if resimulation is not None:
+        from sqpd.client.sim.resimulate import RESIMULATION_FIELDS
+
+        fields = tuple(dict.fromkeys((*fields, *RESIMULATION_FIELDS)))
+    arrays = multi_object_arrays(data, "test", fields, limit)
+    test = scored_scenes(arrays)
     counts = test.object_counts
     push = test.push_object
     rows: dict[str, dict[str, Tensor]] = {
@@ -239,7 +246,7 @@ def evaluate_gt_path(
             timings["min_translation"] = time.perf_counter() - start
     if resimulation is not None:
         start = time.perf_counter()
-        resimulated = resimulated_scenes(data, test, limit, resimulation)
+        resimulated = resimulated_scenes(arrays, test, resimulation)
         rows[f"MuJoCo re-simulation, friction unknown ({resimulation.draws} draws)"] = (
             per_scene_metrics(resimulated, test.after, push)
         )
