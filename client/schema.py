@@ -85,6 +85,9 @@ PUSH_DISTANCE = 0.10
 PUSH_MAX_TILT = 0.01
 #: Smallest norm of a quaternion or of a push direction's planar part.
 MIN_NORM = 1e-6
+#: Largest extent of a point cloud along any axis, metres: a tabletop scene spans far less; a
+#: cloud spanning more is taken for one in millimetres (or a room), refused with ``points_units``.
+CLOUD_EXTENT_MAX = 10.0
 
 
 def _plain_sequence(value: Any) -> Any:
@@ -162,6 +165,7 @@ def _validate_points(value: Any, info: ValidationInfo) -> NDArray[np.float32]:
                  "points must hold at most {cap} points, got {count}")  # fmt: skip
     if not bool(np.isfinite(array).all()):
         raise PydanticCustomError("finite_number", "points must be finite (no NaN or inf)")
+    _check_units(array)
     if float(np.abs(array).max()) > WORKSPACE_MAX:
         raise PydanticCustomError(
             "points_out_of_workspace",
@@ -169,6 +173,19 @@ def _validate_points(value: Any, info: ValidationInfo) -> NDArray[np.float32]:
             {"cap": WORKSPACE_MAX},
         )
     return array
+
+
+def _check_units(array: NDArray[np.float32]) -> None:
+    """Refuse a cloud whose extent says it is not in metres (``points_units``)."""
+    extent = array.max(axis=0).astype(np.float64) - array.min(axis=0)
+    axis = int(np.argmax(extent))
+    if float(extent[axis]) > CLOUD_EXTENT_MAX:
+        raise PydanticCustomError(
+            "points_units",
+            f"points span {float(extent[axis]):.4g} along {'xyz'[axis]}, more than a tabletop "
+            f"scene's {CLOUD_EXTENT_MAX:g} m: is the cloud in metres? (millimetres: divide by "
+            "1000)",
+        )
 
 
 def _serialize_points(array: NDArray[np.float32]) -> list[list[float]]:
@@ -545,6 +562,30 @@ BatchSize = Annotated[
 ]
 
 
+class AnswerWarning(WireModel):
+    """Something about the request that the answer went on with but the caller should know."""
+
+    code: str = Field(
+        description="machine-readable: 'table_z_inferred' (no table_z given: the service "
+        "inferred it), 'objects_above_table' / 'objects_below_table' (the objects, or the "
+        "cloud, lie farther above or below the given table_z than the tolerance)"
+    )
+    message: str
+
+
+Warnings = Annotated[
+    list[AnswerWarning],
+    Field(description="warnings about the request (also logged); empty when none"),
+]
+UsedTableZ = Annotated[
+    float | None,
+    Field(
+        description="the table-top height the answer used, metres: the request's, the "
+        "service's setting, or inferred (warning 'table_z_inferred')",
+    ),
+]
+
+
 class PredictResponse(WireModel):
     """Answer of ``/v1/predict``."""
 
@@ -559,6 +600,8 @@ class PredictResponse(WireModel):
     models: ModelVersions
     timing_ms: Timing
     batch_size: BatchSize = 1
+    table_z: UsedTableZ = None
+    warnings: Warnings = []
 
 
 class RepulseResponse(WireModel):
@@ -569,6 +612,7 @@ class RepulseResponse(WireModel):
     models: ModelVersions
     timing_ms: Timing
     batch_size: BatchSize = 1
+    warnings: Warnings = []
 
 
 class RecognizeResponse(WireModel):
@@ -578,6 +622,8 @@ class RecognizeResponse(WireModel):
     models: ModelVersions
     timing_ms: Timing
     batch_size: BatchSize = 1
+    table_z: UsedTableZ = None
+    warnings: Warnings = []
 
 
 class RolloutStep(WireModel):
@@ -600,6 +646,8 @@ class RolloutResponse(WireModel):
     models: ModelVersions
     timing_ms: Timing
     batch_size: BatchSize = 1
+    table_z: UsedTableZ = None
+    warnings: Warnings = []
 
 
 class ModelInfo(WireModel):

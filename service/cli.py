@@ -287,7 +287,8 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "euclidean", choices=SEGMENTERS,
     )  # fmt: skip
     _setting(
-        models, "--table-z", "table_z", "table-top height of requests that omit it, m", "0.0",
+        models, "--table-z", "table_z", "table-top height of requests that omit it, m",
+        "none: inferred per request, with a warning",
         type=float, metavar="Z",
     )  # fmt: skip
     _setting(

@@ -67,6 +67,7 @@ from sqpd.service.budget import DEFAULT_MAX_WORK
 from sqpd.service.errors import RequestError, invalid
 from sqpd.service.loading import find_models
 from sqpd.service.r_path import CloudJob, Recognised, recognise
+from sqpd.service.table_height import TableChoice, for_cloud, for_objects
 
 log = logging.getLogger(__name__)
 
@@ -233,7 +234,8 @@ class ModelCore:
     Args:
         repulsion: the repulsion module's settings.
         measurement: how the reported penetration figures are measured.
-        table_z: table-top height for requests that omit it, metres.
+        table_z: table-top height for requests that omit it, metres; None: inferred per
+            request (:mod:`sqpd.service.table_height`).
         dynamics: the dynamics model, or None (predict/rollout answer ModelNotLoaded).
         segmentation, recognition: the R path's networks, or None (recognize and the R path
             answer ModelNotLoaded).
@@ -251,7 +253,7 @@ class ModelCore:
         repulsion: RepulsionConfig | None = None,
         *,
         measurement: PenetrationMeasure = MEASUREMENT,
-        table_z: float = 0.0,
+        table_z: float | None = None,
         dynamics: PushDynamics | None = None,
         segmentation: SegmentationNetwork | None = None,
         recognition: RecognitionNetwork | None = None,
@@ -283,7 +285,7 @@ class ModelCore:
         repulsion: RepulsionConfig | None = None,
         *,
         measurement: PenetrationMeasure = MEASUREMENT,
-        table_z: float = 0.0,
+        table_z: float | None = None,
         segmenter: str = "euclidean",
         max_objects: int = MAX_OBJECTS,
         max_work: float = DEFAULT_MAX_WORK,
@@ -434,25 +436,31 @@ class ModelCore:
         values = [default if r.tolerance is None else r.tolerance for r in requests]
         return torch.tensor(values, dtype=DTYPE)
 
-    def _table(self, request: PredictRequest | RolloutRequest | RecognizeRequest) -> float:
-        return self.table_z if request.table_z is None else request.table_z
+    def _table(self, request: PredictRequest | RolloutRequest | RecognizeRequest) -> TableChoice:
+        """The request's table height, its warnings and (R path) its cloud without the table."""
+        given = self.table_z if request.table_z is None else request.table_z
+        if isinstance(request, RecognizeRequest) or request.objects is None:
+            assert request.point_cloud is not None
+            return for_cloud(request.point_cloud.points, given)
+        return for_objects(request.objects, given)
 
     def _recognize(
         self,
         operation: str,
         requests: Sequence[PredictRequest | RolloutRequest | RecognizeRequest],
+        tables: Sequence[TableChoice],
         bound_volume: bool,
     ) -> list[Recognised | RequestError]:
         """Each request's recognised scene (:func:`sqpd.service.r_path.recognise`) or its 422,
-        in request order."""
+        in request order, from its cloud and table (:meth:`_table`)."""
         r_path = self._need_recognition(operation)
         jobs = [
             CloudJob(
-                _cloud(r),
-                self._table(r),
+                _cloud(table),
+                table.table_z,
                 self.segmenter if r.segmentation is None else r.segmentation,
             )
-            for r in requests
+            for r, table in zip(requests, tables, strict=True)
         ]
         return recognise(
             r_path, self.segmenters, jobs, max_objects=self.max_objects, bound_volume=bound_volume
@@ -462,7 +470,8 @@ class ModelCore:
         self, requests: Sequence[RecognizeRequest]
     ) -> list[RecognizeResponse | BaseException]:
         """Objects found in each request's point cloud."""
-        results = self._recognize("recognize", requests, bound_volume=False)
+        tables = [self._table(r) for r in requests]
+        results = self._recognize("recognize", requests, tables, bound_volume=False)
         found = [r for r in results if isinstance(r, Recognised)]
         wire = iter(_wire_objects(SceneBatch.from_list([r.objects for r in found], dtype=DTYPE)))
         versions = self.versions
@@ -475,12 +484,17 @@ class ModelCore:
                 ],
                 models=versions,
                 timing_ms=_NO_TIMING,
+                table_z=table.table_z,
+                warnings=list(table.warnings),
             )
-            for result in results
+            for result, table in zip(results, tables, strict=True)
         ]  # fmt: skip
 
     def _initial(
-        self, operation: str, requests: Sequence[PredictRequest | RolloutRequest]
+        self,
+        operation: str,
+        requests: Sequence[PredictRequest | RolloutRequest],
+        tables: Sequence[TableChoice],
     ) -> tuple[SceneBatch, list[list[SceneObject]], list[BaseException | None]]:
         """Each request's scene before its first push (given objects, or recognised from its
         cloud) as one float32 batch, the objects as the answers echo them, and a per-request
@@ -493,8 +507,9 @@ class ModelCore:
             return SceneBatch.from_list(lists, dtype=DTYPE), echo, errors
         try:
             results: list[Recognised | RequestError] | None = self._recognize(
-                operation, [requests[i] for i in clouds], bound_volume=True
-            )
+                operation, [requests[i] for i in clouds], [tables[i] for i in clouds],
+                bound_volume=True,
+            )  # fmt: skip
         except ModelNotLoaded as exc:
             results = None
             for i in clouds:
@@ -523,25 +538,27 @@ class ModelCore:
 
     def _pending(
         self, operation: str, requests: Sequence[PredictRequest | RolloutRequest]
-    ) -> tuple[SceneBatch, list[list[SceneObject]], list[int], list[Any]]:
+    ) -> tuple[SceneBatch, list[list[SceneObject]], list[int], list[Any], list[TableChoice]]:
         """What predict and rollout start from: the scenes of the requests that can go on
-        (:meth:`_initial`), their objects as echoed, their indices, and the result list with
-        each other request's error in place."""
+        (:meth:`_initial`), their objects as echoed, their indices, the result list with
+        each other request's error in place, and every request's table (:meth:`_table`)."""
         self._need_dynamics(operation)
-        scene, echo, errors = self._initial(operation, requests)
+        tables = [self._table(r) for r in requests]
+        scene, echo, errors = self._initial(operation, requests, tables)
         ok = [i for i, e in enumerate(errors) if e is None]
         out: list[Any] = [e or _PENDING for e in errors]
-        return scene.select(torch.tensor(ok, dtype=torch.long)), [echo[i] for i in ok], ok, out
+        chosen = scene.select(torch.tensor(ok, dtype=torch.long))
+        return chosen, [echo[i] for i in ok], ok, out, tables
 
     def predict(self, requests: Sequence[PredictRequest]) -> list[PredictResponse | BaseException]:
         """One push per request: (recognition →) dynamics → repulsion, one pipeline call."""
-        scene, echo, ok, out = self._pending("predict", requests)
+        scene, echo, ok, out, tables = self._pending("predict", requests)
         if not ok:
             return out
         start, direction = _push_tensors([requests[i].push for i in ok])
         step = self.gt.predict(
             scene, start, direction,
-            torch.tensor([self._table(requests[i]) for i in ok], dtype=DTYPE),
+            torch.tensor([tables[i].table_z for i in ok], dtype=DTYPE),
             torch.tensor([requests[i].repulsion for i in ok]), check_overlap=True,
             tolerance=self._tolerance([requests[i] for i in ok]),
         )  # fmt: skip
@@ -560,12 +577,14 @@ class ModelCore:
                 overlapping_before=overlapping[k],
                 models=versions,
                 timing_ms=_NO_TIMING,
+                table_z=tables[i].table_z,
+                warnings=list(tables[i].warnings),
             )
         return out
 
     def rollout(self, requests: Sequence[RolloutRequest]) -> list[RolloutResponse | BaseException]:
         """Chained pushes (thesis §5.2.2): every request in one ragged pipeline rollout."""
-        scene, echo, ok, out = self._pending("rollout", requests)
+        scene, echo, ok, out, tables = self._pending("rollout", requests)
         if not ok:
             return out
         longest = max(len(requests[i].pushes) for i in ok)
@@ -576,7 +595,7 @@ class ModelCore:
         steps = self.gt.rollout(
             scene,
             [p[0] for p in pushes], [p[1] for p in pushes],
-            torch.tensor([self._table(requests[i]) for i in ok], dtype=DTYPE),
+            torch.tensor([tables[i].table_z for i in ok], dtype=DTYPE),
             torch.tensor([requests[i].repulsion for i in ok]),
             push_counts=torch.tensor([len(requests[i].pushes) for i in ok]),
             check_overlap=True, tolerance=self._tolerance([requests[i] for i in ok]),
@@ -611,6 +630,8 @@ class ModelCore:
                 overlapping_before=overlapping[j],
                 models=versions,
                 timing_ms=_NO_TIMING,
+                table_z=tables[i].table_z,
+                warnings=list(tables[i].warnings),
             )
         return out
 
@@ -618,9 +639,10 @@ class ModelCore:
 _PENDING: Any = object()
 
 
-def _cloud(request: PredictRequest | RolloutRequest | RecognizeRequest) -> Tensor:
-    assert request.point_cloud is not None
-    return torch.as_tensor(np.asarray(request.point_cloud.points, dtype=np.float32))
+def _cloud(table: TableChoice) -> Tensor:
+    """(P, 3) float32: an R-path request's cloud as :meth:`ModelCore._table` left it."""
+    assert table.points is not None
+    return torch.as_tensor(np.asarray(table.points, dtype=np.float32))
 
 
 __all__ = ["DTYPE", "ModelCore", "ModelNotLoaded", "wire_scene"]

@@ -94,12 +94,13 @@ class Settings(BaseSettings):
         "measurement's voxel size × (objects − 1) (sqpd.service.budget); beyond it 422 "
         "work_budget, before the model runs",
     )
-    table_z: float = Field(
-        default=0.0,
+    table_z: float | None = Field(
+        default=None,
         ge=-WORKSPACE_MAX,
         le=WORKSPACE_MAX,
         allow_inf_nan=False,
-        description="table-top height when a request omits it, m",
+        description="table-top height when a request omits it, m; unset: inferred per "
+        "request from its objects or cloud (sqpd.service.table_height), with a warning",
     )
     repulsion: RepulsionConfig = Field(
         default_factory=RepulsionConfig,

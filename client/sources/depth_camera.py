@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from sqpd.client.sources.base import Frame, as_cloud
+from sqpd.client.table_plane import TablePlane, above_plane, fit_plane
 
 
 class PinholeIntrinsics(Protocol):
@@ -98,48 +99,6 @@ def depth_to_points(
     return as_cloud(cam)
 
 
-def fit_plane(
-    points: NDArray[np.float32],
-    threshold: float = 0.005,
-    iterations: int = 200,
-    max_tilt_deg: float = 20.0,
-    seed: int = 0,
-) -> tuple[NDArray[np.float64], float] | None:
-    """RANSAC fit of the dominant roughly horizontal plane (the table).
-
-    Returns:
-        (unit normal n (3,), pointing +z, offset d) with ``n·p + d = 0`` on the plane
-        (metres), refined by least squares on the inliers; None with fewer than 3 points or
-        no plane within ``max_tilt_deg`` of horizontal.
-    """
-    if len(points) < 3:
-        return None
-    rng = np.random.default_rng(seed)
-    p = points.astype(np.float64)
-    best: NDArray[np.bool_] | None = None
-    min_nz = np.cos(np.deg2rad(max_tilt_deg))
-    for _ in range(iterations):
-        a, b, c = p[rng.choice(len(p), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        norm = np.linalg.norm(n)
-        if norm < 1e-12:
-            continue
-        n /= norm
-        if abs(n[2]) < min_nz:
-            continue
-        inliers = np.abs((p - a) @ n) < threshold
-        if best is None or inliers.sum() > best.sum():
-            best = inliers
-    if best is None:
-        return None
-    q = p[best]
-    centre = q.mean(axis=0)
-    normal = np.linalg.svd(q - centre, full_matrices=False)[2][-1]
-    if normal[2] < 0:
-        normal = -normal
-    return normal, float(-normal @ centre)
-
-
 @dataclass
 class DepthCamera:
     """A depth camera on a robot: each depth image becomes a cloud in the base frame, cropped
@@ -152,13 +111,15 @@ class DepthCamera:
         crop_min, crop_max: base-frame box kept, metres (None: no crop).
         table_z: table-top height in the base frame, metres; points below
             ``table_z + table_clearance`` are removed. None: the table is found by a RANSAC
-            plane fit and points within ``table_clearance`` of it or below it are removed.
+            plane fit (:func:`sqpd.client.table_plane.fit_plane`, the service's too) and points
+            within ``table_clearance`` of it or below it are removed.
         table_clearance: metres.
         remove_table: whether to remove the table at all.
         n_points: resample every cloud to this many points (None: keep all).
         pixel_offset: 0 for OpenCV / RealSense intrinsics, 0.5 for the simulator's cameras.
         max_depth: returns farther than this (metres) are dropped.
         seed: seeds the plane fit and the resampling.
+        last_plane: the table plane of the last cloud (None before, or when none was fitted).
     """
 
     intrinsics: PinholeIntrinsics
@@ -176,7 +137,7 @@ class DepthCamera:
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
-        self.last_plane: tuple[NDArray[np.float64], float] | None = None
+        self.last_plane: TablePlane | None = None
 
     def cloud(self, depth: ArrayLike) -> NDArray[np.float32]:
         """The (N, 3) float32 base-frame cloud (metres) of one depth image (H, W)."""
@@ -195,9 +156,7 @@ class DepthCamera:
                 plane = fit_plane(points, self.table_clearance, seed=self.seed)
                 self.last_plane = plane
                 if plane is not None:
-                    normal, offset = plane
-                    height = points.astype(np.float64) @ normal + offset
-                    points = points[height > self.table_clearance]
+                    points = above_plane(points, plane, self.table_clearance)
         if self.n_points is not None and len(points):
             replace = len(points) < self.n_points
             idx = self._rng.choice(len(points), self.n_points, replace=replace)

@@ -181,9 +181,8 @@ def test_depth_image_of_a_plane_and_a_box(table_z: float | None) -> None:
     assert cloud[:, 1].max() <= BOX[1][1] + 1e-4
     if table_z is None:
         assert camera.last_plane is not None
-        normal, offset = camera.last_plane
-        assert normal[2] > 0.999
-        assert np.isclose(-offset / normal[2], TABLE, atol=1e-4)
+        assert camera.last_plane.normal[2] > 0.999
+        assert np.isclose(camera.last_plane.z_at(0.4, 0.0), TABLE, atol=1e-4)
     # A RealSense-style uint16 millimetre image gives the same box top within a millimetre.
     mm = DepthCamera(intr, ext, depth_scale=0.001, table_z=TABLE, pixel_offset=0.5, n_points=256)
     small = mm.cloud(np.round(depth * 1000).astype(np.uint16))
