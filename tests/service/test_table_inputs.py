@@ -77,7 +77,10 @@ def test_gt_path_table_z_absent_given_and_wrong(
 ) -> None:
     base = {
         "objects": _objects(scene),
-        "push": {"start": scene["push_start"].tolist(), "direction": scene["push_direction"].tolist()},
+        "push": {
+            "start": scene["push_start"].tolist(),
+            "direction": scene["push_direction"].tolist(),
+        },
     }
     answers = {}
     for name, table in (("absent", None), ("given", TABLE_TOP), ("wrong", TABLE_TOP - WRONG_BY)):
