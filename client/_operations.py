@@ -56,7 +56,7 @@ class SyncOperations:
             point_cloud: (N, 3) float array, metres, request frame (R path);
             push: a :class:`Push`, its dict, or ``(start, direction)``: start (3,) metres,
                 direction (3,) in the table plane; it travels 0.10 m;
-            table_z: table-top height, metres (the service's default when None);
+            table_z: table-top height, metres (None: the setting, else inferred; see warnings);
             repulsion: repulse the prediction (the service's default, on, when None).
             segmentation: R path: "euclidean", "learned", "refined" or "contact" (the
                 service's default when None).

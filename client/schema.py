@@ -356,7 +356,8 @@ TableZ = Annotated[
         le=WORKSPACE_MAX,
         allow_inf_nan=False,
         description="height of the table top in the request's frame, metres, within "
-        f"±{WORKSPACE_MAX:g}; the service's default (settings) when omitted",
+        f"±{WORKSPACE_MAX:g}; when omitted the service's setting SQPD_TABLE_Z, else inferred "
+        "from the objects or the cloud (the answer's table_z, warning 'table_z_inferred')",
     ),
 ]
 

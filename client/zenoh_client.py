@@ -4,8 +4,7 @@
   ``sqpd/v1``): msgpack requests (point clouds as binary float32 arrays), msgpack answers;
   error replies carry the service's :class:`~sqpd.client.schema.ErrorBody` and raise
   :class:`~sqpd.client.http.SqpdError` exactly as over HTTP.
-- ``models``: the service declares no Zenoh queryable for it, so :meth:`ZenohClient.models`
-  asks the HTTP endpoint ``GET /v1/models`` at ``http_url`` (raises without one).
+- ``models``: the queryable ``<prefix>/models`` (no payload), the answer of ``GET /v1/models``.
 - Stream mode: :meth:`ZenohClient.publish_scene` puts a ``PredictRequest`` on
   ``<prefix>/scenes/<robot>``; :meth:`ZenohClient.subscribe_predictions` receives the answers
   (``PredictResponse`` or the error) from ``<prefix>/predictions/<robot>``.
@@ -136,10 +135,8 @@ class ZenohClient(SyncOperations):
         retry: retry policy for 503 ``queue_full`` / ``not_ready`` error replies and for
             queries no queryable answered (``connection_error``).
         validate: validate requests here before sending (default).
-        http_url: the service's HTTP URL, used by :meth:`models` only.
         token: the service's bearer token: sent as every query's and scene's attachment, and
-            required of every answer's signature (see the module docstring); also the HTTP
-            fallback's bearer token in :meth:`models`.
+            required of every answer's signature (see the module docstring).
         session: an open Zenoh session to use instead (not closed by :meth:`close`).
         config_file: a Zenoh JSON5 configuration (TLS, access control) read first.
         sleep: how to wait between attempts (``time.sleep``; inject for tests).
@@ -154,7 +151,6 @@ class ZenohClient(SyncOperations):
         timeout: float = 30.0,
         retry: RetryPolicy | None = None,
         validate: bool = True,
-        http_url: str | None = None,
         token: str | None = None,
         session: Any = None,
         config_file: str | None = None,
@@ -164,7 +160,6 @@ class ZenohClient(SyncOperations):
         self.timeout = timeout
         self.retry = retry if retry is not None else RetryPolicy()
         self.validate = validate
-        self.http_url = http_url
         self.token = token
         self.sleep = sleep
         self._own = session is None
@@ -228,7 +223,7 @@ class ZenohClient(SyncOperations):
                         f"no reply on {key!r} carries the service's signature (a peer without "
                         "the token answered)", attempts=attempt + 1)  # fmt: skip
 
-    def _query(self, operation: Operation, payload: bytes, model: type[R]) -> R:
+    def _query(self, operation: Operation | Literal["models"], payload: bytes, model: type[R]) -> R:
         key = f"{self.prefix}/{operation}"
         attempt = 0
         while True:
@@ -246,21 +241,8 @@ class ZenohClient(SyncOperations):
         return self._query(operation, body, model)
 
     def models(self) -> ModelsResponse:
-        """The service's models. The Zenoh server declares no models queryable, so this asks
-        ``GET /v1/models`` at ``http_url``.
-
-        Raises:
-            SqpdError: ``not_found`` when the client has no ``http_url``.
-        """
-        if self.http_url is None:
-            raise SqpdError(None, "not_found",
-                            "the service has no Zenoh models queryable: pass http_url= to ask "
-                            "GET /v1/models")  # fmt: skip
-        from sqpd.client.http import SqpdClient
-
-        with SqpdClient(self.http_url, token=self.token, timeout=self.timeout,
-                        retry=self.retry, sleep=self.sleep) as client:  # fmt: skip
-            return client.models()
+        """The service's models (every model, loaded or not), from ``<prefix>/models``."""
+        return self._query("models", b"", ModelsResponse)
 
     # -------------------------------------------------------------------- stream
 

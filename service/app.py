@@ -62,7 +62,8 @@ Pushing-dynamics prediction with superquadrics and penetration-free repulsion.
 
 **Units and frames**: lengths in metres, angles in radians, orientations as unit quaternions
 scalar-last **(x, y, z, w)**; poses in the request's frame (normally the robot base) with z up;
-`table_z` is the table-top height in that frame. A push travels 0.10 m.
+`table_z` is the table-top height in that frame (inferred when omitted; answers carry the
+value used and `warnings`). A push travels 0.10 m.
 
 **Bodies**: `application/json` or `application/msgpack` (request `Content-Type`, response
 `Accept`). In msgpack, arrays (point clouds) may travel as `{dtype, shape, data}` with
@@ -308,9 +309,7 @@ def create_app(
         except RequestError as exc:
             return _error_response(exc)
         media = codec.negotiate(request.headers.get("accept")) or codec.JSON
-        core = engine.core
-        infos = core.model_infos() if core is not None else []
-        return _encode(ModelsResponse(models=infos), media)
+        return _encode(engine.models(), media)
 
     @app.get("/livez", tags=["probes"])
     async def livez() -> dict[str, str]:

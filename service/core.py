@@ -642,7 +642,7 @@ _PENDING: Any = object()
 def _cloud(table: TableChoice) -> Tensor:
     """(P, 3) float32: an R-path request's cloud as :meth:`ModelCore._table` left it."""
     assert table.points is not None
-    return torch.as_tensor(np.asarray(table.points, dtype=np.float32))
+    return torch.from_numpy(np.array(table.points, dtype=np.float32))  # a writable copy
 
 
 __all__ = ["DTYPE", "ModelCore", "ModelNotLoaded", "wire_scene"]

@@ -29,6 +29,7 @@ from sqpd.client.schema import (
     REQUEST_MODELS,
     ErrorBody,
     ErrorDetail,
+    ModelsResponse,
     Timing,
     WireModel,
     error_details,
@@ -239,6 +240,12 @@ class Engine:
         self._ready.set()
         self.metrics.ready.set(1)
         log.info("models loaded and warm in %.2f s", time.perf_counter() - start)
+
+    def models(self) -> ModelsResponse:
+        """Every model, loaded or not (``GET /v1/models`` and the Zenoh ``models`` queryable);
+        none while the core is loading."""
+        core = self.core
+        return ModelsResponse(models=core.model_infos() if core is not None else [])
 
     def wait_ready(self, timeout: float | None = None) -> bool:
         return self._ready.wait(timeout)

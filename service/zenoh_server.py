@@ -3,6 +3,7 @@
 - Queryables ``<prefix>/predict``, ``/repulse``, ``/recognize``, ``/rollout`` (default prefix
   ``sqpd/v1``): the query payload is a msgpack request; the answer is a msgpack response
   (``reply``) or a msgpack :class:`~sqpd.client.schema.ErrorBody` (``reply_err``).
+  ``<prefix>/models`` (no payload) answers the ``ModelsResponse`` of ``GET /v1/models``.
 - Stream mode: the service subscribes to ``<prefix>/scenes/*`` (the last chunk names the robot;
   payload a msgpack ``PredictRequest``) and publishes each answer (a ``PredictResponse`` or an
   ``ErrorBody``; tell them apart by the top-level ``error`` key) on
@@ -56,6 +57,8 @@ from sqpd.service.zenoh_session import ZenohStartError, open_session, zenoh_conf
 log = logging.getLogger(__name__)
 
 ENCODING = codec.MSGPACK
+#: The queryable that lists the models (no batching, no payload).
+MODELS = "models"
 
 
 def _zbytes(value: Any) -> bytes | None:
@@ -89,7 +92,7 @@ class ZenohServer:
         s = self.settings
         self._intake = Intake(s.zenoh_workers, s.zenoh_queue_size, s.zenoh_queue_bytes,
                               reject_bytes=2 * s.max_body_bytes)  # fmt: skip
-        for operation in OPERATIONS:
+        for operation in (*OPERATIONS, MODELS):
             self._declared.append(
                 self._session.declare_queryable(
                     f"{self.prefix}/{operation}", self._query_callback(operation)
@@ -189,6 +192,9 @@ class ZenohServer:
     def _serve_query(self, operation: str, query: Any, start: float, size: int) -> None:
         """Parse and submit one admitted query that arrived at ``start`` (the deadline counts
         from it); its ``size`` bytes of budget are released once it is answered."""
+        if operation == MODELS:
+            self._reply(query, operation, start, self.engine.models(), size)
+            return
         try:
             request = self.engine.parse(operation, self._payload(query), ENCODING)
             future = self.engine.submit(operation, request, since=start)

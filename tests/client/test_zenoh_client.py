@@ -22,7 +22,7 @@ PUSH = ((-0.2, 0.0, 0.02), (1.0, 0.0, 0.0))
 
 @pytest.fixture(scope="module")
 def client(service: Service) -> Iterator[ZenohClient]:
-    with ZenohClient([service.zenoh], timeout=20, http_url=service.url) as zc:
+    with ZenohClient([service.zenoh], timeout=20) as zc:
         yield zc
 
 
@@ -49,9 +49,10 @@ def test_error_replies_raise_sqpd_error_with_the_body(service: Service) -> None:
             zc.repulse({"objects": [], "extra": 1})
         assert refused.value.status == 422
         assert set(refused.value.fields) == {"objects", "extra"}
-        with pytest.raises(SqpdError) as no_models:
-            zc.models()  # no http_url and no Zenoh models queryable
-        assert no_models.value.code == "not_found"
+        # models over the queryable, no HTTP: the same list as GET /v1/models
+        with httpx.Client(timeout=30) as http:
+            listed = http.get(f"{service.url}/v1/models").json()
+        assert zc.models().model_dump(mode="json") == listed
 
 
 def test_stream_mode_publish_scene_and_subscribe(client: ZenohClient) -> None:
