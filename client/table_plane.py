@@ -19,8 +19,9 @@ TABLE_MIN_SHARE = 0.5
 #: ... and at most this share of the points lies deeper than the clearance below it (a table is
 #: the lowest surface; a box's top face has its sides below it).
 TABLE_MAX_BELOW = 0.02
-#: :func:`find_table` fits the plane on a seeded subsample of at most this many points.
-FIT_POINTS = 4096
+#: :func:`fit_plane` scores its candidate planes on a seeded subsample of at most this many
+#: points.
+FIT_POINTS = 2048
 
 
 @dataclass(frozen=True)
@@ -56,34 +57,35 @@ def fit_plane(
 ) -> TablePlane | None:
     """RANSAC fit of the dominant roughly horizontal plane (the table) of (N, 3) points.
 
+    ``iterations`` candidate planes through three points each are scored at once on a seeded
+    subsample of at most :data:`FIT_POINTS` points; the best is refined by least squares on
+    its inliers among all the points (within ``threshold`` metres).
+
     Returns:
-        The plane, refined by least squares on the inliers (points within ``threshold``
-        metres), normal pointing +z; None with fewer than 3 points or no plane within
+        The plane, normal pointing +z; None with fewer than 3 points or no candidate within
         ``max_tilt_deg`` of horizontal.
     """
     if len(points) < 3:
         return None
     rng = np.random.default_rng(seed)
     p = np.asarray(points, dtype=np.float64)
-    best: NDArray[np.bool_] | None = None
-    min_nz = np.cos(np.deg2rad(max_tilt_deg))
-    for _ in range(iterations):
-        a, b, c = p[rng.choice(len(p), 3, replace=False)]
-        n = np.cross(b - a, c - a)
-        norm = np.linalg.norm(n)
-        if norm < 1e-12:
-            continue
-        n /= norm
-        if abs(n[2]) < min_nz:
-            continue
-        inliers = np.abs((p - a) @ n) < threshold
-        if best is None or inliers.sum() > best.sum():
-            best = inliers
-    if best is None:
+    sample = p if len(p) <= FIT_POINTS else p[rng.choice(len(p), FIT_POINTS, replace=False)]
+    a, b, c = sample[rng.integers(0, len(sample), size=(iterations, 3))].transpose(1, 0, 2)
+    normals = np.cross(b - a, c - a)
+    norms = np.linalg.norm(normals, axis=1)
+    valid = norms > 1e-12
+    normals = normals[valid] / norms[valid, None]
+    a = a[valid]
+    level = np.abs(normals[:, 2]) >= np.cos(np.deg2rad(max_tilt_deg))
+    normals, a = normals[level], a[level]
+    if len(normals) == 0:
         return None
-    q = p[best]
-    centre = q.mean(axis=0)
-    normal = np.linalg.svd(q - centre, full_matrices=False)[2][-1]
+    offsets = -(normals * a).sum(axis=1)  # (C,)
+    scores = (np.abs(sample @ normals.T + offsets) < threshold).sum(axis=0)
+    best = int(np.argmax(scores))
+    inliers = p[np.abs(p @ normals[best] + offsets[best]) < threshold]
+    centre = inliers.mean(axis=0)
+    normal = np.linalg.svd(inliers - centre, full_matrices=False)[2][-1]
     if normal[2] < 0:
         normal = -normal
     offset = float(-normal @ centre)
@@ -113,19 +115,13 @@ def find_table(
     ``min_left`` points lie above it (a cloud that is all plane is left alone: it may be one
     object's top face).
     """
-    sample = points
-    if len(points) > FIT_POINTS:
-        sample = points[np.random.default_rng(seed).choice(len(points), FIT_POINTS, replace=False)]
-    plane = fit_plane(sample, clearance, seed=seed)
-    if plane is None:
+    plane = fit_plane(points, clearance, seed=seed)
+    if plane is None or plane.share < min_share:
         return None
     heights = plane.heights(points)
-    share = float(np.mean(np.abs(heights) < clearance))
-    if share < min_share or np.mean(heights < -clearance) > TABLE_MAX_BELOW:
+    if np.mean(heights < -clearance) > TABLE_MAX_BELOW or np.sum(heights > clearance) < min_left:
         return None
-    if np.sum(heights > clearance) < min_left:
-        return None
-    return TablePlane(plane.normal, plane.offset, share)
+    return plane
 
 
 __all__ = [

@@ -11,6 +11,7 @@ from sqpd.client import codec
 from sqpd.client.schema import (
     MAX_OBJECTS,
     MAX_POINTS,
+    PointCloud,
     PredictRequest,
     Push,
     RecognizeRequest,
@@ -55,3 +56,17 @@ def test_push_direction_is_normalised_in_the_table_plane() -> None:
     assert request.push.direction == (0.0, 1.0, 0.0)
     assert request.repulsion is True
     assert request.table_z is None
+
+
+def test_a_cloud_in_millimetres_is_refused_and_a_far_one_in_metres_is_not() -> None:
+    rng = np.random.default_rng(0)
+    scene = rng.uniform([0.3, -0.2, 0.243], [0.7, 0.2, 0.4], size=(500, 3))  # metres
+    PointCloud(points=scene + np.array([50.0, -40.0, 0.0]))  # far from the origin, still a tabletop
+    with pytest.raises(ValidationError) as refused:
+        PointCloud(points=scene * 1000)
+    (error,) = refused.value.errors()
+    assert error["type"] == "points_units"
+    assert "is the cloud in metres?" in error["msg"]
+    # Centimetres, centred on the origin (within the ±100 m workspace), are caught too.
+    with pytest.raises(ValidationError, match="is the cloud in metres"):
+        PointCloud(points=(scene - scene.mean(axis=0)) * 100)
