@@ -60,8 +60,9 @@ def test_push_direction_is_normalised_in_the_table_plane() -> None:
 
 def test_a_cloud_in_millimetres_is_refused_and_a_far_one_in_metres_is_not() -> None:
     rng = np.random.default_rng(0)
-    scene = rng.uniform([0.3, -0.2, 0.243], [0.7, 0.2, 0.4], size=(500, 3))  # metres
-    PointCloud(points=scene + np.array([50.0, -40.0, 0.0]))  # far from the origin, still a tabletop
+    scene = rng.uniform([0.3, -0.2, 0.243], [0.7, 0.2, 0.4], size=(500, 3)).astype(np.float32)
+    far = np.array([50.0, -40.0, 0.0], dtype=np.float32)
+    PointCloud(points=scene + far)  # far from the origin, still a tabletop
     with pytest.raises(ValidationError) as refused:
         PointCloud(points=scene * 1000)
     (error,) = refused.value.errors()

@@ -17,7 +17,8 @@ def _box(rng: np.random.Generator, centre: tuple[float, float], n: int) -> np.nd
     side = np.arange(n // 2, n)
     axis = side % 2
     pts[side, axis] = np.sign(pts[side, axis]) * 0.03
-    return pts + np.array([centre[0], centre[1], TABLE + 0.04])
+    out: np.ndarray = pts + np.array([centre[0], centre[1], TABLE + 0.04])
+    return out
 
 
 def _table(rng: np.random.Generator, n: int, tilt: float = 0.0) -> np.ndarray:
