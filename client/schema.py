@@ -52,6 +52,8 @@ from pydantic import (
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
+from sqpd.client.cloud_crop import crop_points, inside_box
+
 API_VERSION = "v1"
 #: Smallest superquadric exponent e1, e2 the models accept (the one definition; sqpd.models
 #: imports it).
@@ -266,10 +268,39 @@ class SceneObject(WireModel):
     pose: Pose
 
 
+class CropBox(WireModel):
+    """An axis-aligned box of the request's frame, metres (the workspace)."""
+
+    min: WorkspaceVector3 = Field(description="lowest x, y, z kept, metres")
+    max: WorkspaceVector3 = Field(description="highest x, y, z kept, metres")
+
+
 class PointCloud(WireModel):
     """A point cloud of the scene (table removed or not), metres, in the request's frame."""
 
     points: Points = Field(description=f"(N, 3) points x, y, z, metres; 1 <= N <= {MAX_POINTS}")
+    crop: CropBox | None = Field(
+        default=None,
+        description="keep only the points inside this box (the workspace) before the table "
+        "is removed and the cloud segmented; null: every point",
+    )
+
+    @model_validator(mode="after")
+    def _crop_keeps_points(self) -> Any:
+        if (
+            self.crop is not None
+            and not inside_box(self.points, self.crop.min, self.crop.max).any()
+        ):
+            raise PydanticCustomError(
+                "crop_empty", "no point of the cloud lies inside crop (min, max), metres"
+            )
+        return self
+
+    def cropped(self) -> NDArray[np.float32]:
+        """(M, 3) float32: the points inside ``crop`` (all of them without one)."""
+        if self.crop is None:
+            return self.points
+        return crop_points(self.points, self.crop.min, self.crop.max)
 
 
 class Push(WireModel):

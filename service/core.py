@@ -441,7 +441,7 @@ class ModelCore:
         given = self.table_z if request.table_z is None else request.table_z
         if isinstance(request, RecognizeRequest) or request.objects is None:
             assert request.point_cloud is not None
-            return for_cloud(request.point_cloud.points, given)
+            return for_cloud(request.point_cloud.cropped(), given)
         return for_objects(request.objects, given)
 
     def _recognize(

@@ -21,6 +21,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from sqpd.client.cloud_crop import crop_points
 from sqpd.client.sources.base import Frame, as_cloud
 from sqpd.client.table_plane import TablePlane, above_plane, fit_plane
 
@@ -145,10 +146,7 @@ class DepthCamera:
             depth, self.intrinsics, self.camera_to_base, depth_scale=self.depth_scale,
             max_depth=self.max_depth, pixel_offset=self.pixel_offset,
         )  # fmt: skip
-        if self.crop_min is not None or self.crop_max is not None:
-            lo = np.asarray(self.crop_min if self.crop_min is not None else (-np.inf,) * 3)
-            hi = np.asarray(self.crop_max if self.crop_max is not None else (np.inf,) * 3)
-            points = points[np.all((points >= lo) & (points <= hi), axis=1)]
+        points = crop_points(points, self.crop_min, self.crop_max)
         if self.remove_table and len(points):
             if self.table_z is not None:
                 points = points[points[:, 2] >= self.table_z + self.table_clearance]

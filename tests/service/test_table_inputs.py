@@ -151,3 +151,28 @@ def test_a_cloud_in_millimetres_gets_the_units_422(
     assert detail["field"] == "point_cloud.points"
     assert detail["rule"] == "points_units"
     assert "is the cloud in metres?" in detail["message"]
+
+
+def test_a_workspace_crop_removes_the_clutter_around_the_scene(
+    service: ServiceProcess, scene: dict[str, Any]
+) -> None:
+    raw, clean = _clouds(scene)
+    rng = np.random.default_rng(0)
+    wall = np.column_stack(  # a wall 1.5 m behind the table, 2 m tall
+        [np.full(3000, 2.0), rng.uniform(-1, 1, 3000), rng.uniform(0.0, 2.0, 3000)]
+    ).astype(np.float32)
+    box = {"min": [0.1, -0.5, TABLE_TOP - 0.05], "max": [1.0, 0.5, 0.8]}
+    found = {}
+    for name, cloud in (("cropped", {"points": np.concatenate([raw, wall]), "crop": box}),
+                        ("clean", {"points": clean})):  # fmt: skip
+        status, found[name] = _ask(service, "recognize", {"point_cloud": cloud})
+        assert status == 200, found[name]
+    assert len(found["cropped"]["objects"]) == len(found["clean"]["objects"])
+    for a, b in zip(found["cropped"]["objects"], found["clean"]["objects"], strict=True):
+        np.testing.assert_allclose(a["pose"]["position"], b["pose"]["position"], atol=0.005)
+    far = {"min": [5.0, 5.0, 5.0], "max": [6.0, 6.0, 6.0]}
+    status, refused = _ask(service, "recognize", {"point_cloud": {"points": raw, "crop": far}})
+    assert status == 422, refused
+    assert [(d["field"], d["rule"]) for d in refused["error"]["details"]] == [
+        ("point_cloud", "crop_empty")
+    ]
