@@ -61,6 +61,14 @@ def test_the_client_sends_the_token_and_refuses_without_it(secured: Secured) -> 
     assert (refused.value.status, refused.value.code) == (401, "unauthorized")
 
 
+def test_the_models_queryable_wants_the_token_and_signs_its_answer(secured: Secured) -> None:
+    with ZenohClient([secured.zenoh], token=secured.token, timeout=30) as client:
+        assert "dynamics" in {m.name for m in client.models().models}  # a signed answer
+    with ZenohClient([secured.zenoh], timeout=30) as anonymous, pytest.raises(SqpdError) as refused:
+        anonymous.models()
+    assert (refused.value.status, refused.value.code) == (401, "unauthorized")
+
+
 def test_stream_mode_ignores_scenes_without_the_token_and_survives_spoofed_samples(
     secured: Secured, zenoh_secured: Any
 ) -> None:
