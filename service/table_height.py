@@ -86,14 +86,15 @@ def _decide(measured: float, given: float | None, what: str) -> tuple[float, lis
         ]
     gap = measured - given
     if gap > TABLE_TOLERANCE:
-        code, where = "objects_above_table", "above"
+        code, where = "objects_above_table", "below"
     elif gap < -TABLE_TOLERANCE:
-        code, where = "objects_below_table", "below"
+        code, where = "objects_below_table", "above"
     else:
         return given, []
     message = (
-        f"{what} lie {abs(gap):.4f} m {where} table_z = {given:.4f} m (tolerance "
-        f"{TABLE_TOLERANCE} m): is table_z the table-top height in the request's frame?"
+        f"table_z = {given:.4f} m lies {abs(gap):.4f} m {where} {what} ({measured:.4f} m; "
+        f"tolerance {TABLE_TOLERANCE} m): is table_z the table-top height in the request's "
+        "frame?"
     )
     return given, [_warn(code, message)]
 
