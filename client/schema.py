@@ -52,6 +52,8 @@ from pydantic import (
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
+from sqpd.client.cloud_crop import crop_points, inside_box
+
 API_VERSION = "v1"
 #: Smallest superquadric exponent e1, e2 the models accept (the one definition; sqpd.models
 #: imports it).
@@ -85,6 +87,9 @@ PUSH_DISTANCE = 0.10
 PUSH_MAX_TILT = 0.01
 #: Smallest norm of a quaternion or of a push direction's planar part.
 MIN_NORM = 1e-6
+#: Largest extent of a point cloud along any axis, metres: a tabletop scene spans far less; a
+#: cloud spanning more is taken for one in millimetres (or a room), refused with ``points_units``.
+CLOUD_EXTENT_MAX = 10.0
 
 
 def _plain_sequence(value: Any) -> Any:
@@ -162,6 +167,7 @@ def _validate_points(value: Any, info: ValidationInfo) -> NDArray[np.float32]:
                  "points must hold at most {cap} points, got {count}")  # fmt: skip
     if not bool(np.isfinite(array).all()):
         raise PydanticCustomError("finite_number", "points must be finite (no NaN or inf)")
+    _check_units(array)
     if float(np.abs(array).max()) > WORKSPACE_MAX:
         raise PydanticCustomError(
             "points_out_of_workspace",
@@ -169,6 +175,19 @@ def _validate_points(value: Any, info: ValidationInfo) -> NDArray[np.float32]:
             {"cap": WORKSPACE_MAX},
         )
     return array
+
+
+def _check_units(array: NDArray[np.float32]) -> None:
+    """Refuse a cloud whose extent says it is not in metres (``points_units``)."""
+    extent = array.max(axis=0).astype(np.float64) - array.min(axis=0)
+    axis = int(np.argmax(extent))
+    if float(extent[axis]) > CLOUD_EXTENT_MAX:
+        raise PydanticCustomError(
+            "points_units",
+            f"points span {float(extent[axis]):.4g} along {'xyz'[axis]}, more than a tabletop "
+            f"scene's {CLOUD_EXTENT_MAX:g} m: is the cloud in metres? (millimetres: divide by "
+            "1000)",
+        )
 
 
 def _serialize_points(array: NDArray[np.float32]) -> list[list[float]]:
@@ -249,10 +268,39 @@ class SceneObject(WireModel):
     pose: Pose
 
 
+class CropBox(WireModel):
+    """An axis-aligned box of the request's frame, metres (the workspace)."""
+
+    min: WorkspaceVector3 = Field(description="lowest x, y, z kept, metres")
+    max: WorkspaceVector3 = Field(description="highest x, y, z kept, metres")
+
+
 class PointCloud(WireModel):
     """A point cloud of the scene (table removed or not), metres, in the request's frame."""
 
     points: Points = Field(description=f"(N, 3) points x, y, z, metres; 1 <= N <= {MAX_POINTS}")
+    crop: CropBox | None = Field(
+        default=None,
+        description="keep only the points inside this box (the workspace) before the table "
+        "is removed and the cloud segmented; null: every point",
+    )
+
+    @model_validator(mode="after")
+    def _crop_keeps_points(self) -> Any:
+        if (
+            self.crop is not None
+            and not inside_box(self.points, self.crop.min, self.crop.max).any()
+        ):
+            raise PydanticCustomError(
+                "crop_empty", "no point of the cloud lies inside crop (min, max), metres"
+            )
+        return self
+
+    def cropped(self) -> NDArray[np.float32]:
+        """(M, 3) float32: the points inside ``crop`` (all of them without one)."""
+        if self.crop is None:
+            return self.points
+        return crop_points(self.points, self.crop.min, self.crop.max)
 
 
 class Push(WireModel):
@@ -339,7 +387,8 @@ TableZ = Annotated[
         le=WORKSPACE_MAX,
         allow_inf_nan=False,
         description="height of the table top in the request's frame, metres, within "
-        f"±{WORKSPACE_MAX:g}; the service's default (settings) when omitted",
+        f"±{WORKSPACE_MAX:g}; when omitted the service's setting SQPD_TABLE_Z, else inferred "
+        "from the objects or the cloud (the answer's table_z, warning 'table_z_inferred')",
     ),
 ]
 
@@ -545,6 +594,30 @@ BatchSize = Annotated[
 ]
 
 
+class AnswerWarning(WireModel):
+    """Something about the request that the answer went on with but the caller should know."""
+
+    code: str = Field(
+        description="machine-readable: 'table_z_inferred' (no table_z given: the service "
+        "inferred it), 'objects_above_table' / 'objects_below_table' (the objects, or the "
+        "cloud, lie farther above or below the given table_z than the tolerance)"
+    )
+    message: str
+
+
+Warnings = Annotated[
+    list[AnswerWarning],
+    Field(description="warnings about the request (also logged); empty when none"),
+]
+UsedTableZ = Annotated[
+    float | None,
+    Field(
+        description="the table-top height the answer used, metres: the request's, the "
+        "service's setting, or inferred (warning 'table_z_inferred')",
+    ),
+]
+
+
 class PredictResponse(WireModel):
     """Answer of ``/v1/predict``."""
 
@@ -559,6 +632,8 @@ class PredictResponse(WireModel):
     models: ModelVersions
     timing_ms: Timing
     batch_size: BatchSize = 1
+    table_z: UsedTableZ = None
+    warnings: Warnings = []
 
 
 class RepulseResponse(WireModel):
@@ -569,6 +644,7 @@ class RepulseResponse(WireModel):
     models: ModelVersions
     timing_ms: Timing
     batch_size: BatchSize = 1
+    warnings: Warnings = []
 
 
 class RecognizeResponse(WireModel):
@@ -578,6 +654,8 @@ class RecognizeResponse(WireModel):
     models: ModelVersions
     timing_ms: Timing
     batch_size: BatchSize = 1
+    table_z: UsedTableZ = None
+    warnings: Warnings = []
 
 
 class RolloutStep(WireModel):
@@ -600,6 +678,8 @@ class RolloutResponse(WireModel):
     models: ModelVersions
     timing_ms: Timing
     batch_size: BatchSize = 1
+    table_z: UsedTableZ = None
+    warnings: Warnings = []
 
 
 class ModelInfo(WireModel):
