@@ -16,11 +16,10 @@ import numpy as np
 from pydantic import ValidationError
 
 from sqpd.client import codec
+from sqpd.client.registry import REQUEST_MODELS, Operation
 from sqpd.client.schema import (
-    REQUEST_MODELS,
     ErrorBody,
     ErrorDetail,
-    Operation,
     PointCloud,
     Push,
     WireModel,

@@ -1,4 +1,4 @@
-"""The four operations of the synchronous clients, written once over a transport's ``_op``.
+"""The five operations of the synchronous clients, written once over a transport's ``_op``.
 
 ``SqpdClient`` (HTTP) and ``ZenohClient`` inherit them; each supplies ``_op(operation, request,
 fields, response_model)``. Units: metres, radians, quaternions (x, y, z, w), request frame.
@@ -9,8 +9,9 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any, TypeVar
 
+from sqpd.client.plan_schema import PlanBudget, PlanRequest, PlanResponse, PlanTask
+from sqpd.client.registry import Operation
 from sqpd.client.schema import (
-    Operation,
     PredictRequest,
     PredictResponse,
     RecognizeRequest,
@@ -29,7 +30,7 @@ Objects = Sequence[SceneObject | Mapping[str, Any]]
 
 
 class SyncOperations:
-    """predict, repulse, recognize and rollout over ``self._op``."""
+    """predict, repulse, recognize, rollout and plan over ``self._op``."""
 
     def _op(
         self, operation: Operation, request: Any, fields: Mapping[str, Any], model: type[R]
@@ -111,3 +112,34 @@ class SyncOperations:
                   "table_z": table_z, "repulsion": repulsion,
                   "segmentation": segmentation, "tolerance": tolerance}  # fmt: skip
         return self._op("rollout", request, fields, RolloutResponse)
+
+    def plan(
+        self,
+        request: PlanRequest | Mapping[str, Any] | None = None,
+        *,
+        objects: Objects | None = None,
+        point_cloud: Any = None,
+        task: PlanTask | Mapping[str, Any] | None = None,
+        budget: PlanBudget | Mapping[str, Any] | None = None,
+        table_z: float | None = None,
+        repulsion: bool | None = None,
+        segmentation: SegmenterName | None = None,
+    ) -> PlanResponse:
+        """Ranked candidate push sequences for a task (``POST /v1/plan``).
+
+        Args:
+            request: a :class:`PlanRequest` (or its dict); or the keyword fields:
+            objects, point_cloud, table_z, segmentation: the scene, as :meth:`predict`;
+            task: e.g. ``{"move": {"target": 0, "goal": [0.4, 0.1]}}`` (metres) or
+                ``{"singulate": {"distance": 0.1}}``, optionally both with weights and
+                ``bounds``;
+            budget: ``{"candidates": 300, "horizon": 1, "seed": 0}`` and optionally
+                ``cem_iterations``, ``elite_fraction``, ``top``;
+            repulsion: repulse every predicted step (the service's default, on, when None).
+
+        Execute ``answer.candidates[0].steps[0].push.push`` and plan again.
+        """
+        fields = {"objects": objects, "point_cloud": point_cloud, "task": task,
+                  "budget": budget, "table_z": table_z, "repulsion": repulsion,
+                  "segmentation": segmentation}  # fmt: skip
+        return self._op("plan", request, fields, PlanResponse)

@@ -34,9 +34,10 @@ from sqpd.client._common import (
     retry_wait,
 )
 from sqpd.client._operations import Objects, SyncOperations
+from sqpd.client.plan_schema import PlanBudget, PlanRequest, PlanResponse, PlanTask
+from sqpd.client.registry import Operation
 from sqpd.client.schema import (
     ModelsResponse,
-    Operation,
     PredictRequest,
     PredictResponse,
     RecognizeRequest,
@@ -332,6 +333,24 @@ class AsyncSqpdClient(_Base):
                   "table_z": table_z, "repulsion": repulsion,
                   "segmentation": segmentation, "tolerance": tolerance}  # fmt: skip
         return await self._op("rollout", request, fields, RolloutResponse)
+
+    async def plan(
+        self,
+        request: PlanRequest | Mapping[str, Any] | None = None,
+        *,
+        objects: Objects | None = None,
+        point_cloud: Any = None,
+        task: PlanTask | Mapping[str, Any] | None = None,
+        budget: PlanBudget | Mapping[str, Any] | None = None,
+        table_z: float | None = None,
+        repulsion: bool | None = None,
+        segmentation: SegmenterName | None = None,
+    ) -> PlanResponse:
+        """See :meth:`SqpdClient.plan`."""
+        fields = {"objects": objects, "point_cloud": point_cloud, "task": task,
+                  "budget": budget, "table_z": table_z, "repulsion": repulsion,
+                  "segmentation": segmentation}  # fmt: skip
+        return await self._op("plan", request, fields, PlanResponse)
 
     async def models(self) -> ModelsResponse:
         """See :meth:`SqpdClient.models`."""

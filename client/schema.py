@@ -682,19 +682,3 @@ def error_details(errors: list[Any], prefix: tuple[str | int, ...] = ()) -> list
             ErrorDetail(field=field, rule=str(error.get("type", "invalid")), message=error["msg"])
         )
     return details
-
-
-OPERATIONS = ("predict", "repulse", "recognize", "rollout")
-Operation = Literal["predict", "repulse", "recognize", "rollout"]
-REQUEST_MODELS: dict[str, type[WireModel]] = {
-    "predict": PredictRequest,
-    "repulse": RepulseRequest,
-    "recognize": RecognizeRequest,
-    "rollout": RolloutRequest,
-}
-RESPONSE_MODELS: dict[str, type[WireModel]] = {
-    "predict": PredictResponse,
-    "repulse": RepulseResponse,
-    "recognize": RecognizeResponse,
-    "rollout": RolloutResponse,
-}

@@ -44,10 +44,10 @@ from sqpd.client._common import (
     retry_wait,
 )
 from sqpd.client._operations import SyncOperations
+from sqpd.client.registry import Operation
 from sqpd.client.schema import (
     ErrorBody,
     ModelsResponse,
-    Operation,
     PredictRequest,
     PredictResponse,
     WireModel,

@@ -1,7 +1,7 @@
 """The HTTP side: a FastAPI app factory over the shared :class:`~sqpd.service.engine.Engine`.
 
 Routes (API v1; metres, radians, quaternions x, y, z, w): ``POST /v1/predict``,
-``/v1/repulse``, ``/v1/recognize``, ``/v1/rollout``; ``GET /v1/models``, ``/livez``,
+``/v1/repulse``, ``/v1/recognize``, ``/v1/rollout``, ``/v1/plan``; ``GET /v1/models``, ``/livez``,
 ``/readyz`` (503 until the models are loaded and warm), ``/metrics`` (Prometheus text);
 ``/docs`` (Swagger UI) and ``/redoc`` from assets shipped in the ``fastapi-offline`` package
 (no CDN: the pages work on a robot's network without internet).
@@ -39,9 +39,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from sqpd import __version__
 from sqpd.client import codec
+from sqpd.client.registry import REQUEST_MODELS, RESPONSE_MODELS
 from sqpd.client.schema import (
-    REQUEST_MODELS,
-    RESPONSE_MODELS,
     ErrorBody,
     ModelsResponse,
     WireModel,
@@ -85,6 +84,7 @@ _SUMMARIES = {
     "repulse": "Push penetrating objects apart; penetration before and after",
     "recognize": "Superquadrics and poses of the objects in a point cloud",
     "rollout": "Chained predictions, one step per push (thesis §5.2.2)",
+    "plan": "Rank candidate push sequences for a task (move, singulate), predicted per step",
 }
 
 

@@ -25,8 +25,8 @@ from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from pydantic import ValidationError
 
 from sqpd.client import codec
+from sqpd.client.registry import REQUEST_MODELS
 from sqpd.client.schema import (
-    REQUEST_MODELS,
     ErrorBody,
     ErrorDetail,
     Timing,
@@ -44,6 +44,7 @@ from sqpd.service.batcher import (
 )
 from sqpd.service.core import ModelCore, ModelNotLoaded
 from sqpd.service.errors import RequestError as RequestError
+from sqpd.service.planning import plan_requests
 from sqpd.service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -208,6 +209,8 @@ class Engine:
             "max_points": settings.max_points,
             "max_objects": settings.max_objects,
             "max_pushes": settings.max_pushes,
+            "max_plan_candidates": settings.max_plan_candidates,
+            "max_plan_horizon": settings.max_plan_horizon,
         }
         self.limits = codec.Limits(max_bytes=settings.max_body_bytes)
 
@@ -252,6 +255,8 @@ class Engine:
     def _handle(self, operation: str, requests: Sequence[Any]) -> Sequence[Any]:
         if self.core is None:
             raise NotReady("the models are still loading")
+        if operation == "plan":
+            return plan_requests(self.core, requests)
         return self.core.run(operation, requests)
 
     def decode(self, body: bytes, media: str) -> Any:

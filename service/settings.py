@@ -23,6 +23,7 @@ from typing import Literal
 from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from sqpd.client.plan_schema import MAX_PLAN_CANDIDATES, MAX_PLAN_HORIZON
 from sqpd.client.schema import (
     MAX_OBJECTS,
     MAX_POINTS,
@@ -93,6 +94,16 @@ class Settings(BaseSettings):
         description="work budget of one request, voxel pairs: steps × Σ object voxels at the "
         "measurement's voxel size × (objects − 1) (sqpd.service.budget); beyond it 422 "
         "work_budget, before the model runs",
+    )
+    max_plan_candidates: int = Field(
+        default=3000,
+        ge=1,
+        le=MAX_PLAN_CANDIDATES,
+        description="candidate sequences one plan may roll out, candidates × (1 + "
+        "cem_iterations); beyond it 422 plan_budget",
+    )
+    max_plan_horizon: int = Field(
+        default=5, ge=1, le=MAX_PLAN_HORIZON, description="pushes per plan candidate"
     )
     table_z: float = Field(
         default=0.0,

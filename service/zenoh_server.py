@@ -1,8 +1,9 @@
-"""The Zenoh side: the four operations as queryables and a stream mode, on the shared engine.
+"""The Zenoh side: the operations as queryables and a stream mode, on the shared engine.
 
-- Queryables ``<prefix>/predict``, ``/repulse``, ``/recognize``, ``/rollout`` (default prefix
-  ``sqpd/v1``): the query payload is a msgpack request; the answer is a msgpack response
-  (``reply``) or a msgpack :class:`~sqpd.client.schema.ErrorBody` (``reply_err``).
+- Queryables ``<prefix>/predict``, ``/repulse``, ``/recognize``, ``/rollout``, ``/plan``
+  (default prefix ``sqpd/v1``): the query payload is a msgpack request; the answer is a
+  msgpack response (``reply``) or a msgpack :class:`~sqpd.client.schema.ErrorBody`
+  (``reply_err``).
 - Stream mode: the service subscribes to ``<prefix>/scenes/*`` (the last chunk names the robot;
   payload a msgpack ``PredictRequest``) and publishes each answer (a ``PredictResponse`` or an
   ``ErrorBody``; tell them apart by the top-level ``error`` key) on
@@ -45,7 +46,8 @@ from concurrent.futures import Future
 from typing import Any
 
 from sqpd.client import codec
-from sqpd.client.schema import OPERATIONS, WireModel
+from sqpd.client.registry import OPERATIONS
+from sqpd.client.schema import WireModel
 from sqpd.client.zenoh_auth import sign
 from sqpd.service.auth import token_matches
 from sqpd.service.engine import Engine, RequestError, error_body
