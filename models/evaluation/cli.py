@@ -21,6 +21,7 @@ if TYPE_CHECKING:
 #: The sections of ``sqpd eval``, in the order they run.
 EVAL_SECTIONS = (
     "gt", "many", "fresh", "bullet", "ablation", "r", "segmentation", "steps", "figures",
+    "plan",
 )  # fmt: skip
 #: GT-path sections: section → (report key, the argument naming its dataset).
 GT_SECTIONS = {
@@ -87,6 +88,10 @@ def _run_eval(args: argparse.Namespace) -> int:
         print(ablation["markdown"])
     if {"r", "segmentation", "steps", "figures"} & set(sections):
         _run_eval_models(args, sections, models, dynamics, repulsion, command, out)
+    if "plan" in sections:
+        from sqpd.models.evaluation.planning import run_plan_section
+
+        run_plan_section(args, dynamics, repulsion, command, out)
     print(f"wrote {out}")
     return 0
 
@@ -257,7 +262,18 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         "--sections", default=",".join(EVAL_SECTIONS),
         help="comma list of gt (thesis test split), many (5 and 6 objects), fresh (fresh "
         "sizes), bullet (PyBullet), ablation, r (R path), segmentation (touching objects), "
-        "steps (multi-step), figures (Figures 4.6 and 4.7)",
+        "steps (multi-step), figures (Figures 4.6 and 4.7), plan (closed-loop push planning "
+        "in MuJoCo)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--plan-episodes", type=int, default=100,
+        help="plan section: episodes per task and object count (the same for every policy)",
+    )  # fmt: skip
+    ev.add_argument("--plan-objects", default="2,3,4,5,6", help="plan section: object counts")
+    ev.add_argument("--plan-tasks", default="singulate,move", help="plan section: tasks")
+    ev.add_argument(
+        "--plan-candidates", type=int, default=300,
+        help="plan section: candidate pushes per decision (horizon 1, as the official planner)",
     )  # fmt: skip
     ev.add_argument(
         "--figures", default=None, metavar="DIR",

@@ -1,0 +1,268 @@
+"""Closed-loop push planning in MuJoCo: ``sqpd eval --sections plan``.
+
+Each episode is a seeded scene of 2–6 upright objects in the MuJoCo pushing world
+(:mod:`sqpd.client.sim`) and a task drawn for it:
+
+- ``singulate``: a packed placement (objects 0–1 cm apart) and τ = :data:`SINGULATE_DISTANCE`
+  between every pair of centres;
+- ``move``: a random placement, a random object and a goal :data:`MOVE_DISTANCE` away from it
+  in a random direction (inside the workspace), within :data:`MOVE_TOLERANCE`.
+
+Both keep every object's centre inside the table's workspace. A scene whose task holds from the
+start is drawn again. Then, at most :data:`MAX_PUSHES` times: the scene is perceived (the
+simulated objects' true shapes and poses: the GT path), the task is checked on the simulated
+state (success ends the episode), a policy chooses one push, and MuJoCo executes it. Policies:
+the planner (:class:`~sqpd.models.planning.Planner`, random shooting, one step) on our network
+with and without repulsion, on the imported official network when given, and uniformly random
+collision-free pushes. Every policy sees the same scenes and tasks (the episode seed). Units:
+metres, radians, world frame.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from sqpd.client.sim.objects import MaterialRanges, ObjectSpec, sample_object
+from sqpd.client.sim.push import execute_push
+from sqpd.client.sim.task import PlacementConfig, PushAction, sample_placement, yaw_quaternion
+from sqpd.client.sim.world import (
+    TABLE_TOP,
+    WORKSPACE_MAX,
+    WORKSPACE_MIN,
+    Physics,
+    PhysicsParams,
+)
+from sqpd.models.planning import MoveGoal, PlanBudget, Planner, PlanTask, random_push
+from sqpd.models.poses import yaw_from_quaternion
+from sqpd.models.repulsion import RepulsionConfig
+from sqpd.models.scene import SceneBatch, SceneObjects
+
+TASKS = ("singulate", "move")
+MAX_PUSHES = 10
+SINGULATE_DISTANCE = 0.10
+MOVE_DISTANCE = (0.06, 0.12)
+MOVE_TOLERANCE = 0.03
+#: How far inside the workspace's edges the goals and the bounds lie, metres.
+BOUNDS_MARGIN = 0.03
+PUSH_SPEED = 0.075
+BOUNDS = (
+    WORKSPACE_MIN[0] + BOUNDS_MARGIN, WORKSPACE_MIN[1] + BOUNDS_MARGIN,
+    WORKSPACE_MAX[0] - BOUNDS_MARGIN, WORKSPACE_MAX[1] - BOUNDS_MARGIN,
+)  # fmt: skip
+
+#: A policy: (scene, table_z, task, seed) → one push (start (3,), direction (3,)) or None.
+Policy = Callable[[SceneBatch, float, PlanTask, int], tuple[Tensor, Tensor] | None]
+
+
+@dataclass
+class Episode:
+    """One scene and its task, ready to be played by any policy."""
+
+    seed: int
+    objects: list[ObjectSpec]
+    positions: np.ndarray
+    quaternions: np.ndarray
+    task: PlanTask
+
+
+@dataclass
+class Outcome:
+    """How one policy did on one episode."""
+
+    success: bool
+    pushes: int
+    decision_seconds: list[float] = field(default_factory=list)
+
+
+def perceive(objects: Sequence[ObjectSpec], physics: Physics) -> SceneBatch:
+    """The simulated objects as one float32 scene: true shapes and positions, upright (the yaw
+    of each orientation only, as the R path stands objects up; a settled object's few
+    milli-radians of tilt would send repulsion to its slower path for tilted objects)."""
+    positions, quaternions = physics.poses()
+    sizes = np.stack([o.sq_size for o in objects])
+    exponents = np.stack([o.sq_exponents for o in objects])
+    parts = [torch.as_tensor(a, dtype=torch.float32) for a in (sizes, exponents, positions)]
+    yaw = yaw_from_quaternion(torch.as_tensor(quaternions, dtype=torch.float64))
+    upright = torch.as_tensor(yaw_quaternion(yaw.numpy()), dtype=torch.float32)
+    return SceneBatch.from_list([SceneObjects(*parts, upright)])
+
+
+def draw_episode(task: str, count: int, seed: int) -> Episode:
+    """A seeded scene of ``count`` objects and a ``task`` that does not hold yet."""
+    rng = np.random.default_rng(seed)
+    packed = PlacementConfig(contact_gap=(0.0, 0.01)) if task == "singulate" else PlacementConfig()
+    for _ in range(200):
+        objects = [sample_object(rng, "known", MaterialRanges()) for _ in range(count)]
+        try:
+            positions, yaws = sample_placement(objects, rng, packed)
+        except RuntimeError:
+            continue
+        physics = Physics.build(objects, PhysicsParams())
+        physics.set_poses(positions, yaw_quaternion(yaws))
+        physics.settle()
+        p, q = physics.poses()
+        if np.any(np.abs(p[:, 2] - positions[:, 2]) > 0.002):
+            continue
+        plan_task = _draw_task(task, p, rng)
+        if plan_task is None:
+            continue
+        scene = perceive(objects, physics)
+        if not bool(plan_task.holds(scene.positions, scene.quaternions, scene.mask)[0]):
+            return Episode(seed, objects, p, q, plan_task)
+    raise RuntimeError(f"no {task} episode of {count} objects found for seed {seed}")
+
+
+def _draw_task(task: str, positions: np.ndarray, rng: np.random.Generator) -> PlanTask | None:
+    if task == "singulate":
+        return PlanTask(singulate=SINGULATE_DISTANCE, bounds=BOUNDS)
+    target = int(rng.integers(len(positions)))
+    angle = float(rng.uniform(0.0, 2 * math.pi))
+    distance = float(rng.uniform(*MOVE_DISTANCE))
+    goal = positions[target, :2] + distance * np.array([math.cos(angle), math.sin(angle)])
+    if not (BOUNDS[0] <= goal[0] <= BOUNDS[2] and BOUNDS[1] <= goal[1] <= BOUNDS[3]):
+        return None
+    move = MoveGoal(target, (float(goal[0]), float(goal[1])), tolerance=MOVE_TOLERANCE)
+    return PlanTask(move=move, bounds=BOUNDS)
+
+
+def play(episode: Episode, policy: Policy, max_pushes: int = MAX_PUSHES) -> Outcome:
+    """Run ``policy`` on ``episode`` in MuJoCo until the task holds or ``max_pushes`` pushes."""
+    physics = Physics.build(episode.objects, PhysicsParams())
+    physics.set_poses(episode.positions, episode.quaternions)
+    outcome = Outcome(False, 0)
+    for step in range(max_pushes + 1):
+        scene = perceive(episode.objects, physics)
+        if bool(episode.task.holds(scene.positions, scene.quaternions, scene.mask)[0]):
+            outcome.success = True
+            return outcome
+        if step == max_pushes or bool((scene.positions[0, :, 2] < TABLE_TOP).any()):
+            return outcome  # out of pushes, or an object fell off the table
+        began = time.perf_counter()
+        push = policy(scene, TABLE_TOP, episode.task, episode.seed * 1000 + step)
+        outcome.decision_seconds.append(time.perf_counter() - began)
+        if push is None:
+            return outcome
+        start, direction = (t.double().numpy() for t in push)
+        k = round(math.atan2(direction[1], direction[0]) / (math.pi / 4)) % 8
+        execute_push(physics, PushAction(-1, k, 0.0, start, 0.10, PUSH_SPEED))
+        physics.settle()
+        outcome.pushes += 1
+    return outcome
+
+
+def planner_policy(planner: Planner, budget: PlanBudget) -> Policy:
+    """The best first push of a plan (None when every candidate collided)."""
+
+    def choose(scene: SceneBatch, table_z: float, task: PlanTask, seed: int) -> Any:
+        plan = planner.plan(scene, table_z, task, PlanBudget(
+            candidates=budget.candidates, horizon=budget.horizon, seed=seed,
+            repulsion=budget.repulsion, cem_iterations=budget.cem_iterations, top=1,
+        ))  # fmt: skip
+        if not plan.sequences:
+            return None
+        best = plan.sequences[0]
+        return best.starts[0], best.directions[0]
+
+    return choose
+
+
+def random_policy(scene: SceneBatch, table_z: float, task: PlanTask, seed: int) -> Any:
+    """A uniformly random collision-free push."""
+    return random_push(scene, table_z, torch.Generator().manual_seed(seed))
+
+
+def evaluate_planning(
+    policies: dict[str, Policy],
+    counts: Sequence[int],
+    episodes: int,
+    seed: int = 0,
+    tasks: Sequence[str] = TASKS,
+    log: Callable[[str], None] = print,
+) -> dict[str, Any]:
+    """Every policy on ``episodes`` episodes per task and object count.
+
+    Returns:
+        ``rows``: per (task, objects, policy) the success rate, mean pushes of the successes
+        and the decision time p50 (s); ``markdown``: the table.
+    """
+    rows = []
+    for task in tasks:
+        for count in counts:
+            drawn = [draw_episode(task, count, seed + 7919 * count + 104729 * e + (task == "move"))
+                     for e in range(episodes)]  # fmt: skip
+            for name, policy in policies.items():
+                outcomes = [play(episode, policy) for episode in drawn]
+                wins = [o for o in outcomes if o.success]
+                times = [t for o in outcomes for t in o.decision_seconds]
+                rows.append({
+                    "task": task, "objects": count, "policy": name, "episodes": episodes,
+                    "success": len(wins) / episodes,
+                    "pushes": statistics.mean(o.pushes for o in wins) if wins else None,
+                    "decision_p50_s": statistics.median(times) if times else None,
+                })  # fmt: skip
+                r = rows[-1]
+                log(f"plan {task} {count} objects {name}: success {r['success']:.2f}, "
+                    f"pushes {r['pushes']}, decision p50 {r['decision_p50_s']}")  # fmt: skip
+    return {"rows": rows, "markdown": _table(rows)}
+
+
+def _table(rows: list[dict[str, Any]]) -> str:
+    lines = [
+        "| task | objects | policy | episodes | success | pushes to success | decision p50 (s) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        pushes = "–" if r["pushes"] is None else f"{r['pushes']:.1f}"
+        decision = "–" if r["decision_p50_s"] is None else f"{r['decision_p50_s']:.2f}"
+        lines.append(
+            f"| {r['task']} | {r['objects']} | {r['policy']} | {r['episodes']} | "
+            f"{100 * r['success']:.0f} % | {pushes} | {decision} |"
+        )
+    return "\n".join(lines)
+
+
+def run_plan_section(
+    args: Any, dynamics: str, repulsion: RepulsionConfig, command: str, out: Path
+) -> None:
+    """``sqpd eval --sections plan``: the table, written into ``out`` (section ``plan``)."""
+    from sqpd.models.checkpoints import load_dynamics
+    from sqpd.models.evaluation.report import section, write_sections
+    from sqpd.models.pipeline import GTPipeline
+
+    ours = Planner(GTPipeline(load_dynamics(dynamics), repulsion))
+    budget = PlanBudget(candidates=args.plan_candidates, horizon=1)
+    policies: dict[str, Policy] = {
+        "ours, repulsion": planner_policy(ours, budget),
+        "ours, no repulsion": planner_policy(ours, replace(budget, repulsion=False)),
+    }
+    if args.official is not None:
+        official = Planner(GTPipeline(load_dynamics(args.official), repulsion))
+        policies["official network, repulsion"] = planner_policy(official, budget)
+    policies["random pushes"] = random_policy
+    counts = [int(c) for c in args.plan_objects.split(",") if c.strip()]
+    tasks = [t.strip() for t in args.plan_tasks.split(",") if t.strip()]
+    result = evaluate_planning(policies, counts, args.plan_episodes, tasks=tasks)
+    notes = (
+        f"{args.plan_episodes} episodes per task and object count, the same scenes for every "
+        f"row; at most {MAX_PUSHES} pushes; the planner: {args.plan_candidates} candidates of "
+        "horizon 1 per decision (random shooting, as the official planner), re-planned after "
+        "every push on the simulated objects' true shapes and poses (the GT path; the R path "
+        f"from the camera is not evaluated yet). singulate: packed placements, every pair of "
+        f"centres ≥ {SINGULATE_DISTANCE} m apart; move: one object's centre to a goal "
+        f"{MOVE_DISTANCE[0]}–{MOVE_DISTANCE[1]} m away, within {MOVE_TOLERANCE} m; both keep "
+        "every centre inside the workspace less 3 cm. Pushes to success: the mean over the "
+        "successful episodes. Decision time: wall time of one planning call on this machine "
+        f"({torch.get_num_threads()} torch thread(s))."
+    )
+    write_sections(out, [section("plan", command, result["markdown"], result, notes)])
+    print(result["markdown"])
