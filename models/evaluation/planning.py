@@ -91,10 +91,12 @@ def perceive(objects: Sequence[ObjectSpec], physics: Physics) -> SceneBatch:
     positions, quaternions = physics.poses()
     sizes = np.stack([o.sq_size for o in objects])
     exponents = np.stack([o.sq_exponents for o in objects])
-    parts = [torch.as_tensor(a, dtype=torch.float32) for a in (sizes, exponents, positions)]
     yaw = yaw_from_quaternion(torch.as_tensor(quaternions, dtype=torch.float64))
-    upright = torch.as_tensor(yaw_quaternion(yaw.numpy()), dtype=torch.float32)
-    return SceneBatch.from_list([SceneObjects(*parts, upright)])
+    upright = yaw_quaternion(yaw.numpy())
+    size, exponent, position, quaternion = (
+        torch.as_tensor(a, dtype=torch.float32) for a in (sizes, exponents, positions, upright)
+    )
+    return SceneBatch.from_list([SceneObjects(size, exponent, position, quaternion)])
 
 
 def draw_episode(task: str, count: int, seed: int) -> Episode:
@@ -196,6 +198,9 @@ def evaluate_planning(
         and the decision time p50 (s); ``markdown``: the table.
     """
     rows = []
+    warm = draw_episode(tasks[0], counts[0], seed + 999_983)
+    for policy in policies.values():  # first calls load the compiled kernels: not timed
+        play(warm, policy, max_pushes=1)
     for task in tasks:
         for count in counts:
             drawn = [draw_episode(task, count, seed + 7919 * count + 104729 * e + (task == "move"))

@@ -1,0 +1,48 @@
+"""The closed-loop planning evaluation in real MuJoCo: episodes are seeded and do not hold at
+the start, a push changes the simulated scene, and ``sqpd eval --sections plan`` writes its
+table (one tiny run on the bundled checkpoint, 40 candidates per decision)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sqpd.client.sim.world import Physics, PhysicsParams
+from sqpd.models.evaluation.planning import draw_episode, perceive, play, random_policy
+from sqpd.service.cli import main
+
+
+def test_episodes_are_seeded_upright_and_open() -> None:
+    a, b = draw_episode("singulate", 3, 11), draw_episode("singulate", 3, 11)
+    assert np.array_equal(a.positions, b.positions)
+    assert draw_episode("move", 3, 12).task.move is not None
+    physics = Physics.build(a.objects, PhysicsParams())
+    physics.set_poses(a.positions, a.quaternions)
+    scene = perceive(a.objects, physics)
+    assert scene.counts.tolist() == [3]
+    assert torch.equal(scene.quaternions[0, :, :2], torch.zeros(3, 2))  # yaw only
+    assert not bool(a.task.holds(scene.positions, scene.quaternions, scene.mask)[0])
+
+
+def test_random_pushes_move_the_simulated_objects_reproducibly() -> None:
+    episode = draw_episode("move", 2, 3)
+    first, second = play(episode, random_policy, 2), play(episode, random_policy, 2)
+    assert (first.success, first.pushes) == (second.success, second.pushes)
+    assert first.pushes >= 1
+    assert len(first.decision_seconds) == first.pushes
+
+
+def test_eval_plan_section_writes_its_table(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    out = tmp_path / "EVALUATION.md"
+    args = ["eval", "--sections", "plan", "--out", str(out), "--plan-episodes", "1",
+            "--plan-objects", "2", "--plan-candidates", "40"]  # fmt: skip
+    assert main(args) == 0
+    rows = json.loads(out.with_suffix(".json").read_text())["sections"]["plan"]["json"]["rows"]
+    policies = {r["policy"] for r in rows}
+    assert policies == {"ours, repulsion", "ours, no repulsion", "random pushes"}
+    assert {r["task"] for r in rows} == {"singulate", "move"}
+    assert "## Closed-loop push planning in MuJoCo" in out.read_text()
