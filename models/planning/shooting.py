@@ -3,12 +3,13 @@
 :meth:`Planner.plan` draws S candidate sequences of H pushes (:mod:`.candidates`), drops the
 pushes whose pusher would hit an object (:mod:`.collision`) and rolls the others out through
 :class:`~sqpd.models.pipeline.GTPipeline` — one batched ``predict`` call per step for all
-sequences still going, with or without repulsion. A sequence is cut at its first step that does
-not improve the task's score (:mod:`.tasks`), at a collision, or once the task holds; its value
-is the score after its last step. With ``cem_iterations`` > 0 the choices of the best
-``elite_fraction`` are counted and the next round draws from those frequencies (smoothed); the
-answer ranks the sequences of every round. A robot executes the best sequence's first push
-and plans again (receding horizon).
+sequences still going (those whose pushes so far are equal share one prediction: the
+sampler's discrete choices repeat), with or without repulsion. A sequence is cut at its first
+step that does not improve the task's score (:mod:`.tasks`), at a collision, or once the task
+holds; its value is the score after its last step. With ``cem_iterations`` > 0 the choices of
+the best ``elite_fraction`` are counted and the next round draws from those frequencies
+(smoothed); the answer ranks the sequences of every round. A robot executes the best
+sequence's first push and plans again (receding horizon).
 
 Everything is drawn from one ``torch.Generator`` seeded with the budget's seed: the same scene,
 task and budget give the same plan. Metres, radians, world frame.
@@ -102,7 +103,8 @@ class PlanResult:
         sequences: best first (at most ``top``; none when every candidate collided).
         score_now: the task's score of the scene as given. holds_now: the task holds already.
         sampled: sequences drawn over all rounds. collided: those whose first push collided.
-        predictions: scene predictions run (sum over steps and rounds).
+        predictions: scene predictions run (sum over steps and rounds): sequences whose pushes
+            so far are equal share one.
         seconds: time per stage ("sample", "collision", "predict", "score", "total").
     """
 
@@ -219,6 +221,7 @@ class Planner:
             torch.zeros(s, dtype=torch.bool),
         )  # fmt: skip
         active = torch.arange(s)
+        pushes = torch.zeros(s, h, 6, dtype=dtype)  # each step's start and direction
         state = scene.select(torch.zeros(s, dtype=torch.long))
         previous = task.score(scene.positions, scene.quaternions, scene.mask).expand(s)
         ran = 0
@@ -235,10 +238,19 @@ class Planner:
             previous = previous[free]
             if len(active) == 0:
                 break
-            step = self.pipeline.predict(state, start, unit, table_z, use_repulsion=repulsion)
-            ran += len(active)
+            pushes[active, k] = torch.cat([start, unit], -1)
+            # Sequences whose pushes so far are equal are in equal states: predict each once.
+            key = pushes[active, : k + 1].reshape(len(active), -1)
+            _, inverse = torch.unique(key, dim=0, return_inverse=True)
+            first = torch.full((int(inverse.max()) + 1,), len(active)).scatter_reduce(
+                0, inverse, torch.arange(len(active)), "amin"
+            )
+            step = self.pipeline.predict(
+                state.select(first), start[first], unit[first], table_z, use_repulsion=repulsion
+            )
+            ran += len(first)
             t = clock.add("predict", t)
-            after = step.final
+            after = step.final.select(inverse)
             score = task.score(after.positions, after.quaternions, after.mask)
             holds = task.holds(after.positions, after.quaternions, after.mask)
             kept = (score > previous) if k > 0 else torch.ones_like(holds)
@@ -288,7 +300,8 @@ def _refined_choices(
 
 
 def _ranked(rounds: list[_Rollouts], top: int) -> list[PlannedSequence]:
-    """The ``top`` best distinct sequences of all rounds, best first (ties: earlier first)."""
+    """The ``top`` best sequences of all rounds with distinct pushes, best first (ties: the
+    earlier first)."""
     values = torch.cat([r.values() for r in rounds])
     owner = torch.cat([torch.full((len(r.length),), i) for i, r in enumerate(rounds)])
     local = torch.cat([torch.arange(len(r.length)) for r in rounds])
@@ -301,8 +314,7 @@ def _ranked(rounds: list[_Rollouts], top: int) -> list[PlannedSequence]:
         r, i = rounds[int(owner[index])], int(local[index])
         length = int(r.length[i])
         c = r.choices
-        key = tuple(torch.cat([c.target[i, :length], c.direction[i, :length],
-                               c.level[i, :length], c.offset[i, :length]]).tolist())  # fmt: skip
+        key = tuple(torch.cat([r.starts[i, :length], r.directions[i, :length]]).flatten().tolist())
         if key in seen:
             continue
         seen.add(key)

@@ -42,7 +42,10 @@ def test_singulation_plan_ranks_pushes_that_separate(planner: Planner) -> None:
     assert result.score_now < 0
     assert result.sampled == 120
     assert 0 < result.collided < 120
-    assert result.predictions == 120 - result.collided
+    # equal pushes are predicted once: fewer predictions than collision-free candidates
+    assert 0 < result.predictions < 120 - result.collided
+    pushes = [(s.starts.tolist(), s.directions.tolist()) for s in result.sequences]
+    assert len({str(p) for p in pushes}) == len(pushes)
     values = [s.value for s in result.sequences]
     assert len(values) == 5
     assert values == sorted(values, reverse=True)
