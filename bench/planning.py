@@ -42,7 +42,9 @@ from sqpd.models.evaluation.planning import draw_episode, perceive
 from sqpd.models.pipeline import GTPipeline
 from sqpd.models.planning import PlanBudget, Planner, PlanTask
 from sqpd.models.scene import SceneBatch
+from sqpd.service.core import _wire_objects as wire_objects
 from sqpd.service.loading import BUNDLED
+from sqpd.service.planning import wire_task
 from sqpd.service.settings import Settings
 
 OBJECTS = 4
@@ -62,27 +64,6 @@ def scenes(count: int) -> list[tuple[str, SceneBatch, PlanTask]]:
             physics = Physics.build(episode.objects, PhysicsParams())
             physics.set_poses(episode.positions, episode.quaternions)
             out.append((task, perceive(episode.objects, physics), episode.task))
-    return out
-
-
-def wire_objects(scene: SceneBatch) -> list[dict[str, Any]]:
-    return [
-        {"shape": {"size": o[0], "exponents": o[1]},
-         "pose": {"position": o[2], "orientation": o[3]}}
-        for o in zip(*(t[0].tolist() for t in (scene.sizes, scene.exponents, scene.positions,
-                                               scene.quaternions)), strict=True)
-    ]  # fmt: skip
-
-
-def wire_task(task: PlanTask) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    if task.move is not None:
-        out["move"] = {"target": task.move.target, "goal": list(task.move.position),
-                       "tolerance": task.move.tolerance}  # fmt: skip
-    if task.singulate is not None:
-        out["singulate"] = {"distance": task.singulate}
-    if task.bounds is not None:
-        out["bounds"] = dict(zip(("x_min", "y_min", "x_max", "y_max"), task.bounds, strict=True))
     return out
 
 
@@ -122,7 +103,7 @@ def time_service(
         for i, (_task, scene, task) in enumerate(cases):
             began = time.perf_counter()
             client.plan(
-                objects=wire_objects(scene),
+                objects=wire_objects(scene)[0],
                 task=wire_task(task),
                 table_z=TABLE_TOP,
                 budget={"candidates": candidates, "horizon": horizon, "seed": i},

@@ -50,6 +50,21 @@ def model_task(task: WireTask) -> ModelTask:
     )
 
 
+def wire_task(task: ModelTask) -> WireTask:
+    """The wire task of a planner's task (the inverse of :func:`model_task`)."""
+    data: dict[str, Any] = {"move_weight": task.move_weight,
+                            "singulate_weight": task.singulate_weight}  # fmt: skip
+    if task.move is not None:
+        m = task.move
+        data["move"] = {"target": m.target, "goal": m.position, "tolerance": m.tolerance,
+                        "yaw": m.yaw, "yaw_tolerance": m.yaw_tolerance}  # fmt: skip
+    if task.singulate is not None:
+        data["singulate"] = {"distance": task.singulate}
+    if task.bounds is not None:
+        data["bounds"] = dict(zip(("x_min", "y_min", "x_max", "y_max"), task.bounds, strict=True))
+    return WireTask.model_validate(data)
+
+
 def _candidate(rank: int, sequence: PlannedSequence, count: int) -> PlanCandidate:
     poses = _wire_poses(sequence.positions, sequence.quaternions, [count] * len(sequence.scores))
     starts, directions = sequence.starts.tolist(), sequence.directions.tolist()
