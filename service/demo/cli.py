@@ -33,6 +33,10 @@ def _run_demo(args: argparse.Namespace) -> int:
         zenoh_mode=args.zenoh_mode, zenoh_prefix=args.zenoh_prefix,
     )  # fmt: skip
     try:
+        if args.task is not None:
+            from sqpd.service.demo.plan_demo import run_plan_demo
+
+            return run_plan_demo(options, args.task, args.objects, args.plan_candidates)
         return run_gt_demo(options)
     except SqpdError as exc:
         service = args.url or ", ".join(args.zenoh_connect or ()) or "the in-process service"
@@ -95,5 +99,15 @@ def add_demo_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         "--repulsion-only", action="store_true",
         help="repulse random penetrating scenes instead (no network, no simulator, no service)",
     )  # fmt: skip
-    demo.add_argument("--objects", type=int, default=4, help="objects per scene (repulsion-only)")
+    demo.add_argument(
+        "--objects", type=int, default=4, help="objects per scene (repulsion-only, --task)"
+    )
+    demo.add_argument(
+        "--task", choices=("singulate", "move"), default=None,
+        help="instead: one closed-loop planning episode through the service's plan, a PNG "
+        "per push (sqpd_plan_TASK_step_NN.png in --out)",
+    )  # fmt: skip
+    demo.add_argument(
+        "--plan-candidates", type=int, default=300, help="candidates per decision (--task)"
+    )
     demo.set_defaults(handler=_run_demo)
