@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import httpx
+import numpy as np
 import pytest
 import torch
 
@@ -184,3 +185,36 @@ def test_bad_budget_over_zenoh_is_an_error_reply_naming_the_field(planning: Plan
     assert refused.value.status == 422
     assert [(d.field, d.rule) for d in refused.value.details] == [("budget.horizon",
                                                                    "plan_horizon")]  # fmt: skip
+
+
+def _cloud(seed: int) -> np.ndarray:
+    """Points on the tops and sides of two boxes 12 cm apart on the table (metres)."""
+    rng = np.random.default_rng(seed)
+    boxes = []
+    for centre in ((0.38, 0.0), (0.50, 0.02)):
+        points = rng.uniform(-1, 1, size=(600, 3)) * np.array([0.03, 0.03, 0.04])
+        points[:300, 2] = 0.04  # the top face
+        points[:, :2] += centre
+        points[:, 2] += TABLE + 0.04
+        boxes.append(points)
+    return np.concatenate(boxes).astype(np.float32)
+
+
+def test_a_plan_from_a_point_cloud_and_its_target_checked_after_recognition(
+    planning: Planning,
+) -> None:
+    cloud = _cloud(1)
+    with SqpdClient(planning.process.url, timeout=120) as client:
+        answer = client.plan(point_cloud=cloud, table_z=TABLE,
+                             task={"singulate": {"distance": 0.2}},
+                             budget={"candidates": 60, "seed": 1})  # fmt: skip
+        with pytest.raises(SqpdError) as refused:
+            client.plan(point_cloud=cloud, table_z=TABLE,
+                        task={"move": {"target": 9, "goal": [0.4, 0.1]}},
+                        budget={"candidates": 10})  # fmt: skip
+    assert len(answer.objects) >= 2  # recognised from the cloud
+    _check_answer(answer, len(answer.objects))
+    assert refused.value.status == 422
+    assert [(d.field, d.rule) for d in refused.value.details] == [
+        ("task.move.target", "target_out_of_range")
+    ]
