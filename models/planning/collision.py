@@ -56,13 +56,23 @@ def pusher_collides(scene: SceneBatch, start: Tensor, direction: Tensor) -> Tens
         scene: S scenes (the objects at the step's poses).
         start: (S, 3) tip start positions. direction: (S, 3) unit push directions.
     """
-    template = _TEMPLATE.to(scene.dtype)
     size = scene.sizes * INFLATION + PUSHER_RADIUS  # (S, N, 3)
+    # Only the part of the sweep below the tallest inflated object can touch one (the
+    # template's rows go up in z).
+    top = (
+        (scene.positions[..., 2] + size.norm(dim=-1))[scene.mask].max()
+        if bool(scene.mask.any())
+        else start.new_zeros(())
+    )
+    height = float(top - start[:, 2].min())
+    template = _TEMPLATE[_TEMPLATE[:, 1] <= height + SWEEP_SPACING].to(scene.dtype)
+    hit = torch.zeros(scene.num_scenes, dtype=torch.bool)
+    if len(template) == 0:  # every object lies below the tips
+        return hit
     reach = float(template[:, 0].max())
     gap = (scene.positions[..., :2] - start[:, None, :2]).norm(dim=-1)
     near = scene.mask & (gap <= size.norm(dim=-1) + reach)
     s, n = near.nonzero(as_tuple=True)
-    hit = torch.zeros(scene.num_scenes, dtype=torch.bool)
     if len(s) == 0:
         return hit
     u, z = template[:, 0], template[:, 1]
