@@ -259,11 +259,11 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         help="imported official dynamics checkpoint, evaluated beside ours (default: none)",
     )  # fmt: skip
     ev.add_argument(
-        "--sections", default=",".join(EVAL_SECTIONS),
+        "--sections", default=",".join(s for s in EVAL_SECTIONS if s != "plan"),
         help="comma list of gt (thesis test split), many (5 and 6 objects), fresh (fresh "
         "sizes), bullet (PyBullet), ablation, r (R path), segmentation (touching objects), "
         "steps (multi-step), figures (Figures 4.6 and 4.7), plan (closed-loop push planning "
-        "in MuJoCo)",
+        "in MuJoCo; hours at 100 episodes, so only when named)",
     )  # fmt: skip
     ev.add_argument(
         "--plan-episodes", type=int, default=100,
