@@ -272,6 +272,10 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     ev.add_argument("--plan-objects", default="2,3,4,5,6", help="plan section: object counts")
     ev.add_argument("--plan-tasks", default="singulate,move", help="plan section: tasks")
     ev.add_argument(
+        "--plan-r-path", action="store_true",
+        help="plan section: also a row perceiving the scene from the camera cloud (R path)",
+    )  # fmt: skip
+    ev.add_argument(
         "--plan-candidates", type=int, default=300,
         help="plan section: candidate pushes per decision (horizon 1, as the official planner)",
     )  # fmt: skip

@@ -42,6 +42,7 @@ from sqpd.client.sim.world import (
     Physics,
     PhysicsParams,
 )
+from sqpd.models.pipeline import RPipeline
 from sqpd.models.planning import MoveGoal, PlanBudget, Planner, PlanTask, random_push
 from sqpd.models.poses import yaw_from_quaternion
 from sqpd.models.repulsion import RepulsionConfig
@@ -62,6 +63,9 @@ BOUNDS = (
 
 #: A policy: (scene, table_z, task, seed) → one push (start (3,), direction (3,)) or None.
 Policy = Callable[[SceneBatch, float, PlanTask, int], tuple[Tensor, Tensor] | None]
+#: What a policy sees: (physics, the true scene, the task, seed) → the scene as perceived and
+#: the task on its objects, or None when nothing was perceived. None: the true scene (GT path).
+View = Callable[[Physics, SceneBatch, PlanTask, int], tuple[SceneBatch, PlanTask] | None]
 
 
 @dataclass
@@ -137,8 +141,12 @@ def _draw_task(task: str, positions: np.ndarray, rng: np.random.Generator) -> Pl
     return PlanTask(move=move, bounds=BOUNDS)
 
 
-def play(episode: Episode, policy: Policy, max_pushes: int = MAX_PUSHES) -> Outcome:
-    """Run ``policy`` on ``episode`` in MuJoCo until the task holds or ``max_pushes`` pushes."""
+def play(
+    episode: Episode, policy: Policy, max_pushes: int = MAX_PUSHES, view: View | None = None
+) -> Outcome:
+    """Run ``policy`` on ``episode`` in MuJoCo until the task holds or ``max_pushes`` pushes;
+    it sees the scene through ``view`` (the true objects when None); the task is checked on
+    the true objects."""
     physics = Physics.build(episode.objects, PhysicsParams())
     physics.set_poses(episode.positions, episode.quaternions)
     outcome = Outcome(False, 0)
@@ -150,7 +158,9 @@ def play(episode: Episode, policy: Policy, max_pushes: int = MAX_PUSHES) -> Outc
         if step == max_pushes or bool((scene.positions[0, :, 2] < TABLE_TOP).any()):
             return outcome  # out of pushes, or an object fell off the table
         began = time.perf_counter()
-        push = policy(scene, TABLE_TOP, episode.task, episode.seed * 1000 + step)
+        seed = episode.seed * 1000 + step
+        seen = (scene, episode.task) if view is None else view(physics, scene, episode.task, seed)
+        push = None if seen is None else policy(seen[0], TABLE_TOP, seen[1], seed)
         outcome.decision_seconds.append(time.perf_counter() - began)
         if push is None:
             return outcome
@@ -178,13 +188,44 @@ def planner_policy(planner: Planner, budget: PlanBudget) -> Policy:
     return choose
 
 
+def camera_view(recogniser: RPipeline) -> View:
+    """The R path: the official camera's cloud of the simulated scene (2048 points, the
+    dataset's noise and table removal), recognised by ``recogniser``; a ``move`` target is
+    the recognised object whose centre is nearest the true target's."""
+    from sqpd.client.sim.camera import CloudConfig, RayCamera, official_camera, resample
+
+    camera = RayCamera([official_camera()], CloudConfig())
+
+    def see(
+        physics: Physics, truth: SceneBatch, task: PlanTask, seed: int
+    ) -> tuple[SceneBatch, PlanTask] | None:
+        rng = np.random.default_rng(seed)
+        points, labels = camera.scan(physics.camera_view(), rng)
+        if len(points) == 0:
+            return None
+        cloud, _ = resample(points, labels, CloudConfig().n_points, rng)
+        scene = recogniser.recognize(torch.as_tensor(cloud, dtype=torch.float32)[None],
+                                     TABLE_TOP).to(torch.float32)  # fmt: skip
+        if not bool(scene.mask.any()):
+            return None
+        if task.move is None:
+            return scene, task
+        true_xy = truth.positions[0, task.move.target, :2]
+        gaps = (
+            (scene.positions[0, :, :2] - true_xy).norm(dim=-1).masked_fill(~scene.mask[0], math.inf)
+        )
+        return scene, replace(task, move=replace(task.move, target=int(gaps.argmin())))
+
+    return see
+
+
 def random_policy(scene: SceneBatch, table_z: float, task: PlanTask, seed: int) -> Any:
     """A uniformly random collision-free push."""
     return random_push(scene, table_z, torch.Generator().manual_seed(seed))
 
 
 def evaluate_planning(
-    policies: dict[str, Policy],
+    policies: dict[str, Policy | tuple[Policy, View]],
     counts: Sequence[int],
     episodes: int,
     seed: int = 0,
@@ -198,15 +239,19 @@ def evaluate_planning(
         and the decision time p50 (s); ``markdown``: the table.
     """
     rows = []
+    players = {
+        name: entry if isinstance(entry, tuple) else (entry, None)
+        for name, entry in policies.items()
+    }
     warm = draw_episode(tasks[0], counts[0], seed + 999_983)
-    for policy in policies.values():  # first calls load the compiled kernels: not timed
-        play(warm, policy, max_pushes=1)
+    for policy, view in players.values():  # first calls load the compiled kernels: not timed
+        play(warm, policy, max_pushes=1, view=view)
     for task in tasks:
         for count in counts:
             drawn = [draw_episode(task, count, seed + 7919 * count + 104729 * e + (task == "move"))
                      for e in range(episodes)]  # fmt: skip
-            for name, policy in policies.items():
-                outcomes = [play(episode, policy) for episode in drawn]
+            for name, (policy, view) in players.items():
+                outcomes = [play(episode, policy, view=view) for episode in drawn]
                 wins = [o for o in outcomes if o.success]
                 times = [t for o in outcomes for t in o.decision_seconds]
                 rows.append({
@@ -240,19 +285,29 @@ def run_plan_section(
     args: Any, dynamics: str, repulsion: RepulsionConfig, command: str, out: Path
 ) -> None:
     """``sqpd eval --sections plan``: the table, written into ``out`` (section ``plan``)."""
-    from sqpd.models.checkpoints import load_dynamics
+    from sqpd.models.checkpoints import load_dynamics, load_recognition, load_segmentation
     from sqpd.models.evaluation.report import section, write_sections
     from sqpd.models.pipeline import GTPipeline
 
     ours = Planner(GTPipeline(load_dynamics(dynamics), repulsion))
     budget = PlanBudget(candidates=args.plan_candidates, horizon=1)
-    policies: dict[str, Policy] = {
+    policies: dict[str, Policy | tuple[Policy, View]] = {
         "ours, repulsion": planner_policy(ours, budget),
         "ours, no repulsion": planner_policy(ours, replace(budget, repulsion=False)),
     }
     if args.official is not None:
         official = Planner(GTPipeline(load_dynamics(args.official), repulsion))
         policies["official network, repulsion"] = planner_policy(official, budget)
+    if args.plan_r_path:
+        models = Path(args.models)
+        recogniser = RPipeline(
+            load_segmentation(args.segmentation or str(models / "segmentation")),
+            load_recognition(args.recognition or str(models / "recognition")), None,
+        )  # fmt: skip
+        policies["ours, repulsion, R path (camera)"] = (
+            planner_policy(ours, budget),
+            camera_view(recogniser),
+        )
     policies["random pushes"] = random_policy
     counts = [int(c) for c in args.plan_objects.split(",") if c.strip()]
     tasks = [t.strip() for t in args.plan_tasks.split(",") if t.strip()]
@@ -261,8 +316,15 @@ def run_plan_section(
         f"{args.plan_episodes} episodes per task and object count, the same scenes for every "
         f"row; at most {MAX_PUSHES} pushes; the planner: {args.plan_candidates} candidates of "
         "horizon 1 per decision (random shooting, as the official planner), re-planned after "
-        "every push on the simulated objects' true shapes and poses (the GT path; the R path "
-        f"from the camera is not evaluated yet). singulate: packed placements, every pair of "
+        "every push on the simulated objects' true shapes and poses (the GT path)"
+        + (
+            "; in the R-path row on the objects recognised from the official camera's "
+            "2048-point cloud (default segmenter; a move target is the recognised object "
+            "nearest the true one; its decision time includes the recognition)"
+            if args.plan_r_path
+            else "; the R path (camera) is not evaluated (--plan-r-path)"
+        )
+        + f". singulate: packed placements, every pair of "
         f"centres ≥ {SINGULATE_DISTANCE} m apart; move: one object's centre to a goal "
         f"{MOVE_DISTANCE[0]}–{MOVE_DISTANCE[1]} m away, within {MOVE_TOLERANCE} m; both keep "
         "every centre inside the workspace less 3 cm. Pushes to success: the mean over the "
