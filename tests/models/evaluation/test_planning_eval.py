@@ -46,3 +46,29 @@ def test_eval_plan_section_writes_its_table(tmp_path: Path) -> None:
     assert policies == {"ours, repulsion", "ours, no repulsion", "random pushes"}
     assert {r["task"] for r in rows} == {"singulate", "move"}
     assert "## Closed-loop push planning in MuJoCo" in out.read_text()
+
+
+def test_the_camera_view_recognises_the_objects_and_maps_the_move_target(
+    bundled_weights: Path,
+) -> None:
+    from sqpd.models.checkpoints import load_recognition, load_segmentation
+    from sqpd.models.evaluation.planning import camera_view
+    from sqpd.models.pipeline import RPipeline
+
+    torch.set_num_threads(1)
+    recogniser = RPipeline(load_segmentation(bundled_weights / "segmentation"),
+                           load_recognition(bundled_weights / "recognition"), None)  # fmt: skip
+    episode = draw_episode("move", 2, 4)
+    physics = Physics.build(episode.objects, PhysicsParams())
+    physics.set_poses(episode.positions, episode.quaternions)
+    truth = perceive(episode.objects, physics)
+    seen = camera_view(recogniser)(physics, truth, episode.task, 0)
+    assert seen is not None
+    scene, task = seen
+    assert 1 <= int(scene.counts[0]) <= 4
+    assert task.move is not None
+    assert episode.task.move is not None
+    target = task.move.target
+    true_xy = truth.positions[0, episode.task.move.target, :2]
+    # the recognised target lies near the true one (within its size)
+    assert float((scene.positions[0, target, :2] - true_xy).norm()) < 0.05
