@@ -312,6 +312,11 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     _setting(limits, "--max-pushes", "max_pushes", "pushes per rollout", "32", type=int)
     _setting(limits, "--max-work", "max_work", "work budget of one request, voxel pairs; "
              "beyond: 422", "400000000.0", type=float, metavar="W")  # fmt: skip
+    _setting(limits, "--max-plan-candidates", "max_plan_candidates", "candidate sequences of "
+             "one plan, candidates x (1 + cem_iterations); beyond: 422", "3000",
+             type=int)  # fmt: skip
+    _setting(limits, "--max-plan-horizon", "max_plan_horizon", "pushes per plan candidate; "
+             "beyond: 422", "5", type=int)  # fmt: skip
     zenoh = serve.add_argument_group("Zenoh")
     _setting(zenoh, "--no-zenoh", "zenoh_enabled", "HTTP only: no Zenoh session", "Zenoh on",
              action="store_const", const=False)  # fmt: skip

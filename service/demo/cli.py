@@ -105,7 +105,7 @@ def add_demo_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     demo.add_argument(
         "--task", choices=("singulate", "move"), default=None,
         help="instead: one closed-loop planning episode through the service's plan, a PNG "
-        "per push (sqpd_plan_TASK_step_NN.png in --out)",
+        "per push (sqpd_plan_TASK_step_NN.png in --out); default: none (the prediction demo)",
     )  # fmt: skip
     demo.add_argument(
         "--plan-candidates", type=int, default=300, help="candidates per decision (--task)"

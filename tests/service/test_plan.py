@@ -218,3 +218,21 @@ def test_a_plan_from_a_point_cloud_and_its_target_checked_after_recognition(
     assert [(d.field, d.rule) for d in refused.value.details] == [
         ("task.move.target", "target_out_of_range")
     ]
+
+
+def test_the_async_client_plans_the_same(planning: Planning) -> None:
+    import asyncio
+
+    from sqpd.client.http import AsyncSqpdClient
+
+    budget = {"candidates": 40, "seed": 3}
+
+    async def ask() -> PlanResponse:
+        async with AsyncSqpdClient(planning.process.url, timeout=120) as client:
+            return await client.plan(objects=OBJECTS, task=MOVE, budget=budget)
+
+    answer = asyncio.run(ask())
+    with SqpdClient(planning.process.url, timeout=120) as client:
+        assert client.plan(objects=OBJECTS, task=MOVE, budget=budget).candidates == (
+            answer.candidates
+        )
