@@ -27,7 +27,7 @@ SECTIONS = {
     "segmentation": "Segmentation of touching objects (after the push, packed placements)",
     "multistep": "Multi-step prediction (thesis §5.2.2)",
     "figures": "Figures (Figures 4.6 and 4.7 layout)",
-    "plan": "Closed-loop push planning in MuJoCo (GT objects re-perceived after every push)",
+    "plan": "Closed-loop push planning in MuJoCo (the scene re-perceived after every push)",
 }
 
 
