@@ -27,6 +27,8 @@ from sqpd.client.schema import (
     Push,
     SceneObject,
     Timing,
+    UsedTableZ,
+    Warnings,
     WireModel,
     WorkspaceMetres,
     _context_cap,
@@ -234,3 +236,5 @@ class PlanResponse(WireModel):
     models: ModelVersions
     timing_ms: Timing
     batch_size: BatchSize = 1
+    table_z: UsedTableZ = None
+    warnings: Warnings = []

@@ -110,7 +110,7 @@ def plan_requests(
     # PlanRequest has the scene fields of PredictRequest (objects or point_cloud, table_z,
     # segmentation): the core builds its scene as for predict.
     try:
-        scene, echo, ok, out = core._pending("plan", cast(Any, requests))
+        scene, echo, ok, out, tables = core._pending("plan", cast(Any, requests))
     except ModelNotLoaded as exc:
         return [exc] * len(requests)
     planner = Planner(core.gt)
@@ -133,7 +133,10 @@ def plan_requests(
             cem_iterations=b.cem_iterations, elite_fraction=b.elite_fraction, top=b.top,
             repulsion=request.repulsion,
         )  # fmt: skip
-        table = core.table_z if request.table_z is None else request.table_z
-        result = planner.plan(one, table, model_task(request.task), budget)
-        out[i] = _response(result, echo[k], bool(overlapping[k]), versions)
+        table = tables[i]
+        result = planner.plan(one, table.table_z, model_task(request.task), budget)
+        answer = _response(result, echo[k], bool(overlapping[k]), versions)
+        out[i] = answer.model_copy(
+            update={"table_z": table.table_z, "warnings": list(table.warnings)}
+        )
     return out
