@@ -237,4 +237,4 @@ class PlanResponse(WireModel):
     timing_ms: Timing
     batch_size: BatchSize = 1
     table_z: UsedTableZ = None
-    warnings: Warnings = []
+    warnings: Warnings = Field(default_factory=list)
