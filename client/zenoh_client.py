@@ -44,6 +44,16 @@ from sqpd.client._common import (
     retry_wait,
 )
 from sqpd.client._operations import SyncOperations
+from sqpd.client.replicas import (
+    IDEMPOTENT_OPERATIONS,
+    ClientMetrics,
+    Delivery,
+    ReplicaSet,
+    ReplicaWatch,
+    delivery_of,
+    operation_key,
+    record_delivery,
+)
 from sqpd.client.schema import (
     ErrorBody,
     ModelsResponse,
@@ -62,6 +72,10 @@ PredictionCallback = Callable[[str, "PredictResponse | SqpdError"], None]
 #: ``on_malformed(robot, error)``: a stream sample that was not a (signed) answer.
 MalformedCallback = Callable[[str, SqpdError], None]
 log = logging.getLogger(__name__)
+#: The payload of Zenoh's own error reply to a query its queryable did not answer in time.
+ZENOH_TIMEOUT = b"Timeout"
+#: Error codes of a query that got no answer: a replica may be failed over from on them.
+UNANSWERED = frozenset({"connection_error", "timeout"})
 
 
 def open_session(
@@ -143,6 +157,14 @@ class ZenohClient(SyncOperations):
         session: an open Zenoh session to use instead (not closed by :meth:`close`).
         config_file: a Zenoh JSON5 configuration (TLS, access control) read first.
         sleep: how to wait between attempts (``time.sleep``; inject for tests).
+        replicas: watch the replicas' liveliness tokens and spread requests over them
+            (:mod:`sqpd.client.replicas`); without tokens, or with False, every query goes to
+            ``<prefix>/<op>``.
+        quarantine_s: seconds a replica that left a query unanswered gets no new queries
+            while another replica is live.
+
+    Attributes:
+        replicas: the live replicas and this client's counts (:attr:`metrics`).
     """
 
     def __init__(
@@ -159,6 +181,8 @@ class ZenohClient(SyncOperations):
         session: Any = None,
         config_file: str | None = None,
         sleep: Sleep = time.sleep,
+        replicas: bool = True,
+        quarantine_s: float = 3.0,
     ) -> None:
         self.prefix = prefix.rstrip("/")
         self.timeout = timeout
@@ -173,12 +197,17 @@ class ZenohClient(SyncOperations):
             else open_session(endpoints, mode, config_file=config_file)
         )  # fmt: skip
         self._subscriptions: list[Subscription] = []
+        self.replicas = ReplicaSet(quarantine_s=quarantine_s)
+        self._watch = ReplicaWatch(self.session, self.prefix, self.replicas) if replicas else None
 
     def close(self) -> None:
         """Close the subscriptions and (when the client opened it) the session."""
         for sub in self._subscriptions:
             sub.close()
         self._subscriptions.clear()
+        if self._watch is not None:
+            self._watch.close()
+            self._watch = None
         if self._own:
             self.session.close()
 
@@ -223,21 +252,65 @@ class ZenohClient(SyncOperations):
         errors = [r.err for r in replies if r.err is not None]
         if errors:
             data = bytes(errors[0].payload.to_bytes())
+            if data == ZENOH_TIMEOUT:  # Zenoh's own error reply: the queryable did not answer
+                raise SqpdError(None, "timeout", f"no reply on {key!r} within {self.timeout} s",
+                                attempts=attempt + 1)  # fmt: skip
             raise SqpdError.from_payload(None, data, codec.MSGPACK, attempt + 1)
         raise SqpdError(None, "bad_response",
                         f"no reply on {key!r} carries the service's signature (a peer without "
                         "the token answered)", attempts=attempt + 1)  # fmt: skip
 
     def _query(self, operation: Operation, payload: bytes, model: type[R]) -> R:
-        key = f"{self.prefix}/{operation}"
+        """Send one request: to the live replica with the fewest outstanding queries on its own
+        key (the shared ``<prefix>/<op>`` when no replica is known), once more to another
+        replica when it gets no reply or times out, and as the retry policy says."""
+        replicas = self.replicas
+        failed_over: list[str] = []
         attempt = 0
         while True:
+            replica = replicas.pick(frozenset(failed_over)) or replicas.pick()
+            key = (
+                f"{self.prefix}/{operation}" if replica is None
+                else operation_key(self.prefix, replica, operation)
+            )  # fmt: skip
             try:
-                return self._query_once(key, payload, model, attempt)
+                answer = self._query_once(key, payload, model, attempt)
             except SqpdError as error:
-                wait = retry_wait(self.retry, error, attempt)
-            self.sleep(wait)
-            attempt += 1
+                unanswered = error.code in UNANSWERED
+                if replica is not None:
+                    replicas.settle(replica, answered=not unanswered)
+                if (replica is not None and unanswered and not failed_over
+                        and operation in IDEMPOTENT_OPERATIONS
+                        and set(replicas.live()) - {replica}):  # fmt: skip
+                    failed_over.append(replica)
+                    replicas.count(failovers=1)
+                    attempt += 1
+                    continue
+                try:
+                    wait = retry_wait(self.retry, error, attempt)
+                except SqpdError:
+                    replicas.count(failed=1)
+                    raise
+                self.sleep(wait)
+                attempt += 1
+                continue
+            if replica is None:
+                replicas.count(shared=1)
+            else:
+                replicas.settle(replica, answered=True)
+            record_delivery(answer, Delivery(replica, key, attempt + 1, tuple(failed_over)))
+            return answer
+
+    @property
+    def metrics(self) -> ClientMetrics:
+        """This client's counts: queries per replica, failovers, failed requests."""
+        return self.replicas.metrics()
+
+    @staticmethod
+    def delivery(answer: WireModel) -> Delivery | None:
+        """How ``answer`` (returned by this client) was delivered: the replica that answered,
+        the key, the attempts, the replicas failed over from (:func:`delivery_of`)."""
+        return delivery_of(answer)
 
     def _op(
         self, operation: Operation, request: Any, fields: Mapping[str, Any], model: type[R]

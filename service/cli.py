@@ -327,6 +327,11 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
              "and routers by multicast", "off", action="store_const", const=True)  # fmt: skip
     _setting(zenoh, "--zenoh-config", "zenoh_config_file", "Zenoh JSON5 configuration (TLS, "
              "access control), applied first", "none", type=Path, metavar="FILE")  # fmt: skip
+    _setting(zenoh, "--replica-id", "replica_id", "serve as replica ID of several behind "
+             "Zenoh routers (complete queryables, a liveliness token, a 2 s link lease)",
+             "none, a lone service", metavar="ID")  # fmt: skip
+    _setting(zenoh, "--zenoh-link-lease-ms", "zenoh_link_lease_ms", "Zenoh link lease, ms",
+             "Zenoh's 10000, 2000 for a replica", type=int, metavar="MS")  # fmt: skip
     _setting(zenoh, "--zenoh-workers", "zenoh_workers", "threads decoding and answering "
              "queries", "4", type=int)  # fmt: skip
     _setting(zenoh, "--zenoh-queue-size", "zenoh_queue_size", "Zenoh requests in flight; "
@@ -345,6 +350,59 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     serve.set_defaults(handler=_run_serve)
 
 
+# -------------------------------------------------------------------------------- router
+
+
+def _run_router(args: argparse.Namespace) -> int:
+    configure_logging(args.log_level, args.log_format)
+    from sqpd.service.router import router_config, run_router
+
+    if args.print_config:
+        print(json.dumps(router_config(args.listen, args.connect or [], args.lease_ms), indent=2))
+        return 0
+    try:
+        run_router(args.listen, args.connect or [], args.lease_ms)
+    except Exception as exc:  # Zenoh's own error types: listen endpoint in use, bad endpoint
+        text = " ".join(str(exc).split())
+        raise StartError(f"the Zenoh router cannot start on {', '.join(args.listen)}: {text}; "
+                         "pass --listen ENDPOINT") from None  # fmt: skip
+    return 0
+
+
+def _add_router(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from sqpd.service.router import ROUTER_LEASE_MS
+
+    router = sub.add_parser(
+        "router",
+        help="run a Zenoh router for replicas and clients (where zenohd is not installed)",
+        description="A Zenoh router as a Python session in router mode. Routers given each "
+        "other's endpoints (--connect) form a mesh; replicas (sqpd serve --replica-id ID "
+        "--zenoh-mode client) and clients connect to any of them. Scouting is off.",
+    )
+    router.add_argument(
+        "--listen",
+        action="append",
+        required=True,
+        metavar="ENDPOINT",
+        help="endpoint to listen on, e.g. tcp/127.0.0.1:7447; repeatable",
+    )
+    router.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help="another router of the mesh; repeatable")  # fmt: skip
+    router.add_argument("--lease-ms", type=int, default=ROUTER_LEASE_MS, metavar="MS",
+                        help="link lease: a silent peer is dropped after it, ms")  # fmt: skip
+    router.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the configuration as JSON (for zenohd --config) and exit",
+    )
+    router.add_argument(
+        "--log-level", default="info", choices=LOG_LEVELS, help="lowest level logged"
+    )
+    router.add_argument("--log-format", default="plain", choices=LOG_FORMATS,
+                        help="plain or JSON lines")  # fmt: skip
+    router.set_defaults(handler=_run_router)
+
+
 # --------------------------------------------------------------------------------- main
 
 
@@ -357,6 +415,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_data_commands(sub)
     add_models_commands(sub)
     _add_serve(sub)
+    _add_router(sub)
     add_train_commands(sub)
     add_eval_commands(sub)
     return parser

@@ -134,6 +134,21 @@ class Settings(BaseSettings):
     zenoh_config_file: Path | None = Field(
         default=None, description="Zenoh JSON5 config (TLS, access control) applied first"
     )
+    zenoh_link_lease_ms: int | None = Field(
+        default=None,
+        ge=100,
+        description="Zenoh link lease, ms: a peer silent this long is dropped "
+        "(transport/link/tx/lease); Zenoh's 10 000 when unset, 2 000 for a replica",
+    )
+    replica_id: str | None = Field(
+        default=None,
+        min_length=1,
+        max_length=64,
+        pattern=r"^[A-Za-z0-9_.-]+$",
+        description="serve as one replica of several (sqpd.service.replica): complete "
+        "queryables on <prefix>/<op> and <prefix>/replica/<id>/<op>, a liveliness token "
+        "<prefix>/replica/<id>, a 2 s link lease unless zenoh_link_lease_ms is set",
+    )
     zenoh_workers: int = Field(
         default=4, ge=1, description="threads decoding and replying to queries"
     )

@@ -47,6 +47,7 @@ from typing import Any
 from sqpd.client import codec
 from sqpd.client.schema import OPERATIONS, WireModel
 from sqpd.client.zenoh_auth import sign
+from sqpd.service import replica
 from sqpd.service.auth import token_matches
 from sqpd.service.engine import Engine, RequestError, error_body
 from sqpd.service.settings import Settings
@@ -81,6 +82,7 @@ class ZenohServer:
         self._declared: list[Any] = []
         self._intake: Intake | None = None
         self._closing = False
+        self._announcement: replica.Announcement | None = None
 
     def start(self, session: Any = None) -> None:
         """Declare the queryables and the stream subscriber on ``session`` (this server closes
@@ -89,24 +91,32 @@ class ZenohServer:
         s = self.settings
         self._intake = Intake(s.zenoh_workers, s.zenoh_queue_size, s.zenoh_queue_bytes,
                               reject_bytes=2 * s.max_body_bytes)  # fmt: skip
+        complete = s.replica_id is not None  # one of several: see sqpd.service.replica
         for operation in OPERATIONS:
-            self._declared.append(
-                self._session.declare_queryable(
-                    f"{self.prefix}/{operation}", self._query_callback(operation)
+            callback = self._query_callback(operation)
+            for key in replica.queryable_keys(s, operation):
+                self._declared.append(
+                    self._session.declare_queryable(key, callback, complete=complete)
                 )
-            )
         self._declared.append(
             self._session.declare_subscriber(f"{self.prefix}/scenes/*", self._on_sample)
         )
+        if s.replica_id is not None:
+            self._announcement = replica.Announcement(
+                self._session, s, self.engine.wait_ready
+            ).start()
         where = s.zenoh_listen if s.zenoh_mode == "peer" else s.zenoh_connect
         log.info(
-            "zenoh %s session on %s serving %s/*%s",
+            "zenoh %s session on %s serving %s/*%s%s",
             s.zenoh_mode, ", ".join(where) or "scouted peers", self.prefix,
+            f" as replica {s.replica_id}" if s.replica_id else "",
             "" if self._token else " (no token: any peer may query)",
         )  # fmt: skip
 
     def stop(self) -> None:
         self._closing = True
+        if self._announcement is not None:
+            self._announcement.stop()
         for entity in self._declared:
             try:
                 entity.undeclare()

@@ -18,6 +18,7 @@ from typing import Any
 
 import zenoh
 
+from sqpd.service.replica import link_lease_ms
 from sqpd.service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -39,6 +40,9 @@ def zenoh_config(settings: Settings) -> Any:
     conf.insert_json5("connect/endpoints", json.dumps(settings.zenoh_connect))
     max_message = settings.max_body_bytes + MESSAGE_HEADROOM
     conf.insert_json5("transport/link/rx/max_message_size", json.dumps(max_message))
+    lease = link_lease_ms(settings)
+    if lease is not None:
+        conf.insert_json5("transport/link/tx/lease", json.dumps(lease))
     multicast = json.dumps(settings.zenoh_multicast_scouting)
     conf.insert_json5("scouting/multicast/enabled", multicast)
     conf.insert_json5("scouting/gossip/enabled", multicast)
