@@ -91,13 +91,12 @@ class ZenohServer:
         s = self.settings
         self._intake = Intake(s.zenoh_workers, s.zenoh_queue_size, s.zenoh_queue_bytes,
                               reject_bytes=2 * s.max_body_bytes)  # fmt: skip
-        complete = s.replica_id is not None  # one of several: see sqpd.service.replica
+        # One of several replicas declares complete queryables: see sqpd.service.replica.
+        complete = {"complete": True} if s.replica_id is not None else {}
         for operation in OPERATIONS:
             callback = self._query_callback(operation)
             for key in replica.queryable_keys(s, operation):
-                self._declared.append(
-                    self._session.declare_queryable(key, callback, complete=complete)
-                )
+                self._declared.append(self._session.declare_queryable(key, callback, **complete))
         self._declared.append(
             self._session.declare_subscriber(f"{self.prefix}/scenes/*", self._on_sample)
         )
