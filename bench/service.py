@@ -1,9 +1,11 @@
 """Benchmark of the prediction service end to end: latency and throughput per transport.
 
-Run: ``python bench/service.py [--quick]``. Starts the service (``tests.service.helpers``:
-uvicorn + Zenoh in a spawned process, peer mode on loopback, 1 torch thread) twice, batching off
-(``max_delay_ms=0``) and on (``max_delay_ms=2``), and drives it from this process with 1, 8 and
-64 concurrent client threads over HTTP-JSON, HTTP-msgpack and Zenoh (msgpack query/reply):
+Run: ``python bench/service.py [--quick]`` (``--replicas 1,2``: R-path throughput with 1 and 2
+replicas behind a Zenoh router instead, :mod:`bench.replicas`). Starts the service
+(``tests.service.helpers``: uvicorn + Zenoh in a spawned process, peer mode on loopback, 1 torch
+thread) twice, batching off (``max_delay_ms=0``) and on (``max_delay_ms=2``), and drives it from
+this process with 1, 8 and 64 concurrent client threads over HTTP-JSON, HTTP-msgpack and Zenoh
+(msgpack query/reply):
 
 - ``/v1/repulse``: 4-object penetrating scenes (``tests.service.helpers.scene_objects``);
 - ``/v1/predict`` GT path (objects + push, repulsion on, as the API defaults): with the bundled
@@ -493,7 +495,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--data", type=Path, default=DATA, help="dataset for the R-path clouds (read only)"
     )
+    parser.add_argument(
+        "--replicas", default=None, metavar="N,M",
+        help="instead: R-path throughput with N, M replicas behind a router (bench/replicas.py)",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    if args.replicas is not None:
+        from bench.replicas import run
+
+        per_row = args.r_seconds if args.r_seconds is not None else (5.0 if args.quick else 20.0)
+        return run([int(n) for n in args.replicas.split(",")], per_row, args.data)
     seconds = args.seconds if args.seconds is not None else (0.3 if args.quick else 2.0)
     r_seconds = args.r_seconds if args.r_seconds is not None else (3.0 if args.quick else 10.0)
     torch.set_num_threads(1)

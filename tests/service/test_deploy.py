@@ -170,6 +170,8 @@ def compose() -> dict[str, Any]:
     return data
 
 
+#: The compose file's two Zenoh routers (a mesh).
+ROUTERS = ("zenoh", "zenoh2")
 #: How compose takes the token: from the environment, refusing to start without it.
 TOKEN_FROM_ENV = "${SQPD_AUTH_TOKEN:?"
 
@@ -179,13 +181,25 @@ def test_compose_wiring(monkeypatch: pytest.MonkeyPatch) -> None:
     environment is valid ``Settings`` (lists as JSON) in client mode against the router, with
     the token from the environment."""
     services = compose()["services"]
-    router, service, demo = services["zenoh"], services["sqpd"], services["demo"]
-    assert router["image"].startswith("eclipse/zenoh")
-    assert "healthcheck" in router
-    assert [str(p).split("#")[0].strip() for p in router["ports"]] == ["7447:7447"]  # no REST
+    routers = {name: services[name] for name in ROUTERS}
+    service, demo = services["sqpd"], services["demo"]
+    for (name, router), published in zip(routers.items(), ("7447:7447", "7448:7447"),
+                                         strict=True):  # fmt: skip
+        assert router["image"].startswith("eclipse/zenoh")
+        assert "healthcheck" in router
+        assert [str(p).split("#")[0].strip() for p in router["ports"]] == [published]  # no REST
+        assert "--rest-http-port" in router["command"]
+        assert "transport/link/tx/lease:2000" in router["command"]
+        assert service["depends_on"][name]["condition"] == "service_healthy"
+    mesh = routers["zenoh2"]["command"]
+    assert mesh[mesh.index("--connect") + 1] == "tcp/zenoh:7447"  # the two routers mesh
     assert str(service["environment"]["SQPD_AUTH_TOKEN"]).startswith(TOKEN_FROM_ENV)
     assert str(demo["environment"]["SQPD_DEMO_TOKEN"]).startswith(TOKEN_FROM_ENV)
-    assert service["depends_on"]["zenoh"]["condition"] == "service_healthy"
+    assert str(service["deploy"]["replicas"]).startswith("${SQPD_REPLICAS:-")
+    assert "ports" not in service  # replicas: HTTP stays inside the network (DNS round robin)
+    command = service["command"]
+    assert command[:2] == ["sh", "-c"]
+    assert '--replica-id "$$HOSTNAME"' in command[2]  # one id per container
     assert demo["depends_on"]["sqpd"]["condition"] == "service_healthy"
     assert demo["image"] == service["image"]
     for key in list(os.environ):
@@ -197,11 +211,11 @@ def test_compose_wiring(monkeypatch: pytest.MonkeyPatch) -> None:
     settings = Settings()
     assert settings.auth_token is not None
     assert settings.zenoh_mode == "client"
-    assert settings.zenoh_connect == ["tcp/zenoh:7447"]
-    assert "--rest-http-port" in router["command"]
+    assert settings.zenoh_connect == ["tcp/zenoh:7447", "tcp/zenoh2:7447"]
+    assert json.loads(demo["environment"]["SQPD_DEMO_ZENOH_CONNECT"]) == settings.zenoh_connect
 
 
-@pytest.mark.parametrize("name", ["zenoh", "sqpd", "demo"])
+@pytest.mark.parametrize("name", [*ROUTERS, "sqpd", "demo"])
 def test_every_compose_service_is_hardened(name: str) -> None:
     service = compose()["services"][name]
     assert service["read_only"] is True
