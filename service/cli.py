@@ -387,7 +387,7 @@ def _add_router(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> Non
         help="endpoint to listen on, e.g. tcp/127.0.0.1:7447; repeatable",
     )
     router.add_argument("--connect", action="append", metavar="ENDPOINT",
-                        help="another router of the mesh; repeatable")  # fmt: skip
+                        help="another router of the mesh; repeatable (default: none)")  # fmt: skip
     router.add_argument("--lease-ms", type=int, default=ROUTER_LEASE_MS, metavar="MS",
                         help="link lease: a silent peer is dropped after it, ms")  # fmt: skip
     router.add_argument(
