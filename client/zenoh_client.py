@@ -41,7 +41,6 @@ from sqpd.client._common import (
     SqpdError,
     parse_response,
     request_body,
-    retry_wait,
 )
 from sqpd.client._operations import SyncOperations
 from sqpd.client.replicas import (
@@ -262,8 +261,9 @@ class ZenohClient(SyncOperations):
 
     def _query(self, operation: Operation, payload: bytes, model: type[R]) -> R:
         """Send one request: to the live replica with the fewest outstanding queries on its own
-        key (the shared ``<prefix>/<op>`` when no replica is known), once more to another
-        replica when it gets no reply or times out, and as the retry policy says."""
+        key (the shared ``<prefix>/<op>`` when no replica is known), once more at once to
+        another replica when it gets no reply or times out, then as the retry policy says
+        (which, for replicas, retries a timeout too: every operation is idempotent)."""
         replicas = self.replicas
         failed_over: list[str] = []
         attempt = 0
@@ -286,11 +286,14 @@ class ZenohClient(SyncOperations):
                     replicas.count(failovers=1)
                     attempt += 1
                     continue
-                try:
-                    wait = retry_wait(self.retry, error, attempt)
-                except SqpdError:
+                # A replica's silence is retried like a lost connection (idempotent requests):
+                # a router of the mesh may have died with the query, the next one carries it.
+                silent = replica is not None and unanswered and operation in IDEMPOTENT_OPERATIONS
+                if not (self.retry.should_retry(error, attempt)
+                        or (silent and attempt + 1 < self.retry.attempts)):  # fmt: skip
                     replicas.count(failed=1)
-                    raise
+                    raise error
+                wait = self.retry.delay(attempt)
                 self.sleep(wait)
                 attempt += 1
                 continue

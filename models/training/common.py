@@ -28,6 +28,7 @@ from sqpd.client.sim import dataset_format as fmt
 from sqpd.models.checkpoints import Provenance
 from sqpd.models.data import dataset_hash, dataset_seed
 from sqpd.models.file_pairs import PAIR_ID, read_pair_sidecar, write_pair
+from sqpd.models.training import distributed
 
 STATE_VERSION = 1
 
@@ -359,12 +360,16 @@ def fit(
     ``metrics = {"val": figures, "epoch": E, "train": asdict(config)}``. Every epoch then saves
     the resumable state, appends a row to ``curves.jsonl`` and prints a line (`` *`` marks a
     new best).
+
+    Under ``torchrun`` every process takes its share of each batch and the gradients are summed
+    before the step (:mod:`sqpd.models.training.distributed`); rank 0 writes the files.
     """
     out = Path(config.out)
+    ranks = distributed.join(config.device)
     origin, settings = data_provenance(config.data, command), asdict(config)
     run = {"data_hash": origin.get("data_hash"), "config": json.loads(json.dumps(settings))}
     state = load_training_state(out, network, optimizer, generator, run) or TrainingState()
-    if state.epoch:
+    if state.epoch and ranks.main:
         print(
             f"resuming after epoch {state.epoch} "
             f"(best {monitor.best_format.format(state.best_metric)} at epoch {state.best_epoch})",
@@ -376,22 +381,33 @@ def fit(
         for group in optimizer.param_groups:
             group["lr"] = lr
         network.train()
-        order = torch.randperm(samples, generator=generator)
+        order = distributed.same_order(torch.randperm(samples, generator=generator), ranks)
         start, total = time.perf_counter(), 0.0
-        for k in tqdm(range(steps), desc=f"epoch {epoch + 1}/{config.epochs}", leave=False):
-            loss = batch_loss(order[k * config.batch_size : (k + 1) * config.batch_size])
+        bar = tqdm(range(steps), desc=f"epoch {epoch + 1}/{config.epochs}", leave=False,
+                   disable=not ranks.main)  # fmt: skip
+        for k in bar:
+            batch = order[k * config.batch_size : (k + 1) * config.batch_size]
+            mine = distributed.share(batch, ranks)
             optimizer.zero_grad(set_to_none=True)
-            torch.autograd.backward(loss)
+            loss = torch.zeros(()) if len(mine) == 0 else batch_loss(mine)
+            if ranks.world > 1:  # this rank's part of the batch mean
+                loss = loss * (len(mine) / len(batch))
+            if loss.requires_grad:
+                torch.autograd.backward(loss)
+            distributed.sum_gradients(network, ranks)
             if grad_clip is not None:
                 nn.utils.clip_grad_norm_(network.parameters(), grad_clip)
             optimizer.step()
-            total += float(loss.detach())
+            total += distributed.sum_value(float(loss.detach()), ranks)
         rate = samples / (time.perf_counter() - start)
         figures = validate()
         state.epoch = epoch + 1
         improved = monitor.improves(figures[monitor.metric], state)
         if improved:
             state.best_metric, state.best_epoch = figures[monitor.metric], epoch + 1
+        if not ranks.main:  # rank 0 writes the files
+            continue
+        if improved:
             network.cpu()
             metrics = {"val": figures, "epoch": epoch + 1, "train": settings}
             save_best(out / "best", {**origin, "metrics": metrics})

@@ -214,6 +214,7 @@ def test_a_stopped_replica_stops_receiving_within_3_s(mesh: Mesh) -> None:
 
 
 def test_killing_a_router_loses_no_request(mesh: Mesh) -> None:
+    failed = mesh.client.metrics.failed
     with Load(mesh.client) as load:
         _wait(lambda: len(load.answers) >= 20, 60, "20 answers")
         mesh.router_processes[0].kill()
@@ -222,12 +223,13 @@ def test_killing_a_router_loses_no_request(mesh: Mesh) -> None:
         _wait(lambda: sum(load.answered_by(since=t_kill + 1.0).values()) >= 40, 60,
               "40 answers after the router died")  # fmt: skip
     assert not load.errors, (t_kill, load.errors[:3], mesh.client.metrics)
-    assert mesh.client.metrics.failed == 0
+    assert mesh.client.metrics.failed == failed
     _both_live(mesh)
 
 
 def test_killing_a_replica_under_load_fails_no_request(mesh: Mesh) -> None:
     killed = mesh.replicas["b"].process
+    failed = mesh.client.metrics.failed
     with Load(mesh.client) as load:
         _wait(lambda: len(load.answers) >= 20, 60, "20 answers")
         killed.kill()
@@ -236,7 +238,7 @@ def test_killing_a_replica_under_load_fails_no_request(mesh: Mesh) -> None:
         _wait(lambda: sum(load.answered_by(since=t_kill + 1.0).values()) >= 40, 60,
               "40 answers from 1 s after the kill")  # fmt: skip
     assert not load.errors, load.errors[:3]
-    assert mesh.client.metrics.failed == 0
+    assert mesh.client.metrics.failed == failed
     late = load.answered_by(since=t_kill + 1.0)
     assert set(late) == {"a"}, late
     _wait(lambda: mesh.client.replicas.live() == ["a"], 5, "b's token gone")

@@ -1,0 +1,79 @@
+"""Data-parallel training under ``torchrun`` (``torchrun --standalone --nproc_per_node=N -m
+sqpd.service.cli train ...``): every process holds the whole network, takes every N-th sample of
+each batch, and the gradients are summed over the processes before each step, so that a step
+sees the same batch, and the same gradient up to float rounding, as one process would.
+
+Without ``torchrun`` (no ``WORLD_SIZE`` in the environment, or 1) nothing here does anything and
+training runs as a single process. Backend: ``gloo`` on CPU, ``nccl`` on CUDA. Only rank 0
+writes checkpoints, the resumable state and the curves; every rank resumes from them.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import torch
+import torch.distributed as dist
+from torch import Tensor, nn
+
+
+@dataclass(frozen=True)
+class Ranks:
+    """This process's place among the training processes."""
+
+    rank: int = 0
+    world: int = 1
+
+    @property
+    def main(self) -> bool:
+        """Whether this process writes the files (rank 0)."""
+        return self.rank == 0
+
+
+def join(device: str) -> Ranks:
+    """The ranks from ``torchrun``'s environment, joining the process group once (``gloo`` on
+    CPU, ``nccl`` for a CUDA ``device``); ``Ranks()`` outside ``torchrun``."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Ranks()
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    return Ranks(dist.get_rank(), dist.get_world_size())
+
+
+def same_order(order: Tensor, ranks: Ranks) -> Tensor:
+    """``order`` (samples,) as rank 0 drew it, on every rank (the ranks' generators may part:
+    batch-sized random draws differ with the share of the batch)."""
+    if ranks.world > 1:
+        dist.broadcast(order, 0)
+    return order
+
+
+def share(batch: Tensor, ranks: Ranks) -> Tensor:
+    """This rank's samples of ``batch`` (sample indices): every ``world``-th, from ``rank``."""
+    return batch if ranks.world == 1 else batch[ranks.rank :: ranks.world]
+
+
+def sum_gradients(network: nn.Module, ranks: Ranks) -> None:
+    """Sum every parameter's gradient over the ranks (a rank without samples adds zeros)."""
+    if ranks.world == 1:
+        return
+    for parameter in network.parameters():
+        if not parameter.requires_grad:
+            continue
+        if parameter.grad is None:
+            parameter.grad = torch.zeros_like(parameter)
+        dist.all_reduce(parameter.grad)
+
+
+def sum_value(value: float, ranks: Ranks) -> float:
+    """``value`` summed over the ranks."""
+    if ranks.world == 1:
+        return value
+    total = torch.tensor([value], dtype=torch.float64)
+    dist.all_reduce(total)
+    return float(total)
+
+
+__all__ = ["Ranks", "join", "same_order", "share", "sum_gradients", "sum_value"]
