@@ -17,6 +17,13 @@ cannot be read, is counted and reported (:attr:`Subscription.malformed`, ``on_ma
 instead of reaching the callback; the subscription's thread survives both, and a callback that
 raises.
 
+Replicas (:mod:`sqpd.client.replicas`): the client watches the replicas' liveliness tokens
+(``<prefix>/replica/<id>``) and sends each query to the live replica with the fewest queries
+outstanding, on that replica's own key; a query without a reply or past its timeout is sent
+once more, at once, to another replica; :meth:`ZenohClient.delivery` says which replica
+answered, :attr:`ZenohClient.metrics` counts per replica. Without tokens every query goes to
+``<prefix>/<op>`` as before.
+
 Sessions: peer mode on loopback by default (multicast and gossip scouting off, explicit
 ``connect`` endpoints, no listener), client mode against a ``zenohd`` router with
 ``mode="client"``. Units: metres, radians, quaternions (x, y, z, w), the request's frame.
