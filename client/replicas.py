@@ -26,8 +26,9 @@ from sqpd.client.schema import OPERATIONS
 
 #: The key chunk under the prefix that holds the replicas' own keys and tokens.
 REPLICA_CHUNK = "replica"
-#: Operations that may be sent twice: each answer depends on its request only.
-IDEMPOTENT_OPERATIONS: frozenset[str] = frozenset(OPERATIONS)
+#: Operations that may be sent twice: each answer depends on its request only (``models``
+#: reads the service's model list).
+IDEMPOTENT_OPERATIONS: frozenset[str] = frozenset((*OPERATIONS, "models"))
 
 
 def token_key(prefix: str, replica_id: str) -> str:

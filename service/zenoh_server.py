@@ -3,6 +3,7 @@
 - Queryables ``<prefix>/predict``, ``/repulse``, ``/recognize``, ``/rollout`` (default prefix
   ``sqpd/v1``): the query payload is a msgpack request; the answer is a msgpack response
   (``reply``) or a msgpack :class:`~sqpd.client.schema.ErrorBody` (``reply_err``).
+  ``<prefix>/models`` (no payload) answers the ``ModelsResponse`` of ``GET /v1/models``.
 - Stream mode: the service subscribes to ``<prefix>/scenes/*`` (the last chunk names the robot;
   payload a msgpack ``PredictRequest``) and publishes each answer (a ``PredictResponse`` or an
   ``ErrorBody``; tell them apart by the top-level ``error`` key) on
@@ -57,6 +58,8 @@ from sqpd.service.zenoh_session import ZenohStartError, open_session, zenoh_conf
 log = logging.getLogger(__name__)
 
 ENCODING = codec.MSGPACK
+#: The queryable that lists the models (no batching, no payload).
+MODELS = "models"
 
 
 def _zbytes(value: Any) -> bytes | None:
@@ -93,7 +96,7 @@ class ZenohServer:
                               reject_bytes=2 * s.max_body_bytes)  # fmt: skip
         # One of several replicas declares complete queryables: see sqpd.service.replica.
         complete = {"complete": True} if s.replica_id is not None else {}
-        for operation in OPERATIONS:
+        for operation in (*OPERATIONS, MODELS):
             callback = self._query_callback(operation)
             for key in replica.queryable_keys(s, operation):
                 self._declared.append(self._session.declare_queryable(key, callback, **complete))
@@ -198,6 +201,9 @@ class ZenohServer:
     def _serve_query(self, operation: str, query: Any, start: float, size: int) -> None:
         """Parse and submit one admitted query that arrived at ``start`` (the deadline counts
         from it); its ``size`` bytes of budget are released once it is answered."""
+        if operation == MODELS:
+            self._reply(query, operation, start, self.engine.models(), size)
+            return
         try:
             request = self.engine.parse(operation, self._payload(query), ENCODING)
             future = self.engine.submit(operation, request, since=start)
