@@ -50,6 +50,7 @@ from sqpd.client import codec
 from sqpd.client.registry import OPERATIONS
 from sqpd.client.schema import WireModel
 from sqpd.client.zenoh_auth import sign
+from sqpd.service import replica
 from sqpd.service.auth import token_matches
 from sqpd.service.engine import Engine, RequestError, error_body
 from sqpd.service.settings import Settings
@@ -86,6 +87,7 @@ class ZenohServer:
         self._declared: list[Any] = []
         self._intake: Intake | None = None
         self._closing = False
+        self._announcement: replica.Announcement | None = None
 
     def start(self, session: Any = None) -> None:
         """Declare the queryables and the stream subscriber on ``session`` (this server closes
@@ -94,24 +96,31 @@ class ZenohServer:
         s = self.settings
         self._intake = Intake(s.zenoh_workers, s.zenoh_queue_size, s.zenoh_queue_bytes,
                               reject_bytes=2 * s.max_body_bytes)  # fmt: skip
+        # One of several replicas declares complete queryables: see sqpd.service.replica.
+        complete = {"complete": True} if s.replica_id is not None else {}
         for operation in (*OPERATIONS, MODELS):
-            self._declared.append(
-                self._session.declare_queryable(
-                    f"{self.prefix}/{operation}", self._query_callback(operation)
-                )
-            )
+            callback = self._query_callback(operation)
+            for key in replica.queryable_keys(s, operation):
+                self._declared.append(self._session.declare_queryable(key, callback, **complete))
         self._declared.append(
             self._session.declare_subscriber(f"{self.prefix}/scenes/*", self._on_sample)
         )
+        if s.replica_id is not None:
+            self._announcement = replica.Announcement(
+                self._session, s, self.engine.wait_ready
+            ).start()
         where = s.zenoh_listen if s.zenoh_mode == "peer" else s.zenoh_connect
         log.info(
-            "zenoh %s session on %s serving %s/*%s",
+            "zenoh %s session on %s serving %s/*%s%s",
             s.zenoh_mode, ", ".join(where) or "scouted peers", self.prefix,
+            f" as replica {s.replica_id}" if s.replica_id else "",
             "" if self._token else " (no token: any peer may query)",
         )  # fmt: skip
 
     def stop(self) -> None:
         self._closing = True
+        if self._announcement is not None:
+            self._announcement.stop()
         for entity in self._declared:
             try:
                 entity.undeclare()
