@@ -23,6 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from sqpd.client.schema import EXPONENT_MAX, EXPONENT_MIN
+from sqpd.models.deadline import Cancelled, Deadline, check
 from sqpd.models.measurement import MEASUREMENT, PenetrationMeasure
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
@@ -182,10 +183,15 @@ class GTPipeline:
             third = PenetrationReport(every.ratio[b + m :, :k], every.max_depth[b + m :, :k])
         return first, second, third
 
-    def repulse(self, scene: SceneBatch, tolerance: Tensor | None = None) -> RepulsionStep:
+    def repulse(
+        self, scene: SceneBatch, tolerance: Tensor | None = None, deadline: Deadline | None = None
+    ) -> RepulsionStep:
         """Repulsion of B scenes, with their penetration before and after; ``tolerance`` (B,)
-        metres per scene, or None for the repulsion's setting."""
-        result = repulse(scene, self.repulsion, tolerance=tolerance)
+        metres per scene, or None for the repulsion's setting. ``deadline``: the callers'
+        (:mod:`sqpd.models.deadline`), checked between the stages; past it :class:`Cancelled`
+        is raised."""
+        result = repulse(scene, self.repulsion, tolerance=tolerance, deadline=deadline)
+        check(deadline, "the measurement")
         repulsed = scene.with_poses(result.positions, result.quaternions)
         before, after, _ = self.measure_before_after(scene, repulsed)
         return RepulsionStep(scene, repulsed, result, before, after)
@@ -199,6 +205,7 @@ class GTPipeline:
         use_repulsion: bool | Tensor = True,
         check_overlap: bool = False,
         tolerance: Tensor | None = None,
+        deadline: Deadline | None = None,
     ) -> GTPrediction:
         """One push for each of B scenes.
 
@@ -212,9 +219,15 @@ class GTPipeline:
             check_overlap: also report :func:`overlapping_before` of the input (measured in
                 the same call as the predicted and repulsed scenes).
             tolerance: (B,) the repulsion's tolerance per scene, metres (None: its setting).
+            deadline: the callers' deadline (:mod:`sqpd.models.deadline`), checked between
+                the dynamics, the repulsion's iterations and the measurement.
+
+        Raises:
+            Cancelled: every scene's deadline passed (or its flag was set) before the end.
         """
         if self.dynamics is None:
             raise ValueError("this GTPipeline has no dynamics model (repulsion only)")
+        check(deadline, "the dynamics")
         b, dtype = scene.num_scenes, scene.dtype
         table = torch.as_tensor(table_z, dtype=dtype).reshape(-1).expand(b)
         with torch.no_grad():
@@ -228,8 +241,11 @@ class GTPipeline:
             index = flags.nonzero().flatten()
             part = predicted.select(index) if len(index) < b else predicted
             wanted = None if tolerance is None else tolerance[index]
-            result = _full_result(predicted, index, repulse(part, self.repulsion, tolerance=wanted))
+            mine = None if deadline is None else deadline.select(index)
+            part_result = repulse(part, self.repulsion, tolerance=wanted, deadline=mine)
+            result = _full_result(predicted, index, part_result)
             repulsed = predicted.with_poses(result.positions, result.quaternions)
+        check(deadline, "the measurement")
         pen_predicted, pen_repulsed, pen_input = self.measure_before_after(
             predicted, predicted if repulsed is None else repulsed, scene if check_overlap else None
         )
@@ -249,6 +265,7 @@ class GTPipeline:
         push_counts: Tensor | None = None,
         check_overlap: bool = False,
         tolerance: Tensor | None = None,
+        deadline: Deadline | None = None,
     ) -> list[GTPrediction]:
         """K pushes in a row, each prediction fed into the next (thesis §5.2.2).
 
@@ -260,6 +277,10 @@ class GTPipeline:
                 Step k holds only the scenes with more than k pushes; its ``scenes`` says which.
             check_overlap: report :func:`overlapping_before` of the input in step 0.
             tolerance: (B,) the repulsion's tolerance per scene, metres (None: its setting).
+            deadline: the callers' deadline (:mod:`sqpd.models.deadline`): a scene past it
+                drops out before its next push, and a push stopped at the deadline
+                (:meth:`predict`) ends the rollout of its scenes; such a scene's steps end
+                before its push count (the caller compares), never with a partial push.
         """
         if len(push_starts) != len(push_directions):
             raise ValueError(
@@ -277,15 +298,21 @@ class GTPipeline:
         current = scene
         for k, (start, direction) in enumerate(zip(push_starts, push_directions, strict=True)):
             keep = counts[active] > k
+            if deadline is not None:
+                keep &= deadline.select(active).alive()
             if not bool(keep.any()):
                 break
             if not bool(keep.all()):
                 active, current = active[keep], current.select(keep)
-            step = self.predict(
-                current, start[active], direction[active], table[active], flags[active],
-                check_overlap=check_overlap and k == 0,
-                tolerance=None if tolerance is None else tolerance[active],
-            )  # fmt: skip
+            try:
+                step = self.predict(
+                    current, start[active], direction[active], table[active], flags[active],
+                    check_overlap=check_overlap and k == 0,
+                    tolerance=None if tolerance is None else tolerance[active],
+                    deadline=None if deadline is None else deadline.select(active),
+                )  # fmt: skip
+            except Cancelled:
+                break  # every scene of this push is past its deadline: their rollouts end
             steps.append(replace(step, scenes=active))
             current = step.final
         return steps

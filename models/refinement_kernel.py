@@ -64,6 +64,7 @@ from sqpd.models.refinement import (
 from sqpd.models.repulsion_kernel import (
     F64,
     I64,
+    Flags,
     _jit,
     _Loop,
     _new_loop,
@@ -267,7 +268,9 @@ class _Samples(NamedTuple):
 
 class _Settings(NamedTuple):
     """The separation's settings: the depth measure, each scene's tolerance (B,) (metres), the
-    damping weights 1/(1 ± β), the translation and yaw caps (≤ 0 for none) and the step cap."""
+    damping weights 1/(1 ± β), the translation and yaw caps (≤ 0 for none), the step cap and
+    the stop flag (a (1,) bool array another thread may set: the loop then ends before its next
+    step, :mod:`sqpd.models.deadline`)."""
 
     normalized: bool
     tolerance: F64
@@ -276,6 +279,7 @@ class _Settings(NamedTuple):
     cap_xy: float
     cap_yaw: float
     iterations: int
+    stop: Flags
 
 
 @_jit()
@@ -533,6 +537,8 @@ def _separate_scene(
     tolerance = settings.tolerance[b]
     margin = 0.5 * tolerance
     for step in range(settings.iterations + 1):
+        if settings.stop[0]:
+            return
         for m in slots:
             if m >= 0:
                 _pose(m, objects, loop.xy, loop.yaw, loop.frame, loop.origin)
@@ -643,6 +649,7 @@ def separate_upright(
     balance: float = 0.0,
     max_translation_step: float | None = 0.005,
     max_rotation_step: float | None = 0.2,
+    stop: Flags | None = None,
 ) -> Separation | None:
     """:func:`~sqpd.models.refinement.separate`, compiled, for scenes whose objects are upright.
 
@@ -653,6 +660,9 @@ def separate_upright(
         tolerance: (B,) deepest penetration accepted per scene, metres.
         distance, spacing, iterations, balance, max_translation_step, max_rotation_step: as
             for :func:`~sqpd.models.refinement.separate`.
+        stop: a (1,) bool stop flag (:func:`sqpd.models.deadline.flag_of`): once another
+            thread sets it the loop ends before its next step and the result is partial (the
+            caller checks the flag and drops it). None: never stops early.
 
     Returns:
         What ``separate`` returns, up to float rounding (in float32 scenes the torch path
@@ -677,6 +687,7 @@ def separate_upright(
         cap_xy=float(max_translation_step or -1.0),
         cap_yaw=float(max_rotation_step or -1.0),
         iterations=int(iterations),
+        stop=np.zeros(1, dtype=np.bool_) if stop is None else stop,
     )
     samples = _LIBRARY.samples(objects.sizes, objects.exponents, float(spacing))
     m = packed.scene.shape[0]

@@ -34,6 +34,7 @@ from sqpd.models.columns import (
     voxel_depth_gradient,
     voxel_depths,
 )
+from sqpd.models.deadline import Deadline, check, flag_of
 from sqpd.models.penetration import FlatObjects, PairEntries, entry_depths, inside_entries
 from sqpd.models.poses import yaw_matrix
 from sqpd.models.refinement import separate
@@ -56,6 +57,7 @@ def repulse(
     balance: Tensor | None = None,
     differentiable: bool = False,
     tolerance: Tensor | None = None,
+    deadline: Deadline | None = None,
 ) -> RepulsionResult:
     """Adjust the planar poses of every scene's objects until they no longer penetrate.
 
@@ -71,10 +73,16 @@ def repulse(
             same result up to float rounding: compiled (:mod:`sqpd.models.repulsion_kernel`)
             when every object is upright, else in torch (:mod:`sqpd.models.columns`).
         tolerance: (B,) each scene's tolerance, metres, instead of ``config.tolerance``.
+        deadline: the callers' deadline (:mod:`sqpd.models.deadline`; not with
+            ``differentiable``): checked before every iteration, so the loops stop soon after
+            it.
 
     Returns:
         The adjusted poses, per-object displacements, iterations, convergence flags and the
         deepest penetration before and after.
+
+    Raises:
+        Cancelled: the deadline passed (or its flag was set) before the work was done.
     """
     cfg = config or RepulsionConfig()
     dtype = scene.dtype
@@ -92,16 +100,24 @@ def repulse(
         return _repulse_autograd(scene, cfg, beta, coarse)
     with torch.no_grad():
         # The compiled loop where every object is upright (the tabletop case), else torch's.
-        voxel_stage = repulse_upright(scene, cfg, float(beta), coarse)
+        voxel_stage = repulse_upright(scene, cfg, float(beta), coarse, flag_of(deadline))
         if voxel_stage is None:
-            voxel_stage = _repulse_analytic(scene, cfg, beta.detach(), coarse)
+            voxel_stage = _repulse_analytic(scene, cfg, beta.detach(), coarse, deadline)
+        check(deadline, "the surface stage of the repulsion")
         if cfg.stopping == "voxel":
             return voxel_stage
-        return _refine(scene, voxel_stage, cfg, float(beta), wanted)
+        refined = _refine(scene, voxel_stage, cfg, float(beta), wanted, deadline)
+        check(deadline, "the end of the repulsion")
+        return refined
 
 
 def _refine(
-    scene: SceneBatch, coarse: RepulsionResult, cfg: RepulsionConfig, beta: float, tolerance: Tensor
+    scene: SceneBatch,
+    coarse: RepulsionResult,
+    cfg: RepulsionConfig,
+    beta: float,
+    tolerance: Tensor,
+    deadline: Deadline | None = None,
 ) -> RepulsionResult:
     """The voxel loop's result, then separated on the surfaces to ``tolerance`` (B,)."""
     moved = scene.with_poses(coarse.positions, coarse.quaternions)
@@ -112,7 +128,8 @@ def _refine(
         "max_rotation_step": cfg.max_rotation_step,
     }  # fmt: skip
     # Compiled where every object is upright (the tabletop case), else torch's (same result).
-    separation = separate_upright(moved, tolerance, **options)  # type: ignore[arg-type]
+    stop = flag_of(deadline)
+    separation = separate_upright(moved, tolerance, stop=stop, **options)  # type: ignore[arg-type]
     if separation is None:
         separation = separate(moved, tolerance, **options)  # type: ignore[arg-type]
     s, k, _ = scene.packed_index()
@@ -131,9 +148,14 @@ def _refine(
 
 
 def _repulse_analytic(
-    scene: SceneBatch, cfg: RepulsionConfig, beta: Tensor, tolerance: Tensor
+    scene: SceneBatch,
+    cfg: RepulsionConfig,
+    beta: Tensor,
+    tolerance: Tensor,
+    deadline: Deadline | None = None,
 ) -> RepulsionResult:
-    """:func:`repulse` without a graph: column-culled voxels, closed-form ∇V (no autograd)."""
+    """:func:`repulse` without a graph: column-culled voxels, closed-form ∇V (no autograd);
+    ``deadline`` checked before every iteration."""
     objects = ColumnObjects.from_scene(scene, cfg.voxel_size)
     m, b = objects.sizes.shape[0], scene.num_scenes
     base_rotation, base_position, state = _LoopState.start(scene, objects, tolerance)
@@ -141,6 +163,7 @@ def _repulse_analytic(
     volume_element = cfg.voxel_size**3
 
     for step in range(cfg.max_iterations + 1):
+        check(deadline, f"iteration {step} of the repulsion")
         rotations = yaw_matrix(state.yaw) @ base_rotation
         positions = base_position + torch.nn.functional.pad(state.xy, (0, 1))
         pairs = objects.candidate_pairs(positions, state.active)

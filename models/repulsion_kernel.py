@@ -123,8 +123,9 @@ class _Objects(NamedTuple):
 
 class _Settings(NamedTuple):
     """The loop's settings: d (metres), the depth measure, each scene's tolerance (B,) (metres),
-    d³, the step rates (1 ± β) ε, the translation and yaw caps (≤ 0 for none) and the iteration
-    cap."""
+    d³, the step rates (1 ± β) ε, the translation and yaw caps (≤ 0 for none), the iteration
+    cap and the stop flag (a (1,) bool array another thread may set: the loop then ends before
+    its next iteration, :mod:`sqpd.models.deadline`)."""
 
     voxel_size: float
     normalized: bool
@@ -135,6 +136,7 @@ class _Settings(NamedTuple):
     cap_xy: float
     cap_yaw: float
     max_iterations: int
+    stop: Flags
 
 
 class _Loop(NamedTuple):
@@ -495,6 +497,8 @@ def _repulse_scene(b: int, objects: _Objects, settings: _Settings, loop: _Loop) 
         if m >= 0:
             _lay_out(m, objects, d)
     for step in range(settings.max_iterations + 1):
+        if settings.stop[0]:
+            return
         for m in slots:
             if m >= 0:
                 _pose(m, objects, loop.xy, loop.yaw, loop.frame, loop.origin)
@@ -633,7 +637,11 @@ def _column_objects(packed: _Packed, voxel_size: float) -> ColumnObjects:
 
 
 def repulse_upright(
-    scene: SceneBatch, config: RepulsionConfig, beta: float, tolerance: Tensor
+    scene: SceneBatch,
+    config: RepulsionConfig,
+    beta: float,
+    tolerance: Tensor,
+    stop: Flags | None = None,
 ) -> RepulsionResult | None:
     """The voxel loop of :func:`~sqpd.models.repulsion.repulse` without a graph
     (``repulsion._repulse_analytic``), compiled, for upright scenes.
@@ -646,6 +654,9 @@ def repulse_upright(
         beta: β; clamped to [−0.999, 0.999] as :func:`~sqpd.models.repulsion.repulse` does.
         tolerance: (B,) each scene's voxel rule, metres: the loop stops a scene once its
             deepest voxel depth is at most this (``_repulse_analytic``'s ``tolerance``).
+        stop: a (1,) bool stop flag (:func:`sqpd.models.deadline.flag_of`): once another
+            thread sets it the loop ends before its next iteration and the result is partial
+            (the caller checks the flag and drops it). None: never stops early.
 
     Returns:
         What ``_repulse_analytic`` returns, up to float rounding (in float32 scenes the
@@ -670,6 +681,7 @@ def repulse_upright(
         cap_xy=float(config.max_translation_step or -1.0),
         cap_yaw=float(config.max_rotation_step or -1.0),
         max_iterations=int(config.max_iterations),
+        stop=np.zeros(1, dtype=np.bool_) if stop is None else stop,
     )
     b = scene.num_scenes
     loop = _new_loop(packed.scene.shape[0], b)

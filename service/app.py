@@ -313,16 +313,19 @@ def create_app(
         return _encode(ModelsResponse(models=infos), media)
 
     @app.get("/livez", tags=["probes"])
+    @app.get("/healthz", tags=["probes"], include_in_schema=False)
     async def livez() -> dict[str, str]:
-        """200 while the process serves requests."""
+        """200 while the process serves requests (liveness; also ``/healthz``)."""
         return {"status": "ok"}
 
     @app.get("/readyz", tags=["probes"], responses={503: {"model": ErrorBody}})
     async def readyz() -> Response:
-        """200 once the models are loaded and warm; 503 before (or when loading failed)."""
-        if engine.ready:
+        """200 once the models are loaded and warm; 503 before (or when loading failed), and
+        while the model worker is stuck past a deadline (``Engine.stuck``)."""
+        stuck = engine.stuck()
+        if engine.ready and stuck is None:
             return Response(b'{"status":"ready"}', media_type=codec.JSON)
-        message = (
+        message = stuck or (
             "the models are loading and warming up"
             if engine.load_error is None
             else f"the models failed to load: {engine.load_error}"

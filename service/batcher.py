@@ -9,8 +9,11 @@ for many requests. The worker thread is the only thread that runs model code.
 
 A request may carry a deadline: if it has passed when its group is about to run, the request is
 answered with :class:`DeadlineExceeded` and never reaches the handler (its client has given up).
-:class:`DeadlineTimer` is the one thread that fails the futures of requests still queued or
-running at their deadline (the engine uses it; a heap, not a thread per request).
+The handler gets the deadlines of the requests it runs, to stop their work between steps once
+they have passed. :class:`DeadlineTimer` is the one thread that fails the futures of requests
+still queued or running at their deadline (the engine uses it; a heap, not a thread per
+request). :attr:`MicroBatcher.running` says which group the worker runs since when, for a
+watchdog (:meth:`MicroBatcher.overdue`: the worker stuck past its group's deadline).
 """
 
 from __future__ import annotations
@@ -86,11 +89,29 @@ class BatchObserver(Protocol):
         handler answers wrong input per request, so only an internal error gets here)."""
 
 
-#: handler(operation, payloads) → one result per payload; a result may be an exception, which
-#: is raised to that request's caller. Raising fails the whole group: its requests are then rerun
-#: one by one (so that one request's internal error cannot fail the others), which is why a
-#: handler should return a request's refusal in its place rather than raise it.
-Handler = Callable[[str, Sequence[Any]], Sequence[Any]]
+#: handler(operation, payloads, deadlines) → one result per payload; ``deadlines`` holds each
+#: payload's :func:`time.perf_counter` deadline (None: none), past which its work may stop. A
+#: result may be an exception, which is raised to that request's caller. Raising fails the whole
+#: group: its requests still within their deadlines are then rerun one by one (so that one
+#: request's internal error cannot fail the others), which is why a handler should return a
+#: request's refusal in its place rather than raise it.
+Handler = Callable[[str, Sequence[Any], Sequence[float | None]], Sequence[Any]]
+
+
+@dataclass(frozen=True)
+class RunningGroup:
+    """The group the worker runs now.
+
+    Attributes:
+        operation: its operation. size: its requests.
+        started: the :func:`time.perf_counter` instant its model call began.
+        deadline: the last of its requests' deadlines, None when one has none.
+    """
+
+    operation: str
+    size: int
+    started: float
+    deadline: float | None
 
 
 @dataclass
@@ -140,11 +161,21 @@ class MicroBatcher:
         self._closed = False
         self.batches = 0
         self.largest_batch = 0
+        #: The group in the handler now (set and cleared by the worker thread), or None.
+        self.running: RunningGroup | None = None
 
     @property
     def depth(self) -> int:
         """Requests waiting now."""
         return self._queue.qsize()
+
+    def overdue(self, grace_s: float = 0.0) -> RunningGroup | None:
+        """The running group when it is still in the handler more than ``grace_s`` seconds
+        after its deadline (the worker is stuck), else None."""
+        group = self.running
+        if group is None or group.deadline is None:
+            return None
+        return group if time.perf_counter() > group.deadline + grace_s else None
 
     def start(self) -> None:
         if self._thread is not None:
@@ -241,9 +272,13 @@ class MicroBatcher:
                 item.future.set_exception(BatcherClosed("the service is shutting down"))
 
     def _alone(self, operation: str, job: _Job) -> Any:
-        """The result of one request run by itself (an exception is returned, not raised)."""
+        """The result of one request run by itself (an exception is returned, not raised);
+        :class:`DeadlineExceeded` without running it once its deadline has passed."""
+        now = time.perf_counter()
+        if job.deadline is not None and job.deadline <= now:
+            return DeadlineExceeded(now - job.enqueued)
         try:
-            results = self._handler(operation, [job.payload])
+            results = self._handler(operation, [job.payload], [job.deadline])
             return results[0] if len(results) == 1 else RuntimeError("handler result count")
         except Exception as exc:
             return exc
@@ -273,8 +308,13 @@ class MicroBatcher:
             if not jobs:
                 continue
             start = time.perf_counter()
+            deadlines = [j.deadline for j in jobs]
+            latest = None if None in deadlines else max(d for d in deadlines if d is not None)
+            self.running = RunningGroup(operation, len(jobs), start, latest)
             try:
-                results: Sequence[Any] = self._handler(operation, [j.payload for j in jobs])
+                results: Sequence[Any] = self._handler(
+                    operation, [j.payload for j in jobs], deadlines
+                )
                 if len(results) != len(jobs):
                     raise RuntimeError(
                         f"handler returned {len(results)} results for {len(jobs)} requests"
@@ -284,6 +324,8 @@ class MicroBatcher:
                 if len(jobs) > 1 and self._observer is not None:
                     self._observer.isolated(operation, len(jobs))
                 results = [exc] if len(jobs) == 1 else [self._alone(operation, j) for j in jobs]
+            finally:
+                self.running = None
             compute = time.perf_counter() - start
             self.batches += 1
             self.largest_batch = max(self.largest_batch, len(jobs))

@@ -54,6 +54,7 @@ from sqpd.client.schema import (
     Shape,
     Timing,
 )
+from sqpd.models.deadline import Cancelled, Deadline
 from sqpd.models.measurement import MEASUREMENT, PenetrationMeasure
 from sqpd.models.nets.recognition import RecognitionNetwork
 from sqpd.models.nets.segmentation import SegmentationNetwork
@@ -379,27 +380,35 @@ class ModelCore:
             self.r.recognize_with_counts(cloud, 0.0, segmenter=self.segmenters["refined"])
         self.warmed = True
 
-    def run(self, operation: str, requests: Sequence[Any]) -> Sequence[Any]:
+    def run(
+        self, operation: str, requests: Sequence[Any], deadline: Deadline | None = None
+    ) -> Sequence[Any]:
         """The batcher's handler: dispatch one operation group. Every refusal is returned in
-        its request's place (a missing model for all of them), never raised for the group."""
+        its request's place (a missing model for all of them), never raised for the group.
+
+        ``deadline`` (one instant per request, :mod:`sqpd.models.deadline`) stops the work
+        between steps once its callers have given up: a request cut so gets
+        :class:`~sqpd.models.deadline.Cancelled` in its place."""
         # No inference_mode here: repulsion descends a gradient (autograd inside).
-        handlers: dict[str, Callable[[Sequence[Any]], Sequence[Any]]] = {
+        handlers: dict[str, Callable[[Sequence[Any], Deadline | None], Sequence[Any]]] = {
             "repulse": self.repulse, "predict": self.predict,
             "recognize": self.recognize, "rollout": self.rollout,
         }  # fmt: skip
         if operation not in handlers:
             raise ValueError(f"unknown operation {operation!r}")
         try:
-            return handlers[operation](requests)
-        except ModelNotLoaded as exc:
+            return handlers[operation](requests, deadline)
+        except (ModelNotLoaded, Cancelled) as exc:
             return [exc] * len(requests)
 
     # ------------------------------------------------------------------------ repulse
 
-    def repulse(self, requests: Sequence[RepulseRequest]) -> list[RepulseResponse]:
+    def repulse(
+        self, requests: Sequence[RepulseRequest], deadline: Deadline | None = None
+    ) -> list[RepulseResponse]:
         """Repulsion of every request's scene in one pipeline call (one padded SceneBatch)."""
         scene = wire_scene([r.objects for r in requests])
-        step = self.gt.repulse(scene, self._tolerance(requests))
+        step = self.gt.repulse(scene, self._tolerance(requests), deadline)
         counts = [len(r.objects) for r in requests]
         poses = _wire_poses(step.repulsed.positions, step.repulsed.quaternions, counts)
         before = _wire_stats(step.penetration_before, counts)
@@ -442,6 +451,7 @@ class ModelCore:
         operation: str,
         requests: Sequence[PredictRequest | RolloutRequest | RecognizeRequest],
         bound_volume: bool,
+        deadline: Deadline | None = None,
     ) -> list[Recognised | RequestError]:
         """Each request's recognised scene (:func:`sqpd.service.r_path.recognise`) or its 422,
         in request order."""
@@ -455,14 +465,15 @@ class ModelCore:
             for r in requests
         ]
         return recognise(
-            r_path, self.segmenters, jobs, max_objects=self.max_objects, bound_volume=bound_volume
-        )
+            r_path, self.segmenters, jobs, max_objects=self.max_objects,
+            bound_volume=bound_volume, deadline=deadline,
+        )  # fmt: skip
 
     def recognize(
-        self, requests: Sequence[RecognizeRequest]
+        self, requests: Sequence[RecognizeRequest], deadline: Deadline | None = None
     ) -> list[RecognizeResponse | BaseException]:
         """Objects found in each request's point cloud."""
-        results = self._recognize("recognize", requests, bound_volume=False)
+        results = self._recognize("recognize", requests, bound_volume=False, deadline=deadline)
         found = [r for r in results if isinstance(r, Recognised)]
         wire = iter(_wire_objects(SceneBatch.from_list([r.objects for r in found], dtype=DTYPE)))
         versions = self.versions
@@ -480,7 +491,10 @@ class ModelCore:
         ]  # fmt: skip
 
     def _initial(
-        self, operation: str, requests: Sequence[PredictRequest | RolloutRequest]
+        self,
+        operation: str,
+        requests: Sequence[PredictRequest | RolloutRequest],
+        deadline: Deadline | None,
     ) -> tuple[SceneBatch, list[list[SceneObject]], list[BaseException | None]]:
         """Each request's scene before its first push (given objects, or recognised from its
         cloud) as one float32 batch, the objects as the answers echo them, and a per-request
@@ -492,8 +506,9 @@ class ModelCore:
         if not clouds:
             return SceneBatch.from_list(lists, dtype=DTYPE), echo, errors
         try:
+            mine = None if deadline is None else deadline.select(torch.tensor(clouds))
             results: list[Recognised | RequestError] | None = self._recognize(
-                operation, [requests[i] for i in clouds], bound_volume=True
+                operation, [requests[i] for i in clouds], bound_volume=True, deadline=mine
             )
         except ModelNotLoaded as exc:
             results = None
@@ -522,20 +537,27 @@ class ModelCore:
         return budget.check(sizes, steps, voxel, self.max_work, "point_cloud.points")
 
     def _pending(
-        self, operation: str, requests: Sequence[PredictRequest | RolloutRequest]
-    ) -> tuple[SceneBatch, list[list[SceneObject]], list[int], list[Any]]:
+        self,
+        operation: str,
+        requests: Sequence[PredictRequest | RolloutRequest],
+        deadline: Deadline | None,
+    ) -> tuple[SceneBatch, list[list[SceneObject]], list[int], list[Any], Deadline | None]:
         """What predict and rollout start from: the scenes of the requests that can go on
-        (:meth:`_initial`), their objects as echoed, their indices, and the result list with
-        each other request's error in place."""
+        (:meth:`_initial`), their objects as echoed, their indices, the result list with each
+        other request's error in place, and their deadline."""
         self._need_dynamics(operation)
-        scene, echo, errors = self._initial(operation, requests)
+        scene, echo, errors = self._initial(operation, requests, deadline)
         ok = [i for i, e in enumerate(errors) if e is None]
         out: list[Any] = [e or _PENDING for e in errors]
-        return scene.select(torch.tensor(ok, dtype=torch.long)), [echo[i] for i in ok], ok, out
+        index = torch.tensor(ok, dtype=torch.long)
+        mine = None if deadline is None else deadline.select(index)
+        return scene.select(index), [echo[i] for i in ok], ok, out, mine
 
-    def predict(self, requests: Sequence[PredictRequest]) -> list[PredictResponse | BaseException]:
+    def predict(
+        self, requests: Sequence[PredictRequest], deadline: Deadline | None = None
+    ) -> list[PredictResponse | BaseException]:
         """One push per request: (recognition →) dynamics → repulsion, one pipeline call."""
-        scene, echo, ok, out = self._pending("predict", requests)
+        scene, echo, ok, out, deadline = self._pending("predict", requests, deadline)
         if not ok:
             return out
         start, direction = _push_tensors([requests[i].push for i in ok])
@@ -543,7 +565,7 @@ class ModelCore:
             scene, start, direction,
             torch.tensor([self._table(requests[i]) for i in ok], dtype=DTYPE),
             torch.tensor([requests[i].repulsion for i in ok]), check_overlap=True,
-            tolerance=self._tolerance([requests[i] for i in ok]),
+            tolerance=self._tolerance([requests[i] for i in ok]), deadline=deadline,
         )  # fmt: skip
         answers, infos = _predicted_objects(step, echo)
         assert step.overlapping_before is not None
@@ -563,9 +585,12 @@ class ModelCore:
             )
         return out
 
-    def rollout(self, requests: Sequence[RolloutRequest]) -> list[RolloutResponse | BaseException]:
-        """Chained pushes (thesis §5.2.2): every request in one ragged pipeline rollout."""
-        scene, echo, ok, out = self._pending("rollout", requests)
+    def rollout(
+        self, requests: Sequence[RolloutRequest], deadline: Deadline | None = None
+    ) -> list[RolloutResponse | BaseException]:
+        """Chained pushes (thesis §5.2.2): every request in one ragged pipeline rollout; a
+        request whose deadline cut its rollout short gets ``Cancelled``."""
+        scene, echo, ok, out, deadline = self._pending("rollout", requests, deadline)
         if not ok:
             return out
         longest = max(len(requests[i].pushes) for i in ok)
@@ -580,6 +605,7 @@ class ModelCore:
             torch.tensor([requests[i].repulsion for i in ok]),
             push_counts=torch.tensor([len(requests[i].pushes) for i in ok]),
             check_overlap=True, tolerance=self._tolerance([requests[i] for i in ok]),
+            deadline=deadline,
         )  # fmt: skip
         answers: dict[int, list[RolloutStep]] = {i: [] for i in ok}
         current = dict(zip(ok, echo, strict=True))
@@ -599,10 +625,18 @@ class ModelCore:
                     SceneObject(shape=o.shape, pose=pose)
                     for o, pose in zip(current[i], finals[j], strict=True)
                 ]
-        assert steps[0].overlapping_before is not None
-        overlapping = steps[0].overlapping_before.tolist()
+        overlapping = [False] * len(ok)
+        if steps:
+            assert steps[0].overlapping_before is not None
+            overlapping = steps[0].overlapping_before.tolist()
         versions = self.versions
         for j, i in enumerate(ok):
+            if len(answers[i]) < len(requests[i].pushes):
+                out[i] = Cancelled(
+                    f"stopped at its deadline after {len(answers[i])} of "
+                    f"{len(requests[i].pushes)} pushes"
+                )
+                continue
             if i in bad:
                 out[i] = _prediction_out_of_range("pushes")
                 continue

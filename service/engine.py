@@ -9,12 +9,17 @@ The engine is the one source of request deadlines (``request_timeout_s`` from a 
 arrival): the batcher drops a request whose deadline has passed before its model call, and the
 future fails with :class:`~sqpd.service.batcher.DeadlineExceeded` (504 ``timeout``) at the
 deadline even while the request is queued or running, so a stuck request is still answered.
+Running work stops too: the core gets the group's :class:`~sqpd.models.deadline.Deadline`,
+whose flag the deadline timer sets at the last of the group's deadlines, and the pipeline stops
+between steps (pushes, repulsion iterations). :meth:`Engine.stuck` is the watchdog behind
+``/readyz``: the worker still in one model call ``watchdog_grace_s`` after its deadline.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -33,6 +38,7 @@ from sqpd.client.schema import (
     WireModel,
     error_details,
 )
+from sqpd.models.deadline import Cancelled, Deadline
 from sqpd.service import budget
 from sqpd.service.batcher import (
     BatcherClosed,
@@ -123,6 +129,10 @@ class Metrics:
         self.expired_requests = Counter(
             "sqpd_expired_requests", "Requests dropped unrun: their deadline passed in the queue",
             ["operation"], registry=r,
+        )  # fmt: skip
+        self.cancelled_requests = Counter(
+            "sqpd_cancelled_requests", "Requests whose running work stopped at their deadline, "
+            "between steps", ["operation"], registry=r,
         )  # fmt: skip
         self.isolated_groups = Counter(
             "sqpd_isolated_batches", "Model calls that failed as a whole, their requests then "
@@ -249,10 +259,32 @@ class Engine:
 
     # ------------------------------------------------------------------- request path
 
-    def _handle(self, operation: str, requests: Sequence[Any]) -> Sequence[Any]:
+    def _handle(
+        self, operation: str, requests: Sequence[Any], deadlines: Sequence[float | None]
+    ) -> Sequence[Any]:
         if self.core is None:
             raise NotReady("the models are still loading")
-        return self.core.run(operation, requests)
+        deadline = Deadline.of(deadlines)
+        # At the last deadline of the group every caller has given up: stop its work.
+        latest = deadline.latest
+        timer = self._deadlines.schedule(latest, deadline.stop) if math.isfinite(latest) else None
+        try:
+            return self.core.run(operation, requests, deadline)
+        finally:
+            if timer is not None:
+                timer.cancel()
+
+    def stuck(self) -> str | None:
+        """Why the worker counts as stuck (still in a model call ``watchdog_grace_s`` after its
+        group's deadline), or None."""
+        group = self.batcher.overdue(self.settings.watchdog_grace_s)
+        if group is None or group.deadline is None:
+            return None
+        now = time.perf_counter()
+        return (
+            f"the model worker is stuck: a {group.operation} call of {group.size} requests has "
+            f"run {now - group.started:.1f} s, {now - group.deadline:.1f} s past its deadline"
+        )
 
     def decode(self, body: bytes, media: str) -> Any:
         """Body bytes → plain data (CodecError → 400 RequestError)."""
@@ -341,8 +373,10 @@ class Engine:
                 outer.cancel()
                 return
             exc = f.exception()
-            if isinstance(exc, DeadlineExceeded):
-                expire()  # dropped unrun by the batcher: the same error as the timer's
+            if isinstance(exc, Cancelled):
+                self.metrics.cancelled_requests.labels(operation).inc()
+            if isinstance(exc, DeadlineExceeded | Cancelled):
+                expire()  # dropped unrun or stopped at the deadline: the timer's error
             elif exc is not None:
                 _settle(outer, exc)
             else:

@@ -18,6 +18,7 @@ from pydantic_core import PydanticCustomError
 from torch import Tensor
 
 from sqpd.client.schema import COORDINATE_MAX, SIZE_MAX, SIZE_MIN, check_total_volume
+from sqpd.models.deadline import Deadline, check
 from sqpd.models.pipeline import RPipeline, pad_clouds
 from sqpd.models.scene import SceneObjects
 from sqpd.models.segmenters import Segmenter
@@ -93,14 +94,17 @@ def recognise(
     max_objects: int,
     bound_volume: bool,
     dtype: torch.dtype = torch.float32,
+    deadline: Deadline | None = None,
 ) -> list[Recognised | RequestError]:
     """Each job's recognised scene or its 422, in job order (one segmentation and one
     recognition call per segmenter named). A cloud with more than ``max_objects`` segments is
-    refused before recognition and costs no recognition work."""
+    refused before recognition and costs no recognition work. ``deadline`` (the jobs') is
+    checked before every segmentation and recognition call (raises ``Cancelled``)."""
     out: list[Recognised | RequestError | None] = [None] * len(jobs)
     for name in dict.fromkeys(job.segmenter for job in jobs):
         index = [i for i, job in enumerate(jobs) if job.segmenter == name]
         clouds, mask = pad_clouds([jobs[i].points for i in index])
+        check(deadline, "the segmentation")
         labels = r_path.segment(clouds, mask, segmenters[name])
         segments = (labels.max(-1).values + 1).tolist()
         for k, (i, count) in enumerate(zip(index, segments, strict=True)):
@@ -108,6 +112,7 @@ def recognise(
                 out[i] = too_many_segments(count, max_objects)
                 labels[k] = -1  # nothing of this cloud is recognised
         table = torch.tensor([jobs[i].table_z for i in index], dtype=torch.float64)
+        check(deadline, "the recognition")
         scene, counts = r_path.recognize_segments(clouds, labels, table)
         for k, (i, found) in enumerate(zip(index, scene.to(dtype).to_list(), strict=True)):
             if out[i] is not None:

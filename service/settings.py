@@ -78,6 +78,13 @@ class Settings(BaseSettings):
         description="request deadline, seconds from arrival (HTTP and Zenoh): past it a queued "
         "request is dropped unrun and the caller gets 504 timeout",
     )
+    watchdog_grace_s: float = Field(
+        default=2.0,
+        ge=0,
+        description="/readyz answers 503 while the model worker is still in one model call this "
+        "many seconds after the deadline of its requests (work stops between steps at the "
+        "deadline; a longer overrun means the worker is stuck)",
+    )
 
     # Request limits and defaults
     max_points: int = Field(default=MAX_POINTS, ge=1, le=MAX_POINTS, description="points per cloud")

@@ -15,7 +15,7 @@ from tests.service.test_deadlines import Recorder
 
 
 def _echo(calls: list[int]) -> Any:
-    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+    def handler(operation: str, payloads: Sequence[Any], deadlines: Sequence[Any]) -> list[Any]:
         calls.append(len(payloads))
         return [(operation, p) for p in payloads]
 
@@ -43,9 +43,9 @@ def test_batch_size_cap_and_operation_groups() -> None:
     calls: list[int] = []
     gate = threading.Event()
 
-    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+    def handler(operation: str, payloads: Sequence[Any], deadlines: Sequence[Any]) -> list[Any]:
         gate.wait(5)
-        return _echo(calls)(operation, payloads)  # type: ignore[no-any-return]
+        return _echo(calls)(operation, payloads, deadlines)  # type: ignore[no-any-return]
 
     batcher = MicroBatcher(handler, max_batch_size=3, max_delay_s=0.0)
     batcher.start()
@@ -64,7 +64,7 @@ def test_batch_size_cap_and_operation_groups() -> None:
 def test_full_queue_raises_queue_full_and_errors_reach_callers() -> None:
     gate = threading.Event()
 
-    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+    def handler(operation: str, payloads: Sequence[Any], deadlines: Sequence[Any]) -> list[Any]:
         gate.wait(5)
         return [ValueError(f"bad {p}") if p == "bad" else p for p in payloads]
 
@@ -88,9 +88,9 @@ def test_cancelled_requests_are_skipped() -> None:
     calls: list[int] = []
     gate = threading.Event()
 
-    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+    def handler(operation: str, payloads: Sequence[Any], deadlines: Sequence[Any]) -> list[Any]:
         gate.wait(5)
-        return _echo(calls)(operation, payloads)  # type: ignore[no-any-return]
+        return _echo(calls)(operation, payloads, deadlines)  # type: ignore[no-any-return]
 
     batcher = MicroBatcher(handler, max_batch_size=4)
     batcher.start()
@@ -110,7 +110,7 @@ def test_a_request_that_breaks_the_batch_does_not_fail_its_batch_mates() -> None
     """The handler raises for a whole batch holding "poison"; the others are retried alone."""
     calls: list[int] = []
 
-    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+    def handler(operation: str, payloads: Sequence[Any], deadlines: Sequence[Any]) -> list[Any]:
         calls.append(len(payloads))
         if "poison" in payloads:
             raise ValueError("poisoned batch")
@@ -137,7 +137,7 @@ def test_a_refusal_returned_in_place_fails_alone_without_reruns() -> None:
     input): one call for the batch, no reruns, the others answered."""
     calls: list[int] = []
 
-    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+    def handler(operation: str, payloads: Sequence[Any], deadlines: Sequence[Any]) -> list[Any]:
         calls.append(len(payloads))
         return [ValueError("refused") if p == "bad" else p for p in payloads]
 

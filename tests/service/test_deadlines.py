@@ -8,6 +8,7 @@ import queue
 import threading
 import time
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import httpx
@@ -16,6 +17,7 @@ from prometheus_client import generate_latest
 
 from sqpd.client import codec
 from sqpd.client.schema import RepulseResponse
+from sqpd.models.deadline import Deadline
 from sqpd.service.batcher import DeadlineExceeded, MicroBatcher
 from sqpd.service.core import ModelCore
 from sqpd.service.engine import Engine, error_body
@@ -70,11 +72,13 @@ class SlowCore(ModelCore):
         self.working = threading.Event()
         self.seen: list[Any] = []
 
-    def run(self, operation: str, requests: Sequence[Any]) -> Sequence[Any]:
+    def run(
+        self, operation: str, requests: Sequence[Any], deadline: Deadline | None = None
+    ) -> Sequence[Any]:
         self.seen.extend(requests)
         self.working.set()
         self.gate.wait(30)
-        return super().run(operation, requests)
+        return super().run(operation, requests, deadline)
 
 
 def _slow(holder: list[SlowCore]) -> Any:
@@ -95,7 +99,7 @@ def test_batcher_drops_a_job_whose_deadline_passed_while_the_batch_before_ran() 
     entered = threading.Event()
     gate = threading.Event()
 
-    def handler(operation: str, payloads: Sequence[Any]) -> list[Any]:
+    def handler(operation: str, payloads: Sequence[Any], deadlines: Sequence[Any]) -> list[Any]:
         seen.extend(payloads)
         entered.set()
         gate.wait(5)
@@ -207,3 +211,73 @@ def test_zenoh_query_stream_and_http_past_the_deadline_get_the_504_timeout_body(
         assert answer["error"]["message"].startswith("no answer within the request deadline")
         assert "0.3 s" in answer["error"]["message"]
     assert len(core.seen) == 1  # only the first request ever reached the model
+
+
+def test_the_handler_gets_the_deadlines_and_a_failing_group_reruns_only_the_unexpired() -> None:
+    calls: list[tuple[list[Any], list[Any]]] = []
+
+    def handler(operation: str, payloads: Sequence[Any], deadlines: Sequence[Any]) -> list[Any]:
+        calls.append((list(payloads), list(deadlines)))
+        if len(payloads) > 1:
+            time.sleep(1.2)  # the first request's deadline passes meanwhile
+            raise RuntimeError("the whole group failed")
+        return list(payloads)
+
+    batcher = MicroBatcher(handler, max_batch_size=4, max_delay_s=0.05)
+    batcher.start()
+    try:
+        now = time.perf_counter()
+        short = batcher.submit("a", "short", deadline=now + 1.0)
+        long = batcher.submit("a", "long", deadline=now + 30)
+        assert long.result(5).value == "long"
+        with pytest.raises(DeadlineExceeded):
+            short.result(5)
+    finally:
+        batcher.stop()
+    assert calls == [(["short", "long"], [now + 1.0, now + 30]), (["long"], [now + 30])]
+
+
+def test_readyz_turns_503_while_the_worker_is_stuck_past_its_deadline_and_livez_stays_200() -> None:
+    holder: list[SlowCore] = []
+    settings = Settings(
+        port=free_port(), request_timeout_s=0.3, watchdog_grace_s=0.2, zenoh_enabled=False
+    )
+    with ThreadServer(settings, _slow(holder)) as server:
+        assert server.app.state.engine.wait_ready(30)
+        core = holder[0]
+        url = server.url
+        with httpx.Client(timeout=10) as client, ThreadPoolExecutor(1) as pool:
+            assert client.get(f"{url}/readyz").status_code == 200
+            start = time.perf_counter()
+            stuck = pool.submit(post, client, f"{url}/v1/repulse", _repulse_body(1))
+            assert core.working.wait(5)  # the core holds the worker and ignores the deadline
+            answers: list[tuple[float, int, Any]] = []
+            while time.perf_counter() - start < 5:
+                asked = time.perf_counter()
+                response = client.get(f"{url}/readyz", timeout=1.0)
+                answers.append((asked - start, response.status_code, response.json()))
+                if response.status_code == 503:
+                    break
+                time.sleep(0.02)
+            for path in ("/livez", "/healthz"):
+                asked = time.perf_counter()
+                assert client.get(f"{url}{path}", timeout=1.0).status_code == 200
+                assert time.perf_counter() - asked < 1.0
+            assert stuck.result(5)[0] == 504  # answered at its deadline while stuck
+            core.gate.set()
+            while time.perf_counter() - start < 10:
+                if client.get(f"{url}/readyz", timeout=1.0).status_code == 200:
+                    break
+                time.sleep(0.02)
+            ready = client.get(f"{url}/readyz", timeout=1.0).status_code
+            status, fresh = post(client, f"{url}/v1/repulse", _repulse_body(2))
+    at, code, body = answers[-1]
+    assert code == 503
+    assert at >= 0.3 + 0.2  # not before the deadline and the grace have passed
+    assert all(c == 200 for _, c, _ in answers[:-1])
+    assert body["error"]["code"] == "not_ready"
+    assert "stuck" in body["error"]["message"]
+    assert "past its deadline" in body["error"]["message"]
+    assert ready == 200
+    assert status == 200
+    assert len(fresh["objects"]) == 2

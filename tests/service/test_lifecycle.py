@@ -12,6 +12,7 @@ import httpx
 from pydantic import SecretStr
 
 from sqpd.client.schema import RepulseRequest, RepulseResponse
+from sqpd.models.deadline import Deadline
 from sqpd.service.core import ModelCore
 from sqpd.service.engine import default_core
 from sqpd.service.settings import Settings
@@ -33,11 +34,13 @@ class GatedCore(ModelCore):
         self.warm_gate.wait(30)
         super().warm_up()
 
-    def repulse(self, requests: Sequence[RepulseRequest]) -> list[RepulseResponse]:
+    def repulse(
+        self, requests: Sequence[RepulseRequest], deadline: Deadline | None = None
+    ) -> list[RepulseResponse]:
         if self.warmed:
             self.working.set()
             self.work_gate.wait(30)
-        return super().repulse(requests)
+        return super().repulse(requests, deadline)
 
 
 def _gated(holder: list[GatedCore]) -> Any:
