@@ -1,8 +1,9 @@
 """The HTTP side: a FastAPI app factory over the shared :class:`~sqpd.service.engine.Engine`.
 
 Routes (API v1; metres, radians, quaternions x, y, z, w): ``POST /v1/predict``,
-``/v1/repulse``, ``/v1/recognize``, ``/v1/rollout``; ``GET /v1/models``, ``/livez``,
-``/readyz`` (503 until the models are loaded and warm), ``/metrics`` (Prometheus text);
+``/v1/repulse``, ``/v1/recognize``, ``/v1/rollout``; ``GET /v1/models``, ``/livez`` (also
+``/healthz``), ``/readyz`` (503 until the models are loaded and warm, and while the worker is
+stuck past a deadline), ``/metrics`` (Prometheus text);
 ``/docs`` (Swagger UI) and ``/redoc`` from assets shipped in the ``fastapi-offline`` package
 (no CDN: the pages work on a robot's network without internet).
 

@@ -29,7 +29,8 @@ flight; beyond, the 503 ``overloaded`` error reply (or, for a scene, the error p
 
 Deadlines: the engine's, as on HTTP, counted from the callback (time spent waiting for a worker
 counts). A query not answered within ``request_timeout_s`` gets an error reply with the 504
-``timeout`` body (a request still queued then is dropped unrun); a stream sample publishes it.
+``timeout`` body (a request still queued then is dropped unrun, a running one stops between
+steps); a stream sample publishes it.
 
 Sessions: :mod:`sqpd.service.zenoh_session` (peer mode on loopback by default; client mode
 against a router; TLS and access control from ``zenoh_config_file``); :func:`open_session`
