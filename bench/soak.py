@@ -11,11 +11,16 @@ threads in a closed loop, each request drawn from a seeded mix (``--seed``) and 
 - R path (``predict`` of a 2048-point cloud of 4 objects: the ``data/push`` test split's camera
   clouds when present, else synthetic box clouds, as ``bench/service.py``): 200;
 - hostile: every case of ``tests.service.hostile.HOSTILE`` (its 4xx), a request without the
-  token (401), an undecodable body (400) and, over HTTP, a body over the cap (413).
+  token (401), an undecodable body (400) and, over HTTP, a body over the cap (413);
+- with ``--fresh F`` (default 0), a share F of GT ``predict`` requests whose 4 objects have
+  shapes never sent before (a new seed per request), as a robot's measured sizes are: the
+  surface stage keeps the samples of up to 4096 shapes (``refinement_kernel._Library``,
+  ~0.4 MB each), so such traffic grows resident memory until that cache starts afresh.
 
 Every answer is checked against the status its request must get. Reports the answers by kind
 and status, the 5xx count, the unexpected statuses, latency per kind, ``/readyz`` probe times
-(one probe every 0.5 s), and the service's resident memory (``VmRSS`` in ``/proc``) after the
+(one probe every 0.5 s from a process of its own, so that the 64 client threads do not delay
+it), and the service's resident memory (``VmRSS`` in ``/proc``) after the
 warm-up (``--warmup`` seconds of the same load, not counted) and at the end, with the growth.
 The issue's bar: no 5xx, growth < 5 % over 10 minutes at concurrency 64. The client threads share
 the machine's cores with the service; the load average (``os.getloadavg``) is printed.
@@ -25,6 +30,8 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import itertools
+import multiprocessing as mp
 import os
 import platform
 import random
@@ -51,8 +58,9 @@ from sqpd.service.settings import Settings
 from tests.service.helpers import ServiceProcess, free_port, scene_objects, zenoh_session
 from tests.service.hostile import HOSTILE, PUSH, TOKEN
 
-#: Share of each kind in the mix (GT, R path, hostile).
+#: Share of each kind in the mix (GT, R path, hostile); ``--fresh`` takes its share from GT.
 MIX = {"gt": 0.6, "r": 0.15, "hostile": 0.25}
+FRESH_SEEDS = 10**6  # seeds of the fresh shapes start here
 SCENES = 16  # distinct bodies per GT operation
 R_SCENES = 8
 MAX_BODY_BYTES = 2 * 1024 * 1024
@@ -71,6 +79,7 @@ class Request:
     expected: int
     token: bool = True
     zenoh: bool = True
+    fresh: bool = False  # ``body`` is unused: a scene of new shapes is made per request
 
 
 def requests(data: Path) -> dict[str, list[Request]]:
@@ -98,7 +107,19 @@ def requests(data: Path) -> dict[str, list[Request]]:
         Request("hostile", "over_the_cap", "repulse", b"\x00" * (MAX_BODY_BYTES + 1), 413,
                 zenoh=False),
     ]  # fmt: skip
-    return {"gt": gt, "r": r, "hostile": hostile}
+    fresh = [Request("fresh", "predict-fresh", "predict", b"", 200, fresh=True)]
+    return {"gt": gt, "r": r, "hostile": hostile, "fresh": fresh}
+
+
+_FRESH = itertools.count(FRESH_SEEDS)
+
+
+def body_of(request: Request) -> bytes:
+    """The bytes to send: the request's body, or a scene of new shapes for a fresh one."""
+    if not request.fresh:
+        return request.body
+    scene = {"objects": scene_objects(4, seed=next(_FRESH), penetrating=False), "push": PUSH}
+    return codec.encode(scene, codec.MSGPACK)
 
 
 @dataclass
@@ -131,7 +152,7 @@ def http_sender(url: str) -> Callable[[], Send]:
             if request.token:
                 headers["authorization"] = f"Bearer {TOKEN}"
             response = client.post(
-                f"{url}/v1/{request.operation}", content=request.body, headers=headers
+                f"{url}/v1/{request.operation}", content=body_of(request), headers=headers
             )
             return response.status_code
 
@@ -145,7 +166,7 @@ def zenoh_sender(session: Any) -> Send:
         replies = list(
             session.get(
                 f"sqpd/v1/{request.operation}",
-                payload=request.body,
+                payload=body_of(request),
                 timeout=120.0,
                 attachment=TOKEN if request.token else None,
             )
@@ -178,7 +199,10 @@ class Watch:
     memory: list[tuple[float, int]] = field(default_factory=list)  # (seconds, bytes)
 
 
-def watch(url: str, pid: int, stop: threading.Event, begun: float, out: Watch) -> None:
+def watch(url: str, pid: int, stop: Any, results: Any) -> None:
+    """Process target (spawn): probe ``/readyz`` and sample the service's memory every
+    :data:`PROBE_EVERY_S` until ``stop`` is set, then put a :class:`Watch` on ``results``."""
+    out, begun = Watch(), time.perf_counter()
     with httpx.Client(timeout=10.0) as client:
         while not stop.is_set():
             asked = time.perf_counter()
@@ -191,10 +215,12 @@ def watch(url: str, pid: int, stop: threading.Event, begun: float, out: Watch) -
                 out.probe_failures[status] += 1
             out.memory.append((time.perf_counter() - begun, rss(pid)))
             stop.wait(PROBE_EVERY_S)
+    results.put(out)
 
 
 def drive(
     mix: dict[str, list[Request]],
+    shares: dict[str, float],
     senders: tuple[Callable[[], Send], Send],
     concurrency: int,
     seconds: float,
@@ -204,7 +230,8 @@ def drive(
     """``concurrency`` threads sending back to back for ``seconds`` (``tally`` None: not
     counted, the warm-up)."""
     make_http, zenoh_send = senders
-    kinds, weights = list(MIX), list(MIX.values())
+    kinds = [kind for kind, share in shares.items() if share > 0]
+    weights = [shares[kind] for kind in kinds]
     stop_at = time.perf_counter() + seconds
 
     def worker(index: int) -> None:
@@ -282,11 +309,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--concurrency", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--data", type=Path, default=DATA, help="dataset of the R-path clouds")
+    parser.add_argument(
+        "--fresh", type=float, default=0.0, help="share of GT predicts with never-seen shapes"
+    )
     parser.add_argument("--quick", action="store_true", help="20 s after a 10 s warm-up")
     args = parser.parse_args(argv)
     seconds, warmup = (20.0, 10.0) if args.quick else (args.seconds, args.warmup)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    if not 0.0 <= args.fresh <= MIX["gt"]:
+        parser.error(f"--fresh must lie in [0, {MIX['gt']}]")
     mix = requests(args.data)
+    shares = {**MIX, "gt": MIX["gt"] - args.fresh, "fresh": args.fresh}
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = Settings(
         port=free_port(),
@@ -305,16 +338,18 @@ def main(argv: list[str] | None = None) -> int:
         assert pid is not None
         session = zenoh_session("peer", [endpoint])
         senders = (http_sender(service.url), zenoh_sender(session))
-        drive(mix, senders, args.concurrency, warmup, args.seed + 1, None)
+        drive(mix, shares, senders, args.concurrency, warmup, args.seed + 1, None)
         warm_rss = rss(pid)
-        tally, probes, stop = Tally(), Watch(), threading.Event()
-        begun = time.perf_counter()
-        watcher = threading.Thread(target=watch, args=(service.url, pid, stop, begun, probes))
+        ctx = mp.get_context("spawn")
+        tally, stop, results = Tally(), ctx.Event(), ctx.Queue()
+        watcher = ctx.Process(target=watch, args=(service.url, pid, stop, results), daemon=True)
         watcher.start()
-        drive(mix, senders, args.concurrency, seconds, args.seed, tally)
-        stop.set()
-        watcher.join()
+        begun = time.perf_counter()
+        drive(mix, shares, senders, args.concurrency, seconds, args.seed, tally)
         measured = time.perf_counter() - begun
+        stop.set()
+        probes: Watch = results.get(timeout=60)
+        watcher.join(10)
         end_rss = rss(pid)
         alive = httpx.get(f"{service.url}/readyz", timeout=5).status_code
     finally:
@@ -328,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; started "
         f"{started}; load average before {load_before[0]:.2f} {load_before[1]:.2f} "
         f"{load_before[2]:.2f}, after {load_after[0]:.2f} {load_after[1]:.2f} "
-        f"{load_after[2]:.2f}; mix {MIX}, HTTP msgpack and Zenoh alternately; seed {args.seed}"
+        f"{load_after[2]:.2f}; mix {shares}, HTTP msgpack and Zenoh alternately; seed {args.seed}"
     )
     print()
     print(report(tally, probes, measured, warm_rss, end_rss))

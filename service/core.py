@@ -510,7 +510,7 @@ class ModelCore:
             results: list[Recognised | RequestError] | None = self._recognize(
                 operation, [requests[i] for i in clouds], bound_volume=True, deadline=mine
             )
-        except ModelNotLoaded as exc:
+        except (ModelNotLoaded, Cancelled) as exc:  # these requests alone: not the GT ones
             results = None
             for i in clouds:
                 errors[i] = exc
@@ -561,12 +561,17 @@ class ModelCore:
         if not ok:
             return out
         start, direction = _push_tensors([requests[i].push for i in ok])
-        step = self.gt.predict(
-            scene, start, direction,
-            torch.tensor([self._table(requests[i]) for i in ok], dtype=DTYPE),
-            torch.tensor([requests[i].repulsion for i in ok]), check_overlap=True,
-            tolerance=self._tolerance([requests[i] for i in ok]), deadline=deadline,
-        )  # fmt: skip
+        try:
+            step = self.gt.predict(
+                scene, start, direction,
+                torch.tensor([self._table(requests[i]) for i in ok], dtype=DTYPE),
+                torch.tensor([requests[i].repulsion for i in ok]), check_overlap=True,
+                tolerance=self._tolerance([requests[i] for i in ok]), deadline=deadline,
+            )  # fmt: skip
+        except Cancelled as exc:  # the requests that went on; the others keep their refusals
+            for i in ok:
+                out[i] = exc
+            return out
         answers, infos = _predicted_objects(step, echo)
         assert step.overlapping_before is not None
         overlapping = step.overlapping_before.tolist()

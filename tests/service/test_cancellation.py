@@ -2,7 +2,8 @@
 and a predict on 16 piled cubes (within the work budget, seconds of voxel work per push) are cut
 at the 2 s request deadline over HTTP, a Zenoh query and the Zenoh stream; they get the 504
 ``timeout`` body naming the deadline, probes answer within a second throughout, and the worker
-is free at once afterwards and gives the same answers as before."""
+is free at once afterwards and gives the same answers as before. A request cut in a batch leaves
+its batch-mates' refusals and answers as they are."""
 
 from __future__ import annotations
 
@@ -16,6 +17,10 @@ import httpx
 import pytest
 
 from sqpd.client import codec
+from sqpd.client.schema import PredictRequest, RolloutRequest, RolloutResponse
+from sqpd.models.deadline import Cancelled, Deadline
+from sqpd.service.core import ModelCore
+from sqpd.service.errors import RequestError
 from sqpd.service.settings import Settings
 from tests.helpers import BUNDLED_WEIGHTS
 from tests.service.helpers import (
@@ -27,7 +32,7 @@ from tests.service.helpers import (
     zenoh_call,
     zenoh_session,
 )
-from tests.service.hostile import PUSH, pile
+from tests.service.hostile import PUSH, cluster_cloud, pile
 
 pytestmark = [
     pytest.mark.timeout(300),
@@ -160,3 +165,23 @@ def test_a_long_request_over_zenoh_query_and_stream_is_cut_at_its_deadline(
         text = _metrics(client, cutting.url)
         assert client.get(f"{cutting.url}/readyz", timeout=1).status_code == 200
     assert metric(text, "sqpd_cancelled_requests_total", 'operation="predict"') >= 1
+
+
+def test_a_cut_request_leaves_its_batch_mates_refusals_and_answers_alone() -> None:
+    core = ModelCore.load(BUNDLED_WEIGHTS)
+    refused = PredictRequest.model_validate(
+        {"point_cloud": {"points": cluster_cloud(24)}, "push": PUSH}
+    )
+    late = PredictRequest.model_validate(SMALL)
+    now = time.perf_counter()
+    results = core.run("predict", [refused, late], Deadline.of([now + 60, now - 1.0]))
+    assert isinstance(results[0], RequestError)
+    assert results[0].details[0].rule == "too_many_segments"
+    assert isinstance(results[1], Cancelled)
+    within = RolloutRequest.model_validate({"objects": SMALL["objects"], "pushes": [PUSH] * 2})
+    cut = RolloutRequest.model_validate({"objects": SMALL["objects"], "pushes": [PUSH] * 3})
+    rollouts = core.run("rollout", [within, cut], Deadline.of([now + 60, now - 1.0]))
+    assert isinstance(rollouts[0], RolloutResponse)
+    assert len(rollouts[0].steps) == 2
+    assert isinstance(rollouts[1], Cancelled)
+    assert "after 0 of 3 pushes" in str(rollouts[1])
