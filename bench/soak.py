@@ -199,11 +199,13 @@ class Watch:
     memory: list[tuple[float, int]] = field(default_factory=list)  # (seconds, bytes)
 
 
-def watch(url: str, pid: int, stop: Any, results: Any) -> None:
-    """Process target (spawn): probe ``/readyz`` and sample the service's memory every
-    :data:`PROBE_EVERY_S` until ``stop`` is set, then put a :class:`Watch` on ``results``."""
+def watch(url: str, pid: int, started: Any, stop: Any, results: Any) -> None:
+    """Process target (spawn): set ``started``, then probe ``/readyz`` and sample the service's
+    memory every :data:`PROBE_EVERY_S` until ``stop`` is set; put a :class:`Watch` on
+    ``results``."""
     out, begun = Watch(), time.perf_counter()
     with httpx.Client(timeout=10.0) as client:
+        started.set()
         while not stop.is_set():
             asked = time.perf_counter()
             try:
@@ -328,7 +330,7 @@ def main(argv: list[str] | None = None) -> int:
         max_delay_ms=2.0,
         max_body_bytes=MAX_BODY_BYTES,
     )
-    started = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
+    started_at = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     load_before = os.getloadavg()
     service = ServiceProcess(settings).start()
     session = None
@@ -341,9 +343,13 @@ def main(argv: list[str] | None = None) -> int:
         drive(mix, shares, senders, args.concurrency, warmup, args.seed + 1, None)
         warm_rss = rss(pid)
         ctx = mp.get_context("spawn")
-        tally, stop, results = Tally(), ctx.Event(), ctx.Queue()
-        watcher = ctx.Process(target=watch, args=(service.url, pid, stop, results), daemon=True)
+        tally, started, stop, results = Tally(), ctx.Event(), ctx.Event(), ctx.Queue()
+        watcher = ctx.Process(
+            target=watch, args=(service.url, pid, started, stop, results), daemon=True
+        )
         watcher.start()
+        if not started.wait(120):
+            raise RuntimeError("the probing process did not start")
         begun = time.perf_counter()
         drive(mix, shares, senders, args.concurrency, seconds, args.seed, tally)
         measured = time.perf_counter() - begun
@@ -361,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores; started "
-        f"{started}; load average before {load_before[0]:.2f} {load_before[1]:.2f} "
+        f"{started_at}; load average before {load_before[0]:.2f} {load_before[1]:.2f} "
         f"{load_before[2]:.2f}, after {load_after[0]:.2f} {load_after[1]:.2f} "
         f"{load_after[2]:.2f}; mix {shares}, HTTP msgpack and Zenoh alternately; seed {args.seed}"
     )
