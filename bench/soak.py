@@ -265,6 +265,14 @@ def _pct(values: list[float], q: float) -> float:
     return ordered[min(len(ordered) - 1, round(q * (len(ordered) - 1)))] if ordered else 0.0
 
 
+def _over_time(memory: list[tuple[float, int]]) -> str:
+    """'0 s 610, 15 s 640, …' MiB: the samples nearest 0, 1/4, 1/2, 3/4 and the end of the run."""
+    if not memory:
+        return "no samples"
+    picks = dict.fromkeys(memory[round(q * (len(memory) - 1))] for q in (0, 0.25, 0.5, 0.75, 1))
+    return ", ".join(f"{t:.0f} s {b / 2**20:.0f}" for t, b in picks) + " MiB"
+
+
 def report(tally: Tally, probes: Watch, seconds: float, warm_rss: int, end_rss: int) -> str:
     total = sum(tally.statuses.values())
     five = sum(n for (_, _, status), n in tally.statuses.items() if status >= 500)
@@ -298,6 +306,7 @@ def report(tally: Tally, probes: Watch, seconds: float, warm_rss: int, end_rss: 
         f"| resident memory after the warm-up | {warm_rss / 2**20:.0f} MiB |",
         f"| resident memory at the end | {end_rss / 2**20:.0f} MiB (peak {peak / 2**20:.0f} MiB) |",
         f"| growth | {growth:+.2f} % |",
+        f"| resident memory over the run | {_over_time(probes.memory)} |",
     ]  # fmt: skip
     met = five == 0 and growth < 5.0
     lines += ["", f"Bar (no 5xx, growth < 5 %): {'met' if met else 'NOT met'}"]
