@@ -21,8 +21,10 @@ Every answer is checked against the status its request must get. Reports the ans
 and status, the 5xx count, the unexpected statuses, latency per kind, ``/readyz`` probe times
 (one probe every 0.5 s from a process of its own, so that the 64 client threads do not delay
 it), and the service's resident memory (``VmRSS`` in ``/proc``) after the
-warm-up (``--warmup`` seconds of the same load, not counted) and at the end, with the growth.
-The issue's bar: no 5xx, growth < 5 % over 10 minutes at concurrency 64. The client threads share
+warm-up (``--warmup`` seconds of the same load, not counted) and at the end, and its growth:
+the median of the samples of the run's last quarter over the median of its first quarter (one
+sample is noisy: a batch of large requests in flight holds tens of MiB for a moment). The
+issue's bar: no 5xx, growth < 5 % over 10 minutes at concurrency 64. The client threads share
 the machine's cores with the service; the load average (``os.getloadavg``) is printed.
 """
 
@@ -31,6 +33,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import itertools
+import math
 import multiprocessing as mp
 import os
 import platform
@@ -273,6 +276,17 @@ def _over_time(memory: list[tuple[float, int]]) -> str:
     return ", ".join(f"{t:.0f} s {b / 2**20:.0f}" for t, b in picks) + " MiB"
 
 
+def _growth(memory: list[tuple[float, int]]) -> float:
+    """Percent growth of resident memory: the median sample of the last quarter of the run
+    over the median of the first quarter (NaN without enough samples)."""
+    if len(memory) < 4:
+        return math.nan
+    quarter = len(memory) // 4
+    first = statistics.median(b for _, b in memory[:quarter])
+    last = statistics.median(b for _, b in memory[-quarter:])
+    return 100.0 * (last - first) / first
+
+
 def report(tally: Tally, probes: Watch, seconds: float, warm_rss: int, end_rss: int) -> str:
     total = sum(tally.statuses.values())
     five = sum(n for (_, _, status), n in tally.statuses.items() if status >= 500)
@@ -290,7 +304,7 @@ def report(tally: Tally, probes: Watch, seconds: float, warm_rss: int, end_rss: 
     for (name, want, got), n in sorted(tally.unexpected.items()):
         lines.append(f"- {name}: wanted {want}, got {got} ({n}×)")
     failures = ", ".join(f"{k} {n}" for k, n in sorted(tally.failures.items())) or "none"
-    growth = 100.0 * (end_rss - warm_rss) / warm_rss
+    growth = _growth(probes.memory)
     peak = max(b for _, b in probes.memory) if probes.memory else end_rss
     probe_fail = ", ".join(f"{s}: {n}" for s, n in sorted(probes.probe_failures.items()))
     lines += [
@@ -305,7 +319,8 @@ def report(tally: Tally, probes: Watch, seconds: float, warm_rss: int, end_rss: 
         if probes.probe_ms else "| /readyz probes | none |",
         f"| resident memory after the warm-up | {warm_rss / 2**20:.0f} MiB |",
         f"| resident memory at the end | {end_rss / 2**20:.0f} MiB (peak {peak / 2**20:.0f} MiB) |",
-        f"| growth | {growth:+.2f} % |",
+        f"| growth (median of the last quarter's samples / the first quarter's) | "
+        f"{growth:+.2f} % |",
         f"| resident memory over the run | {_over_time(probes.memory)} |",
     ]  # fmt: skip
     met = five == 0 and growth < 5.0

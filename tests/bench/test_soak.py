@@ -31,5 +31,5 @@ def test_a_short_soak_answers_every_request_as_it_must(capsys: pytest.CaptureFix
     assert {int(status) for kind, _, status, _ in rows if kind == "hostile"} <= {
         400, 401, 413, 422
     }  # fmt: skip
-    assert re.search(r"^\| growth \| [+-]\d+\.\d\d % \|$", out, re.M)
+    assert re.search(r"^\| growth \(median [^|]*\) \| [+-]\d+\.\d\d % \|$", out, re.M)
     assert "/readyz after the soak: 200" in out
