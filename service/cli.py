@@ -307,6 +307,9 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
              type=int)  # fmt: skip
     _setting(limits, "--request-timeout-s", "request_timeout_s", "request deadline from "
              "arrival, s; past it: 504", "30.0", type=float, metavar="S")  # fmt: skip
+    _setting(limits, "--watchdog-grace-s", "watchdog_grace_s", "/readyz is 503 while one model "
+             "call runs this long past its deadline, s", "2.0", type=float,
+             metavar="S")  # fmt: skip
     _setting(limits, "--max-points", "max_points", "points per cloud", "200000", type=int)
     _setting(limits, "--max-objects", "max_objects", "objects per scene", "16", type=int)
     _setting(limits, "--max-pushes", "max_pushes", "pushes per rollout", "32", type=int)
