@@ -76,7 +76,8 @@ class Settings(BaseSettings):
         default=30.0,
         gt=0,
         description="request deadline, seconds from arrival (HTTP and Zenoh): past it a queued "
-        "request is dropped unrun and the caller gets 504 timeout",
+        "request is dropped unrun, a running one stops between steps, and the caller gets 504 "
+        "timeout",
     )
     watchdog_grace_s: float = Field(
         default=2.0,
