@@ -23,6 +23,7 @@ from sqpd.client.plan_schema import (
 )
 from sqpd.client.plan_schema import PlanTask as WireTask
 from sqpd.client.schema import Push, SceneObject
+from sqpd.models.deadline import Cancelled, Deadline
 from sqpd.models.pipeline import overlapping_before
 from sqpd.models.planning import MoveGoal, PlanBudget, PlannedSequence, Planner, PlanResult
 from sqpd.models.planning import PlanTask as ModelTask
@@ -104,13 +105,13 @@ def _response(
 
 
 def plan_requests(
-    core: ModelCore, requests: Sequence[PlanRequest]
+    core: ModelCore, requests: Sequence[PlanRequest], deadline: Deadline | None = None
 ) -> list[PlanResponse | BaseException]:
     """One plan per request (the engine's ``plan`` handler; a missing model refuses all)."""
     # PlanRequest has the scene fields of PredictRequest (objects or point_cloud, table_z,
     # segmentation): the core builds its scene as for predict.
     try:
-        scene, echo, ok, out, tables = core._pending("plan", cast(Any, requests))
+        scene, echo, ok, out, tables, _ = core._pending("plan", cast(Any, requests), deadline)
     except ModelNotLoaded as exc:
         return [exc] * len(requests)
     planner = Planner(core.gt)
@@ -134,7 +135,12 @@ def plan_requests(
             repulsion=request.repulsion,
         )  # fmt: skip
         table = tables[i]
-        result = planner.plan(one, table.table_z, model_task(request.task), budget)
+        mine = None if deadline is None else deadline.select(torch.tensor([k]))
+        try:
+            result = planner.plan(one, table.table_z, model_task(request.task), budget, mine)
+        except Cancelled as exc:
+            out[i] = exc
+            continue
         answer = _response(result, echo[k], bool(overlapping[k]), versions)
         out[i] = answer.model_copy(
             update={"table_z": table.table_z, "warnings": list(table.warnings)}

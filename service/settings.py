@@ -77,7 +77,15 @@ class Settings(BaseSettings):
         default=30.0,
         gt=0,
         description="request deadline, seconds from arrival (HTTP and Zenoh): past it a queued "
-        "request is dropped unrun and the caller gets 504 timeout",
+        "request is dropped unrun, a running one stops between steps, and the caller gets 504 "
+        "timeout",
+    )
+    watchdog_grace_s: float = Field(
+        default=2.0,
+        ge=0,
+        description="/readyz answers 503 while the model worker is still in one model call this "
+        "many seconds after the deadline of its requests (work stops between steps at the "
+        "deadline; a longer overrun means the worker is stuck)",
     )
 
     # Request limits and defaults

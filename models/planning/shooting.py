@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import Tensor
 
+from sqpd.models.deadline import Deadline, check
 from sqpd.models.pipeline import GTPipeline
 from sqpd.models.planning.candidates import (
     DIRECTIONS,
@@ -156,7 +157,12 @@ class Planner:
         self.pipeline = pipeline
 
     def plan(
-        self, scene: SceneBatch, table_z: float, task: PlanTask, budget: PlanBudget
+        self,
+        scene: SceneBatch,
+        table_z: float,
+        task: PlanTask,
+        budget: PlanBudget,
+        deadline: Deadline | None = None,
     ) -> PlanResult:
         """Plan pushes for one scene.
 
@@ -165,6 +171,7 @@ class Planner:
             table_z: the table top's height, metres.
             task: what the pushes are for (its object slots index ``scene``).
             budget: candidates, horizon, seed, refinement.
+            deadline: checked before every batched prediction (raises ``Cancelled``).
         """
         if scene.num_scenes != 1:
             raise ValueError(f"plan takes one scene, got {scene.num_scenes}")
@@ -184,7 +191,9 @@ class Planner:
                 t = time.perf_counter()
                 choices = _refined_choices(rounds[-1], count, budget, generator)
                 clock.add("sample", t)
-            rolled, ran = self._rollout(scene, choices, table_z, task, budget.repulsion, clock)
+            rolled, ran = self._rollout(
+                scene, choices, table_z, task, budget.repulsion, clock, deadline
+            )
             rounds.append(rolled)
             predictions += ran
         t = time.perf_counter()
@@ -209,6 +218,7 @@ class Planner:
         task: PlanTask,
         repulsion: bool,
         clock: _Clock,
+        deadline: Deadline | None,
     ) -> tuple[_Rollouts, int]:
         """Roll S sequences out from ``scene``, each step one pipeline call for the sequences
         still going; returns them and the number of scene predictions run."""
@@ -245,6 +255,7 @@ class Planner:
             first = torch.full((int(inverse.max()) + 1,), len(active)).scatter_reduce(
                 0, inverse, torch.arange(len(active)), "amin"
             )
+            check(deadline, f"plan step {k + 1} of {h}")
             step = self.pipeline.predict(
                 state.select(first), start[first], unit[first], table_z, use_repulsion=repulsion
             )
