@@ -40,9 +40,10 @@ if __package__ in (None, ""):  # run as a script: make ``bench`` importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.repulsion import OtherLoad, machine, ms, one_scene, quantile, seed_for, table
+from sqpd.models.configs import Distance
 from sqpd.models.measure_kernel import PARALLEL_MIN_SCENES, measure_upright
 from sqpd.models.measurement import MEASUREMENT
-from sqpd.models.penetration import Distance, PenetrationReport, measure_penetration
+from sqpd.models.penetration import PenetrationReport, measure_penetration
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 

@@ -23,8 +23,8 @@ from dataclasses import dataclass, fields, replace
 import torch
 from torch import Tensor
 
+from sqpd.models.configs import Distance
 from sqpd.models.geometry import _COORD_EPS, ColumnGrid, voxel_columns
-from sqpd.models.penetration import Distance
 from sqpd.models.poses import quaternion_to_matrix
 from sqpd.models.scene import SceneBatch
 

@@ -67,8 +67,9 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from sqpd.models.columns import _A, _HALF_E1, _LOG_A, _RATIO, _TWO_E1, _TWO_E2
+from sqpd.models.configs import Distance
 from sqpd.models.geometry import _COORD_EPS
-from sqpd.models.penetration import Distance, PenetrationReport
+from sqpd.models.penetration import PenetrationReport
 from sqpd.models.repulsion_kernel import (
     F64,
     I64,

@@ -8,10 +8,13 @@ and :mod:`sqpd.models.measure_kernel` (compiled, upright objects: the tabletop c
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from sqpd.models.measure_kernel import measure_upright
-from sqpd.models.penetration import Distance, PenetrationReport, measure_penetration
-from sqpd.models.scene import SceneBatch
+from sqpd.models.configs import Distance
+
+if TYPE_CHECKING:
+    from sqpd.models.penetration import PenetrationReport
+    from sqpd.models.scene import SceneBatch
 
 
 @dataclass(frozen=True)
@@ -41,6 +44,10 @@ class PenetrationMeasure:
         """The per-object report of ``scene``: compiled
         (:func:`~sqpd.models.measure_kernel.measure_upright`) where every object is upright,
         else :func:`~sqpd.models.penetration.measure_penetration` (torch; the same figures)."""
+        # Imported here so that this module, which the service settings hold, needs no torch.
+        from sqpd.models.measure_kernel import measure_upright
+        from sqpd.models.penetration import measure_penetration
+
         report = measure_upright(scene, self.voxel_size, self.distance)
         if report is None:
             report = measure_penetration(scene, self.voxel_size, self.distance)

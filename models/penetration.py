@@ -14,11 +14,11 @@ of the same potential and its planar gradient is :mod:`sqpd.models.columns`.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 from torch import Tensor
 
+from sqpd.models.configs import Distance
 from sqpd.models.geometry import (
     VoxelGrid,
     log_implicit_function,
@@ -28,10 +28,6 @@ from sqpd.models.geometry import (
 )
 from sqpd.models.poses import quaternion_to_matrix
 from sqpd.models.scene import SceneBatch
-
-Distance = Literal["radial", "normalized"]
-"""How δ_p measures depth: the thesis's radial distance (eq. 2.1.3) or
-:func:`~sqpd.models.geometry.normalized_distance` (its first-order Euclidean correction)."""
 
 
 @dataclass(frozen=True)

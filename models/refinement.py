@@ -34,16 +34,10 @@ import torch
 from torch import Tensor
 
 from sqpd.models.columns import _expand, _shape_table, voxel_depth_gradient, voxel_depths
+from sqpd.models.configs import SURFACE_SPACING, Distance
 from sqpd.models.geometry import log_implicit_function
-from sqpd.models.penetration import Distance
 from sqpd.models.poses import clip_norm, quaternion_to_matrix, yaw_matrix
 from sqpd.models.scene import SceneBatch
-
-#: Default distance between surface samples, metres: the deepest point of a box-like contact
-#: is a corner, an edge or a face, all sampled exactly; between samples on a curved face the
-#: depth is missed by at most ~spacing² / (8 · radius), a few µm for 2 cm radii.
-SURFACE_SPACING = 0.002
-
 
 #: Samples per side of a patch: samples are culled patch by patch before one by one.
 PATCH = 8

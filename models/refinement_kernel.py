@@ -54,10 +54,9 @@ from numba.typed import List
 from torch import Tensor
 
 from sqpd.models.columns import _A, _HALF_E1, _LOG_A, _RATIO, _TWO_E1, _TWO_E2
+from sqpd.models.configs import SURFACE_SPACING, Distance
 from sqpd.models.geometry import _COORD_EPS
-from sqpd.models.penetration import Distance
 from sqpd.models.refinement import (
-    SURFACE_SPACING,
     Separation,
     _object_samples,
 )

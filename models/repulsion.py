@@ -34,6 +34,7 @@ from sqpd.models.columns import (
     voxel_depth_gradient,
     voxel_depths,
 )
+from sqpd.models.configs import RepulsionConfig, Stopping
 from sqpd.models.deadline import Deadline, check, flag_of
 from sqpd.models.penetration import FlatObjects, PairEntries, entry_depths, inside_entries
 from sqpd.models.poses import yaw_matrix
@@ -41,9 +42,7 @@ from sqpd.models.refinement import separate
 from sqpd.models.refinement_kernel import separate_upright
 from sqpd.models.repulsion_kernel import repulse_upright
 from sqpd.models.repulsion_loop import (
-    RepulsionConfig,
     RepulsionResult,
-    Stopping,
     _displaced,
     _LoopState,
     _result,

@@ -68,12 +68,13 @@ from sqpd.models.columns import (
     _TWO_E2,
     ColumnObjects,
 )
+from sqpd.models.configs import Distance
 from sqpd.models.geometry import _COORD_EPS, ColumnGrid
-from sqpd.models.penetration import Distance
 from sqpd.models.scene import SceneBatch
 
 if TYPE_CHECKING:
-    from sqpd.models.repulsion_loop import RepulsionConfig, RepulsionResult
+    from sqpd.models.configs import RepulsionConfig
+    from sqpd.models.repulsion_loop import RepulsionResult
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]

@@ -8,86 +8,15 @@ frame, quaternions (x, y, z, w).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 from torch import Tensor
 
 from sqpd.models.columns import ColumnObjects
-from sqpd.models.penetration import Distance, FlatObjects
+from sqpd.models.configs import RepulsionConfig
+from sqpd.models.penetration import FlatObjects
 from sqpd.models.poses import clip_norm, quaternion_to_matrix, yaw_quaternion_product
-from sqpd.models.refinement import SURFACE_SPACING
 from sqpd.models.scene import SceneBatch
-
-Stopping = Literal["surface", "voxel"]
-"""When a scene counts as separated: on the surface samples (default) or on the voxel centres
-(the thesis)."""
-
-
-@dataclass(frozen=True)
-class RepulsionConfig:
-    """Settings of the repulsion module; the defaults are the measured choices (bench/RESULTS.md).
-
-    Attributes:
-        voxel_size: voxel edge d of the object-centric voxels, metres.
-        step_weight: ε, the gradient step weight, in 1/m² for translation (V is in m⁴, its
-            gradient in m³, a step in m).
-        balance: initial β in (−1, 1); (1 + β) scales translation steps, (1 − β) yaw steps.
-        tolerance: the deepest penetration left when a scene counts as separated, metres:
-            measured on the surface samples (``stopping="surface"``) or on the voxel centres
-            (``stopping="voxel"``, δ_p,eps of the thesis, 0.5 cm there).
-        max_iterations: cap on gradient steps per scene.
-        max_translation_step: largest translation of one object in one step, metres, or None.
-            Contacts with large areas have large gradients; the cap keeps a fixed ε from
-            throwing such objects far past the point where they separate.
-        max_rotation_step: largest yaw change of one object in one step, radians, or None.
-        distance: the depth measure of δ_p: ``"radial"`` is the thesis's eq. 2.1.3;
-            ``"normalized"`` corrects it by the angle between ray and surface normal, which
-            makes it close to the Euclidean depth (see ``geometry.normalized_distance``).
-        stopping: ``"surface"``: the voxel loop, then the separation on the surfaces to
-            ``tolerance``; ``"voxel"``: the thesis's rule, the voxel loop to ``tolerance``.
-        coarse_tolerance: with ``stopping="surface"``, the deepest voxel penetration at which
-            the voxel loop hands over to the surface stage, metres.
-        surface_spacing: distance between surface samples, metres.
-        refine_iterations: cap on the surface stage's steps per scene.
-    """
-
-    voxel_size: float = 0.005
-    step_weight: float = 200.0
-    balance: float = 1e-10
-    tolerance: float = 0.001
-    max_iterations: int = 50
-    max_translation_step: float | None = 0.005
-    max_rotation_step: float | None = 0.2
-    distance: Distance = "normalized"
-    stopping: Stopping = "surface"
-    coarse_tolerance: float = 0.005
-    surface_spacing: float = SURFACE_SPACING
-    refine_iterations: int = 30
-
-    def __post_init__(self) -> None:
-        if not self.voxel_size > 0:
-            raise ValueError(f"voxel_size must be positive, got {self.voxel_size}")
-        if not self.step_weight > 0:
-            raise ValueError(f"step_weight must be positive, got {self.step_weight}")
-        if not -1.0 < self.balance < 1.0:
-            raise ValueError(f"balance must lie in (-1, 1), got {self.balance}")
-        for name in ("tolerance", "coarse_tolerance"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
-        if not self.surface_spacing > 0:
-            raise ValueError(f"surface_spacing must be positive, got {self.surface_spacing}")
-        for name in ("max_iterations", "refine_iterations"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.stopping not in ("surface", "voxel"):
-            raise ValueError(f"stopping must be 'surface' or 'voxel', got {self.stopping!r}")
-        if self.distance not in ("radial", "normalized"):
-            raise ValueError(f"distance must be 'radial' or 'normalized', got {self.distance!r}")
-        for name in ("max_translation_step", "max_rotation_step"):
-            value = getattr(self, name)
-            if value is not None and not value > 0:
-                raise ValueError(f"{name} must be positive or None, got {value}")
 
 
 @dataclass(frozen=True)

@@ -31,8 +31,8 @@ from sqpd.client.schema import (
     WORKSPACE_MAX,
     SegmenterName,
 )
+from sqpd.models.configs import RepulsionConfig
 from sqpd.models.measurement import PenetrationMeasure
-from sqpd.models.repulsion import RepulsionConfig
 
 
 class Settings(BaseSettings):

@@ -11,10 +11,10 @@ import torch
 from numpy.typing import NDArray
 
 from sqpd.models import measure_kernel
+from sqpd.models.configs import Distance
 from sqpd.models.geometry import voxel_columns, voxelize_batch
 from sqpd.models.measure_kernel import measure_counts, measure_upright
 from sqpd.models.penetration import (
-    Distance,
     FlatObjects,
     PairEntries,
     PenetrationReport,

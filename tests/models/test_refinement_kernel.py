@@ -10,7 +10,7 @@ import torch
 
 from sqpd.models import refinement_kernel
 from sqpd.models.columns import _shape_table, voxel_depth_gradient, voxel_depths
-from sqpd.models.penetration import Distance
+from sqpd.models.configs import Distance
 from sqpd.models.refinement import Separation
 
 # The torch reference. Once refinement.separate tries separate_upright first, this must name its

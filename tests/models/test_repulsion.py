@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from sqpd.models.columns import potential_and_planar_gradient
-from sqpd.models.penetration import Distance, measure_penetration, penetration_potential
+from sqpd.models.configs import Distance
+from sqpd.models.penetration import measure_penetration, penetration_potential
 from sqpd.models.poses import quaternion_to_matrix, yaw_from_quaternion, yaw_quaternion_product
 from sqpd.models.refinement import surface_depth
 from sqpd.models.repulsion import Repulsion, RepulsionConfig, repulse

@@ -18,7 +18,7 @@ from sqpd.models.columns import (
     voxel_depth_gradient,
     voxel_depths,
 )
-from sqpd.models.penetration import Distance
+from sqpd.models.configs import Distance
 from sqpd.models.poses import quaternion_to_matrix
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.repulsion_kernel import evaluate_upright, repulse_upright
