@@ -492,7 +492,7 @@ def print_surface_sections(sizes: Sizes) -> None:
     print(latency)
     print(
         f"\n1 thread; {sizes.scenes} scenes per row, each timed {sizes.repeats}× (median kept), "
-        f"after a warm-up (a shape's samples are made in torch the first time it is seen). "
+        f"after a warm-up (a shape's samples are made, compiled, the first time it is seen). "
         f"'steps': Gauss–Newton steps per scene. 'max |Δxy|': largest difference of the offsets "
         f"(float32 scenes: the torch path rounds every step to float32, the kernel runs in "
         f"float64).\n"
@@ -503,7 +503,7 @@ def print_surface_sections(sizes: Sizes) -> None:
         f"numba's OpenMP workers spin for seconds after a parallel call, and slow what runs "
         f"next (torch above all) when the cores are shared. The first call on the batch's "
         f"{4 * sizes.batch} new shapes took {first:.1f} s ({1e3 * first / (4 * sizes.batch):.1f} "
-        f"ms per shape: sampling the shapes in torch, refinement._object_samples)."
+        f"ms per shape: sampling the shapes, sampling_kernel.object_samples)."
     )
     print("\n## (e) The whole repulsion (default config), both stages compiled\n")
     print(full)

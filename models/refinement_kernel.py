@@ -3,8 +3,9 @@
 The torch separation spends ~10 ms per Gauss–Newton step of one scene dispatching small tensor
 operations. For scenes whose objects are all upright (z-axis ±e_z, the test of
 :mod:`~sqpd.models.repulsion_kernel`) this module runs the same algorithm as float64 scalar
-loops compiled by numba: the same samples (:func:`~sqpd.models.refinement.surface_samples`),
-the same samples inside other objects, depths δ and gradients ∂δ/∂q
+loops compiled by numba: the same samples (:func:`~sqpd.models.refinement.surface_samples`,
+made by :mod:`~sqpd.models.sampling_kernel`), the same samples inside other objects, depths δ
+and gradients ∂δ/∂q
 (:func:`~sqpd.models.columns.voxel_depths`, :func:`~sqpd.models.columns.voxel_depth_gradient`),
 normal equations and capped steps, so the result is the torch path's up to float rounding
 (~1e-15 m in float64).
@@ -56,11 +57,7 @@ from torch import Tensor
 from sqpd.models.columns import _A, _HALF_E1, _LOG_A, _RATIO, _TWO_E1, _TWO_E2
 from sqpd.models.geometry import _COORD_EPS
 from sqpd.models.penetration import Distance
-from sqpd.models.refinement import (
-    SURFACE_SPACING,
-    Separation,
-    _object_samples,
-)
+from sqpd.models.refinement import SURFACE_SPACING, Separation
 from sqpd.models.repulsion_kernel import (
     F64,
     I64,
@@ -72,6 +69,7 @@ from sqpd.models.repulsion_kernel import (
     _pose,
     _sign,
 )
+from sqpd.models.sampling_kernel import object_samples
 from sqpd.models.scene import SceneBatch
 
 #: From this many scenes on (and with more than one numba thread) a batch runs in parallel over
@@ -572,13 +570,10 @@ def _separate_parallel(
 class _Library:
     """The samples of the shapes seen so far, kept for the kernel as numba lists of arrays.
 
-    A shape's points, patches' centres and radii are those of
-    :func:`~sqpd.models.refinement.surface_samples` (its cache ``refinement._object_samples``,
-    shared without a copy), with a box around each patch's samples for a second cull. Putting a
-    batch's samples together per call instead (``surface_samples`` of the batch) costs ~1 ms per
-    4 objects in torch and copies ~0.4 MB per object. Up to :attr:`LIMIT` shapes are kept between
-    calls (at 2 mm about as many as ``refinement._object_samples`` keeps, ~0.4 MB each); past
-    that the library starts afresh. A new shape costs ~2–6 ms, mostly its sampling in torch.
+    A shape's samples are those of :func:`~sqpd.models.refinement.surface_samples` (the torch
+    reference), made by :func:`~sqpd.models.sampling_kernel.object_samples` (~0.1 ms per shape
+    at 2 mm) with a box around each patch's samples for a second cull. Up to :attr:`LIMIT`
+    shapes are kept between calls (~0.4 MB each at 2 mm); past that the library starts afresh.
     """
 
     LIMIT = 4096
@@ -603,29 +598,25 @@ class _Library:
             new = sum(key not in self.index for key in set(keys))
             if self._lists is None or len(self.index) + new > self.LIMIT:
                 self._reset()
-            shape_of = np.array([self._shape(key) for key in keys], dtype=np.int64)
+            shape_of = np.array(
+                [self._shape(key, sizes[m], exponents[m]) for m, key in enumerate(keys)],
+                dtype=np.int64,
+            )
             # The lists of this moment: a later reset makes new ones, these stay as they are.
             assert self._lists is not None
             return _Samples(*self._lists, shape_of)
 
-    def _shape(self, key: tuple[float, ...]) -> int:
-        """The index of the shape (a1, a2, a3, e1, e2, spacing), added if new."""
+    def _shape(self, key: tuple[float, ...], size: F64, exponents: F64) -> int:
+        """The index of the shape ``key`` = (a1, a2, a3, e1, e2, spacing) of (3,) ``size`` and
+        (2,) ``exponents``, added if new."""
         found = self.index.get(key)
         if found is not None:
             return found
-        size, exponents, spacing = key[:3], key[3:5], key[5]
-        points, counts, centre, radius = _object_samples(size, exponents, spacing)
-        bounds = torch.nn.functional.pad(torch.cumsum(counts, 0), (1, 0)).numpy()
-        grid = np.ascontiguousarray(points.numpy())
-        low = np.minimum.reduceat(grid, bounds[:-1], axis=0)
-        high = np.maximum.reduceat(grid, bounds[:-1], axis=0)
-        patches = np.concatenate(
-            (centre.numpy(), radius.numpy()[:, None], (low + high) / 2, (high - low) / 2), axis=-1
-        )
+        points, bounds, patches = object_samples(size, exponents, key[5])
         assert self._lists is not None
-        self._lists[0].append(grid)
+        self._lists[0].append(points)
         self._lists[1].append(patches)
-        self._lists[2].append(np.ascontiguousarray(bounds))
+        self._lists[2].append(bounds)
         self.index[key] = len(self.index)
         return self.index[key]
 
