@@ -17,16 +17,16 @@ Run: ``python bench/repulsion_kernel.py [--quick]``. Prints Markdown tables:
     for 2, 4 and 8 objects, p50 and p90, and throughput (scenes/s) of the 1024 scenes of (b) at 1
     and 2 threads (torch on their first 64, a batch it can hold);
 (e) the whole repulsion, :func:`~sqpd.models.repulsion.repulse` with the default config (voxel
-    stage to 5 mm, surface stage to 1 mm; both compiled for these upright scenes), where its time
-    goes, and the targets of (c); beside it repulse with the torch surface stage
-    (:func:`torch_surface_stage`).
+    stage to 5 mm, surface stage to 1 mm; both compiled, in one call for these upright scenes,
+    :func:`sqpd.models.upright_kernel.repulse_upright_surface`), where its time goes, and the
+    targets of (c); beside it repulse with the torch surface stage (:func:`torch_surface_stage`).
 
 Scenes are those of ``bench/repulsion.py``: :func:`sqpd.models.scene_builder.random_scenes` with
 fixed seeds, exactly n objects (penetration 2–20 mm as placed), float32, and the voxel loop
 alone (``RepulsionConfig(stopping="voxel", tolerance=0.005)``, 5 mm voxels): the kernel replaces
 that loop, not the surface stage :func:`~sqpd.models.repulsion.repulse` runs after it by default.
 Both paths are warmed up first (the kernel's first call loads or compiles its numba code; that
-time is printed; so is the surface stage's first call on new shapes, which samples them in torch).
+time is printed; so is the surface stage's first call on new shapes, which samples them).
 Times are wall-clock (``time.perf_counter``). About 100 s on 2 cores (``--quick``: 30 s;
 ``--surface-only`` skips (a)–(c)).
 """
@@ -276,8 +276,12 @@ def no_kernel(scene: SceneBatch, tolerance: torch.Tensor, **settings: Any) -> Se
 
 @contextlib.contextmanager
 def torch_surface_stage() -> Iterator[None]:
-    """Inside: repulse's surface stage is torch's (``refinement.separate``)."""
-    with mock.patch.object(repulsion, "separate_upright", no_kernel):
+    """Inside: repulse's surface stage is torch's (``refinement.separate``), after the compiled
+    voxel stage (the fused call of both stages refused)."""
+    with (
+        mock.patch.object(repulsion, "separate_upright", no_kernel),
+        mock.patch.object(repulsion, "repulse_upright_surface", no_kernel),
+    ):
         yield
 
 
@@ -420,9 +424,9 @@ def full_section(sizes: Sizes) -> tuple[str, str, float, float, dict[int, float]
             [name, ms(quantile(values, 0.5)), ms(quantile(values, 0.9))]
             for name, values in (
                 ("all (the first row of the table above)", ours),
-                ("voxel stage: repulsion_kernel.repulse_upright", voxel),
-                ("surface stage: refinement_kernel.separate_upright", surface),
-                ("the rest: repulse's torch glue (per scene: all − the two)", glue),
+                ("voxel stage alone: repulsion_kernel.repulse_upright", voxel),
+                ("surface stage alone: refinement_kernel.separate_upright", surface),
+                ("all − the two stages called alone (< 0: the fused call saves)", glue),
             )
         ],
     )

@@ -263,7 +263,7 @@ class _Samples(NamedTuple):
     shape_of: I64
 
 
-class _Settings(NamedTuple):
+class _SurfaceSettings(NamedTuple):
     """The separation's settings: the depth measure, each scene's tolerance (B,) (metres), the
     damping weights 1/(1 ± β), the translation and yaw caps (≤ 0 for none) and the step cap."""
 
@@ -488,7 +488,7 @@ def _capped(x: float, y: float, cap: float) -> tuple[float, float]:
 
 
 @_jit()
-def _step(m: int, objects: _Objects, settings: _Settings, loop: _Loop, hessian: F64) -> None:
+def _step(m: int, objects: _Objects, settings: _SurfaceSettings, loop: _Loop, hessian: F64) -> None:
     """Object m's damped Gauss–Newton step (see the module docstring), when tr H_m > 0.
 
     The 3 × 3 system is solved by Cholesky (S H S is a Gram matrix, the damping makes it
@@ -524,7 +524,12 @@ def _step(m: int, objects: _Objects, settings: _Settings, loop: _Loop, hessian: 
 
 @_jit()
 def _separate_scene(
-    b: int, objects: _Objects, samples: _Samples, settings: _Settings, loop: _Loop, hessian: F64
+    b: int,
+    objects: _Objects,
+    samples: _Samples,
+    settings: _SurfaceSettings,
+    loop: _Loop,
+    hessian: F64,
 ) -> None:
     """Scene b's loop (``refinement.separate``'s, for one scene); ``loop.converged``: separated."""
     slots = objects.object_of[b]
@@ -551,7 +556,7 @@ def _separate_scene(
 
 @_jit()
 def _separate_serial(
-    objects: _Objects, samples: _Samples, settings: _Settings, loop: _Loop, hessian: F64
+    objects: _Objects, samples: _Samples, settings: _SurfaceSettings, loop: _Loop, hessian: F64
 ) -> None:
     """:func:`_separate_scene` of every scene, one after the other."""
     for b in range(objects.object_of.shape[0]):
@@ -560,7 +565,7 @@ def _separate_serial(
 
 @_jit(parallel=True)
 def _separate_parallel(
-    objects: _Objects, samples: _Samples, settings: _Settings, loop: _Loop, hessian: F64
+    objects: _Objects, samples: _Samples, settings: _SurfaceSettings, loop: _Loop, hessian: F64
 ) -> None:
     """:func:`_separate_scene` of every scene, in parallel: scenes touch disjoint rows."""
     for b in numba.prange(objects.object_of.shape[0]):
@@ -624,6 +629,27 @@ class _Library:
 _LIBRARY = _Library()
 
 
+def surface_settings(
+    tolerance: Tensor,
+    *,
+    distance: Distance,
+    iterations: int,
+    balance: float,
+    max_translation_step: float | None,
+    max_rotation_step: float | None,
+) -> _SurfaceSettings:
+    """The separation's settings (arguments as for :func:`separate_upright`)."""
+    return _SurfaceSettings(
+        normalized=distance == "normalized",
+        tolerance=np.ascontiguousarray(tolerance.detach().to(torch.float64).numpy()),
+        weight_xy=1 / (1 + balance),
+        weight_yaw=1 / (1 - balance),
+        cap_xy=float(max_translation_step or -1.0),
+        cap_yaw=float(max_rotation_step or -1.0),
+        iterations=int(iterations),
+    )
+
+
 def separate_upright(
     scene: SceneBatch,
     tolerance: Tensor,
@@ -660,14 +686,13 @@ def separate_upright(
     if packed is None:
         return None
     objects = packed.objects
-    settings = _Settings(
-        normalized=distance == "normalized",
-        tolerance=np.ascontiguousarray(tolerance.detach().to(torch.float64).numpy()),
-        weight_xy=1 / (1 + balance),
-        weight_yaw=1 / (1 - balance),
-        cap_xy=float(max_translation_step or -1.0),
-        cap_yaw=float(max_rotation_step or -1.0),
-        iterations=int(iterations),
+    settings = surface_settings(
+        tolerance,
+        distance=distance,
+        iterations=iterations,
+        balance=balance,
+        max_translation_step=max_translation_step,
+        max_rotation_step=max_rotation_step,
     )
     samples = _LIBRARY.samples(objects.sizes, objects.exponents, float(spacing))
     m = packed.scene.shape[0]

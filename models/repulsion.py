@@ -48,6 +48,7 @@ from sqpd.models.repulsion_loop import (
     _result,
 )
 from sqpd.models.scene import SceneBatch
+from sqpd.models.upright_kernel import repulse_upright_surface
 
 
 def repulse(
@@ -68,8 +69,9 @@ def repulse(
             ``balance`` (and in the input poses). Costs second derivatives; for training. Runs
             the voxel loop only (to ``coarse_tolerance`` when ``stopping="surface"``).
             Otherwise ∇V comes in closed form from voxels culled column by column, with the
-            same result up to float rounding: compiled (:mod:`sqpd.models.repulsion_kernel`)
-            when every object is upright, else in torch (:mod:`sqpd.models.columns`).
+            same result up to float rounding: compiled when every object is upright (both
+            stages in one call, :mod:`sqpd.models.upright_kernel`), else in torch
+            (:mod:`sqpd.models.columns`, :mod:`sqpd.models.refinement`).
         tolerance: (B,) each scene's tolerance, metres, instead of ``config.tolerance``.
 
     Returns:
@@ -91,7 +93,11 @@ def repulse(
     if differentiable:
         return _repulse_autograd(scene, cfg, beta, coarse)
     with torch.no_grad():
-        # The compiled loop where every object is upright (the tabletop case), else torch's.
+        # Compiled where every object is upright (the tabletop case), else torch's.
+        if cfg.stopping == "surface":
+            both = repulse_upright_surface(scene, cfg, float(beta), coarse, wanted)
+            if both is not None:
+                return both
         voxel_stage = repulse_upright(scene, cfg, float(beta), coarse)
         if voxel_stage is None:
             voxel_stage = _repulse_analytic(scene, cfg, beta.detach(), coarse)

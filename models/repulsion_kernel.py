@@ -632,6 +632,23 @@ def _column_objects(packed: _Packed, voxel_size: float) -> ColumnObjects:
     )
 
 
+def voxel_settings(config: RepulsionConfig, beta: float, tolerance: Tensor) -> _Settings:
+    """The voxel loop's settings from ``config``, β (clamped to [−0.999, 0.999] as
+    :func:`~sqpd.models.repulsion.repulse` clamps it) and each scene's (B,) tolerance, metres."""
+    beta = min(max(float(beta), -0.999), 0.999)
+    return _Settings(
+        voxel_size=float(config.voxel_size),
+        normalized=config.distance == "normalized",
+        tolerance=np.ascontiguousarray(tolerance.detach().to(torch.float64).numpy()),
+        volume=float(config.voxel_size) ** 3,
+        rate_xy=(1 + beta) * config.step_weight,
+        rate_yaw=(1 - beta) * config.step_weight,
+        cap_xy=float(config.max_translation_step or -1.0),
+        cap_yaw=float(config.max_rotation_step or -1.0),
+        max_iterations=int(config.max_iterations),
+    )
+
+
 def repulse_upright(
     scene: SceneBatch, config: RepulsionConfig, beta: float, tolerance: Tensor
 ) -> RepulsionResult | None:
@@ -659,18 +676,7 @@ def repulse_upright(
     packed = _pack(scene, config.voxel_size)
     if packed is None:
         return None
-    beta = min(max(float(beta), -0.999), 0.999)
-    settings = _Settings(
-        voxel_size=float(config.voxel_size),
-        normalized=config.distance == "normalized",
-        tolerance=np.ascontiguousarray(tolerance.detach().to(torch.float64).numpy()),
-        volume=float(config.voxel_size) ** 3,
-        rate_xy=(1 + beta) * config.step_weight,
-        rate_yaw=(1 - beta) * config.step_weight,
-        cap_xy=float(config.max_translation_step or -1.0),
-        cap_yaw=float(config.max_rotation_step or -1.0),
-        max_iterations=int(config.max_iterations),
-    )
+    settings = voxel_settings(config, beta, tolerance)
     b = scene.num_scenes
     loop = _new_loop(packed.scene.shape[0], b)
     if b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1:

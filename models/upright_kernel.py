@@ -1,0 +1,152 @@
+"""Both stages of :func:`~sqpd.models.repulsion.repulse` (``stopping="surface"``) in one
+compiled call, for scenes whose objects are all upright.
+
+The batch is packed once (:func:`~sqpd.models.repulsion_kernel._pack`), then every scene runs
+the voxel loop (:mod:`~sqpd.models.repulsion_kernel`) to the coarse tolerance and the surface
+separation (:mod:`~sqpd.models.refinement_kernel`) to its tolerance, in one compiled function:
+the surface stage goes on from the voxel loop's offsets in float64, where the two separate
+calls rounded the poses to the scene's dtype and packed them again in between. The result is
+the torch path's (``repulsion._repulse_analytic``, then ``refinement.separate``) up to float
+rounding (tests, float64). Metres, radians, world frame.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numba
+import numpy as np
+import torch
+from torch import Tensor
+
+import sqpd.models.repulsion_loop as _repulsion
+from sqpd.models import refinement_kernel as surface
+from sqpd.models import repulsion_kernel as voxel
+from sqpd.models.repulsion_kernel import F64, _jit, _Loop, _Objects
+from sqpd.models.scene import SceneBatch
+
+if TYPE_CHECKING:
+    from sqpd.models.repulsion_loop import RepulsionConfig, RepulsionResult
+
+#: From this many scenes on (and with more than one numba thread) a batch runs in parallel over
+#: scenes (the surface stage's threshold: a scene costs ~0.2–1 ms).
+PARALLEL_MIN_SCENES = surface.PARALLEL_MIN_SCENES
+
+
+@_jit()
+def _both_stages(
+    b: int,
+    objects: _Objects,
+    samples: surface._Samples,
+    coarse: voxel._Settings,
+    fine: surface._SurfaceSettings,
+    voxel_loop: _Loop,
+    surface_loop: _Loop,
+    hessian: F64,
+) -> None:
+    """Scene b: the voxel loop, then the surface separation from where it left the objects
+    (both loops share the poses and offsets; each keeps its own per-scene records)."""
+    voxel._repulse_scene(b, objects, coarse, voxel_loop)
+    surface._separate_scene(b, objects, samples, fine, surface_loop, hessian)
+
+
+@_jit()
+def _serial(
+    objects: _Objects,
+    samples: surface._Samples,
+    coarse: voxel._Settings,
+    fine: surface._SurfaceSettings,
+    voxel_loop: _Loop,
+    surface_loop: _Loop,
+    hessian: F64,
+) -> None:
+    for b in range(objects.object_of.shape[0]):
+        _both_stages(b, objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
+
+
+@_jit(parallel=True)
+def _parallel(
+    objects: _Objects,
+    samples: surface._Samples,
+    coarse: voxel._Settings,
+    fine: surface._SurfaceSettings,
+    voxel_loop: _Loop,
+    surface_loop: _Loop,
+    hessian: F64,
+) -> None:
+    for b in numba.prange(objects.object_of.shape[0]):
+        _both_stages(b, objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
+
+
+def repulse_upright_surface(
+    scene: SceneBatch,
+    config: RepulsionConfig,
+    beta: float,
+    coarse_tolerance: Tensor,
+    tolerance: Tensor,
+) -> RepulsionResult | None:
+    """:func:`~sqpd.models.repulsion.repulse` with ``stopping="surface"``, without a graph,
+    compiled, for upright scenes.
+
+    Args:
+        scene: B scenes of up to N objects, world frame (metres; quaternions x, y, z, w), of
+            any float dtype: the loops run in float64, their offsets are applied to the input
+            poses in the scene's dtype.
+        config: the repulsion settings. beta: β (clamped to [−0.999, 0.999]).
+        coarse_tolerance: (B,) where each scene's voxel loop hands over, metres.
+        tolerance: (B,) the deepest surface penetration each scene accepts, metres.
+
+    Returns:
+        The result of both stages (iterations: both stages' steps; converged, max_depth: the
+        surface stage's; initial_max_depth: the voxel loop's), or None when an object is tilted
+        (its z-axis is not ±e_z): the caller then takes the torch path.
+    """
+    b = scene.num_scenes
+    for name, values in (("coarse_tolerance", coarse_tolerance), ("tolerance", tolerance)):
+        if tuple(values.shape) != (b,):
+            raise ValueError(f"{name} must have shape ({b},), got {tuple(values.shape)}")
+    if not bool(scene.mask.any()):
+        return voxel._nothing_to_do(scene)
+    packed = voxel._pack(scene, config.voxel_size)
+    if packed is None:
+        return None
+    beta = min(max(float(beta), -0.999), 0.999)
+    coarse = voxel.voxel_settings(config, beta, coarse_tolerance)
+    fine = surface.surface_settings(
+        tolerance,
+        distance=config.distance,
+        iterations=config.refine_iterations,
+        balance=beta,
+        max_translation_step=config.max_translation_step,
+        max_rotation_step=config.max_rotation_step,
+    )
+    objects = packed.objects
+    samples = surface._LIBRARY.samples(objects.sizes, objects.exponents, config.surface_spacing)
+    m = packed.scene.shape[0]
+    voxel_loop = voxel._new_loop(m, b)
+    surface_loop = voxel_loop._replace(
+        iterations=np.zeros(b, dtype=np.int64),
+        converged=np.zeros(b, dtype=np.bool_),
+        depth=np.zeros(b),
+        initial_depth=np.zeros(b),
+    )
+    hessian = np.empty((m, 3, 3))
+    run = _parallel if b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1 else _serial
+    run(objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
+
+    def out(values: F64) -> Tensor:
+        return torch.from_numpy(values).to(scene.dtype)
+
+    offsets = np.concatenate((voxel_loop.xy, voxel_loop.yaw[:, None]), axis=1)
+    displacement = scene.positions.new_zeros((*scene.mask.shape, 3))
+    displacement[torch.from_numpy(packed.scene), torch.from_numpy(packed.slot)] = out(offsets)
+    positions, quaternions = _repulsion._displaced(scene, displacement)
+    return _repulsion.RepulsionResult(
+        positions=positions,
+        quaternions=quaternions,
+        displacement=displacement,
+        iterations=torch.from_numpy(voxel_loop.iterations + surface_loop.iterations),
+        converged=torch.from_numpy(surface_loop.converged),
+        max_depth=out(surface_loop.depth),
+        initial_max_depth=out(voxel_loop.initial_depth),
+    )
