@@ -37,22 +37,22 @@ a pair visits the columns of i centred in the bounding rectangle of j's inflated
 
 The depth. Every voxel inside has a depth, but only the deepest per object is reported, so the
 kernel keeps, per inside run, an upper bound of its voxels' depths and evaluates a run's voxels
-(:func:`voxel_depth`, the arithmetic of ``entry_depths``) only while the bound exceeds what both
-objects of the pair already have — runs in descending order of their bound. The bounds are
-rigorous: the normalised depth is capped by its box term ``min_k (a_k − |q_k|)`` (exactly, the
-cap is a ``min`` in the same arithmetic); the radial depth ``‖q‖/F − ‖q‖`` by the ray's exit
-from j's box (``‖q‖ min_k a_k/|q_k| − ‖q‖``) and by its bounding sphere (``‖a‖ − ‖q‖``),
-inflated by 1e-9 relative, far above the ~1e-13 relative rounding of the surface radius. A
-voxel skipped is one whose depth cannot raise either maximum, so ``max_depth`` is the maximum
-over every voxel inside.
+(:func:`~sqpd.models.depth_kernel.inside_depth`, the arithmetic of ``entry_depths``) only while
+the bound exceeds what both objects of the pair already have — runs in descending order of their
+bound. The bounds are rigorous: the normalised depth is capped by its box term ``min_k (a_k −
+|q_k|)`` (exactly, the cap is a ``min`` in the same arithmetic); the radial depth ``‖q‖/F −
+‖q‖`` by the ray's exit from j's box (``‖q‖ min_k a_k/|q_k| − ‖q‖``) and by its bounding sphere
+(``‖a‖ − ‖q‖``), inflated by 1e-9 relative, far above the ~1e-13 relative rounding of the
+surface radius. A voxel skipped is one whose depth cannot raise either maximum, so ``max_depth``
+is the maximum over every voxel inside.
 
 The packing (``repulsion_kernel._pack``), the column layout, the culls and the per-voxel
 arithmetic are those of :mod:`sqpd.models.repulsion_kernel`: :func:`lay_out` is its
 ``_lay_out`` computed on one quadrant of the symmetric grid (bit for bit the same layers, a
 quarter of the work), :func:`~sqpd.models.repulsion_kernel.footprint_columns` is the column
-range both kernels share, and :func:`column_base`, :func:`column_terms`, :func:`voxel_log_f`
-and :func:`voxel_depth` are its inner loop (``_pair``) factored into functions, operation by
-operation.
+range both kernels share, and the per-column and per-voxel arithmetic is that of
+:mod:`sqpd.models.depth_kernel` (``column_base``, ``planar_terms``, ``voxel_log_f``,
+``inside_depth``), the one implementation all three kernels use.
 """
 
 from __future__ import annotations
@@ -66,18 +66,22 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
-from sqpd.models.columns import _A, _HALF_E1, _LOG_A, _RATIO, _TWO_E1, _TWO_E2
-from sqpd.models.geometry import _COORD_EPS
-from sqpd.models.penetration import Distance, PenetrationReport
-from sqpd.models.repulsion_kernel import (
+from sqpd.models.columns import _A, _HALF_E1, _LOG_A, _RATIO, _TWO_E2
+from sqpd.models.depth_kernel import (
     F64,
     I64,
+    PlanarTerms,
     _jit,
     _logaddexp,
-    _Objects,
-    _pack,
-    footprint_columns,
+    column_base,
+    inside_depth,
+    planar_logs,
+    planar_terms,
+    voxel_log_f,
 )
+from sqpd.models.geometry import _COORD_EPS
+from sqpd.models.penetration import Distance, PenetrationReport
+from sqpd.models.repulsion_kernel import _Objects, _pack, footprint_columns
 from sqpd.models.scene import SceneBatch
 
 #: From this many scenes on (and with more than one numba thread) a batch runs in parallel over
@@ -89,9 +93,10 @@ PARALLEL_MIN_SCENES = 16
 _BOUND_SLACK = 1e-9
 _BOUND_FLOOR = 1e-15
 
-# Columns of the float record of an inside run (see _measure_object).
-_BASE_Z, _AXIS, _TERM_XY, _SOFT_X, _SOFT_Y, _CX, _CY, _SQUARE_XY, _BOX_XY, _BOUND = range(10)
-_FLOATS = 10
+# Columns of the float record of an inside run (see _measure_object): its column's base and
+# axis, its depth bound, then the column's PlanarTerms.
+_BASE_Z, _AXIS, _BOUND, _PLANAR = range(4)
+_FLOATS = _PLANAR + len(PlanarTerms._fields)
 # … and of its integer record: the partner j, the run's first and last k, the column's n.
 _J, _LO, _HI, _LAYERS = range(4)
 
@@ -146,102 +151,6 @@ def lay_out(m: int, objects: _Objects, d: float) -> int:
                 layers[high + iy] = layers[high + mirror] = 1
                 total += 1
     return 8 * total
-
-
-@_jit()
-def column_base(
-    ri: F64, rj: F64, ti: F64, tj: F64, x: float, y: float
-) -> tuple[float, float, float]:
-    """The base ``T_j⁻¹ T_i (x, y, 0)`` (metres, j's frame) of i's column at (x, y) (metres,
-    i's frame), with the arithmetic of ``penetration._column_segments``; ri, rj (3, 3) and
-    ti, tj (3,) are the poses of i and j."""
-    w0 = ri[0, 0] * x + ri[0, 1] * y + ti[0] - tj[0]
-    w1 = ri[1, 0] * x + ri[1, 1] * y + ti[1] - tj[1]
-    w2 = ri[2, 0] * x + ri[2, 1] * y + ti[2] - tj[2]
-    qx = rj[0, 0] * w0 + rj[1, 0] * w1 + rj[2, 0] * w2
-    qy = rj[0, 1] * w0 + rj[1, 1] * w1 + rj[2, 1] * w2
-    base_z = rj[0, 2] * w0 + rj[1, 2] * w1 + rj[2, 2] * w2
-    return qx, qy, base_z
-
-
-@_jit()
-def column_terms(
-    qx: float, qy: float, shape: F64
-) -> tuple[float, float, float, float, float, float, float, float, float]:
-    """The terms of ``log f`` and of δ_p that depend on q_x, q_y only (metres, j's frame).
-
-    Args:
-        qx, qy: the column's position in j's frame, metres.
-        shape: (10,) j's shape constants (``columns._shape_table``).
-
-    Returns:
-        c_x, c_y (``max(|q|, ε)``), s_x, s_y (``(2/e2) log(c/a)``), T_xy (``(e2/e1)
-        logsumexp(s_x, s_y)``, as torch computes it), the softmax weights of s_x, s_y,
-        c_x² + c_y² and ``min(a1 − |q_x|, a2 − |q_y|)``.
-    """
-    two_e2, ratio = shape[_TWO_E2], shape[_RATIO]
-    cx, cy = max(abs(qx), _COORD_EPS), max(abs(qy), _COORD_EPS)
-    sx = two_e2 * (math.log(cx) - shape[_LOG_A])
-    sy = two_e2 * (math.log(cy) - shape[_LOG_A + 1])
-    top = max(sx, sy)
-    # exp(s − top) of the larger term is exp(0) = 1 exactly: skip that call.
-    ex = 1.0 if sx >= sy else math.exp(sx - top)
-    ey = 1.0 if sy >= sx else math.exp(sy - top)
-    term_xy = ratio * (math.log(ex + ey) + top)
-    soft_x, soft_y = ex / (ex + ey), ey / (ex + ey)
-    square_xy = cx * cx + cy * cy
-    box_xy = min(shape[_A] - abs(qx), shape[_A + 1] - abs(qy))
-    return cx, cy, sx, sy, term_xy, soft_x, soft_y, square_xy, box_xy
-
-
-@_jit()
-def voxel_log_f(qz: float, term_xy: float, shape: F64) -> tuple[float, float, float]:
-    """``c_z = max(|q_z|, ε)``, ``(2/e1) log(c_z/a3)`` and ``log f`` of a voxel at height q_z
-    (metres, j's frame) of a column with ``T_xy`` (:func:`column_terms`); j's shape (10,)."""
-    cz = max(abs(qz), _COORD_EPS)
-    term_z = shape[_TWO_E1] * (math.log(cz) - shape[_LOG_A + 2])
-    return cz, term_z, _logaddexp(term_xy, term_z)
-
-
-@_jit()
-def voxel_depth(
-    qz: float,
-    cz: float,
-    term_z: float,
-    log_f: float,
-    term_xy: float,
-    soft_x: float,
-    soft_y: float,
-    cx: float,
-    cy: float,
-    square_xy: float,
-    box_xy: float,
-    shape: F64,
-    normalized: bool,
-) -> tuple[float, float, float, float, float, float, float, float, float, float]:
-    """δ_p of a voxel inside j (``log f < 0``) and the intermediates of its gradient.
-
-    The arithmetic of ``columns.voxel_depths`` (that of ``geometry.normalized_distance`` and
-    ``radial_distance``). Arguments: the voxel's q_z, c_z, term and ``log f``
-    (:func:`voxel_log_f`), its column's terms (:func:`column_terms`), j's shape (10,) and the
-    depth measure.
-
-    Returns:
-        δ_p (metres), then ‖c‖, the surface radius ‖c‖/F, δ_s = ‖c‖ − ‖c‖/F, the logaddexp
-        weight w, ĝ = ∇_c log F (3 values), the box depth ``max(min_k (a_k − |q_k|), 0)`` and
-        cos φ.
-    """
-    half_e1 = shape[_HALF_E1]
-    square = square_xy + cz * cz
-    norm = math.sqrt(square)
-    surface = math.exp(0.5 * math.log(square) - half_e1 * log_f)
-    radial = norm - surface
-    weight = 1.0 / (1.0 + math.exp(-(term_xy - term_z)))
-    g0, g1, g2 = weight * soft_x / cx, weight * soft_y / cy, (1.0 - weight) / cz
-    box = max(min(box_xy, shape[_A + 2] - abs(qz)), 0.0)
-    cosine = 1.0 / (norm * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2))
-    depth = min(max(-(radial * cosine), 0.0), box) if normalized else max(-radial, 0.0)
-    return depth, norm, surface, radial, weight, g0, g1, g2, box, cosine
 
 
 @_jit()
@@ -389,34 +298,31 @@ def _measure_object(
                 qx, qy, base_z = column_base(ri, rj, ti, origin[j], x, y)
                 if not (abs(qx) < shape[_A] and abs(qy) < shape[_A + 1]):
                     continue  # outside j's box: log(c/a) ≥ 0, so log f ≥ 0
-                cx, cy, _, _, term_xy, soft_x, soft_y, square_xy, box_xy = column_terms(
-                    qx, qy, shape
-                )
-                if not term_xy < 0:
+                xy = planar_terms(qx, qy, planar_logs(qx, qy, shape), shape)
+                if not xy.term_xy < 0:
                     continue  # outside j's footprint: log f ≥ T_xy ≥ 0
                 # R_jᵀ R_i e_z = (0, 0, r_j[2, 2] r_i[2, 2]) for upright objects.
                 axis = rj[0, 2] * ri[0, 2] + rj[1, 2] * ri[1, 2] + rj[2, 2] * ri[2, 2]
-                lo, hi = inside_run(n, d, base_z, axis, term_xy, shape)
+                lo, hi = inside_run(n, d, base_z, axis, xy.term_xy, shape)
                 if hi < lo:
                     continue
                 run_lo[found], run_hi[found] = lo, hi
                 found += 1
                 if normalized:
-                    bound = max(box_xy, 0.0)
+                    bound = max(xy.box_xy, 0.0)
                 else:
                     z_lo = base_z + ((lo - n + 0.5) * d) * axis
                     z_hi = base_z + ((hi - n + 0.5) * d) * axis
                     z_far = max(abs(z_lo), abs(z_hi), _COORD_EPS)
-                    far = math.sqrt(square_xy + z_far * z_far)
-                    near = math.sqrt(square_xy)
-                    exit_ = min(shape[_A] / cx, shape[_A + 1] / cy)
+                    far = math.sqrt(xy.square_xy + z_far * z_far)
+                    near = math.sqrt(xy.square_xy)
+                    exit_ = min(shape[_A] / xy.cx, shape[_A + 1] / xy.cy)
                     reach = min(far * exit_ - far, objects.radius[j] - near)
                     bound = reach * (1 + _BOUND_SLACK) + _BOUND_FLOOR
                 f = floats[runs]
-                f[_BASE_Z], f[_AXIS] = base_z, axis
-                f[_TERM_XY], f[_SOFT_X], f[_SOFT_Y] = term_xy, soft_x, soft_y
-                f[_CX], f[_CY], f[_SQUARE_XY], f[_BOX_XY] = cx, cy, square_xy, box_xy
-                f[_BOUND] = bound
+                f[_BASE_Z], f[_AXIS], f[_BOUND] = base_z, axis, bound
+                for t in range(len(xy)):
+                    f[_PLANAR + t] = xy[t]
                 ints[runs, _J], ints[runs, _LO], ints[runs, _HI] = j, lo, hi
                 ints[runs, _LAYERS] = n
                 runs += 1
@@ -436,25 +342,25 @@ def _measure_object(
             continue
         shape = shape_of[j]
         n = ints[r, _LAYERS]
-        base_z, axis, term_xy = f[_BASE_Z], f[_AXIS], f[_TERM_XY]
-        cx, cy, box_xy = f[_CX], f[_CY], f[_BOX_XY]
-        square_xy = f[_SQUARE_XY]
+        base_z, axis = f[_BASE_Z], f[_AXIS]
+        p = _PLANAR
+        xy = PlanarTerms(
+            f[p], f[p + 1], f[p + 2], f[p + 3], f[p + 4], f[p + 5], f[p + 6], f[p + 7],
+            f[p + 8], f[p + 9], f[p + 10], f[p + 11], f[p + 12],
+        )  # fmt: skip
         for k in range(ints[r, _LO], ints[r, _HI] + 1):
             qz = base_z + ((k - n + 0.5) * d) * axis
             if normalized:
-                if not min(box_xy, shape[_A + 2] - abs(qz)) > floor:
+                if not min(xy.box_xy, shape[_A + 2] - abs(qz)) > floor:
                     continue
-                cz, term_z, log_f = voxel_log_f(qz, term_xy, shape)
+                cz, term_z, log_f = voxel_log_f(qz, xy.term_xy, shape)
             else:
                 cz = max(abs(qz), _COORD_EPS)
-                norm = math.sqrt(square_xy + cz * cz)
-                if not _radial_bound(norm, cx, cy, cz, shape, objects.radius[j]) > floor:
+                norm = math.sqrt(xy.square_xy + cz * cz)
+                if not _radial_bound(norm, xy.cx, xy.cy, cz, shape, objects.radius[j]) > floor:
                     continue
-                cz, term_z, log_f = voxel_log_f(qz, term_xy, shape)
-            depth = voxel_depth(
-                qz, cz, term_z, log_f, term_xy, f[_SOFT_X], f[_SOFT_Y], cx, cy, square_xy,
-                box_xy, shape, normalized,
-            )[0]  # fmt: skip
+                cz, term_z, log_f = voxel_log_f(qz, xy.term_xy, shape)
+            depth = inside_depth(xy, qz, cz, term_z, log_f, shape, normalized).depth
             if depth > deepest[i]:
                 deepest[i] = depth
             if depth > deepest[j]:

@@ -32,10 +32,8 @@ The patch's bounding box, and for objects j with e2 ≥ 1 (round footprints) the
 only samples that lie outside j by far more than rounding, so the samples inside, and the
 result, are those of the torch path.
 
-The per-point depth (:func:`planar_logs`, :func:`planar_terms`, :func:`point_depth`) is the
-voxel kernel's arithmetic (``repulsion_kernel._pair``) operation by operation, split into the
-terms that depend on (q_x, q_y) only and the rest, so that a column of voxels and a single sample
-can share one implementation.
+The per-point depth is :func:`~sqpd.models.depth_kernel.point_depth`, the one implementation
+the voxel kernel and the measurement use too.
 
 Shapes: B scenes of N slots, M packed objects, Q_k patches and T_k samples of shape k. Metres,
 radians, world frame.
@@ -54,21 +52,11 @@ import torch
 from numba.typed import List
 from torch import Tensor
 
-from sqpd.models.columns import _A, _HALF_E1, _LOG_A, _RATIO, _TWO_E1, _TWO_E2
-from sqpd.models.geometry import _COORD_EPS
+from sqpd.models.columns import _A
+from sqpd.models.depth_kernel import F64, I64, _jit, planar_logs, planar_terms, point_depth
 from sqpd.models.penetration import Distance
 from sqpd.models.refinement import SURFACE_SPACING, Separation
-from sqpd.models.repulsion_kernel import (
-    F64,
-    I64,
-    _jit,
-    _Loop,
-    _new_loop,
-    _Objects,
-    _pack,
-    _pose,
-    _sign,
-)
+from sqpd.models.repulsion_kernel import _Loop, _new_loop, _Objects, _pack, _pose
 from sqpd.models.sampling_kernel import object_samples
 from sqpd.models.scene import SceneBatch
 
@@ -89,161 +77,6 @@ _ELLIPSE = 1 + 1e-9
 #: Metres by which a patch's box is widened in its cull: far above the rounding of its corners
 #: in j's frame (~1e-17 m), far below the sample spacing.
 _PATCH_SLACK = 1e-9
-
-
-class PlanarTerms(NamedTuple):
-    """The terms of δ_p at q = (q_x, q_y, ·) that do not depend on q_z (:func:`planar_terms`).
-
-    Attributes:
-        qx, qy: the point's x and y in the penetrated object's frame, metres.
-        cx, cy: max(|q_x|, ε), max(|q_y|, ε). sx, sy: (2/e2) log(c_x,y / a_1,2).
-        term_xy: (e2/e1) log(e^sx + e^sy), as torch's logsumexp computes it.
-        soft_x, soft_y: the softmax of (sx, sy). square_xy: c_x² + c_y².
-        box_xy: min(a1 − |q_x|, a2 − |q_y|), metres. t0, t1: d|q_x,y|/dq where the clamp
-            passes it (sign, else 0).
-    """
-
-    qx: float
-    qy: float
-    cx: float
-    cy: float
-    sx: float
-    sy: float
-    term_xy: float
-    soft_x: float
-    soft_y: float
-    square_xy: float
-    box_xy: float
-    t0: float
-    t1: float
-
-
-@_jit()
-def planar_logs(qx: float, qy: float, shape: F64) -> tuple[float, float, float, float]:
-    """c_x = max(|q_x|, ε), c_y and s_x = (2/e2) log(c_x / a1), s_y at (q_x, q_y) for an object
-    of (10,) shape constants (``columns._shape_table``)."""
-    two_e2 = shape[_TWO_E2]
-    cx, cy = max(abs(qx), _COORD_EPS), max(abs(qy), _COORD_EPS)
-    sx = two_e2 * (math.log(cx) - shape[_LOG_A])
-    sy = two_e2 * (math.log(cy) - shape[_LOG_A + 1])
-    return cx, cy, sx, sy
-
-
-@_jit()
-def planar_terms(
-    qx: float, qy: float, logs: tuple[float, float, float, float], shape: F64
-) -> PlanarTerms:
-    """The q_z-free terms of δ_p at (q_x, q_y), with ``logs`` = :func:`planar_logs` there, for
-    an object of (10,) shape constants: those of ``columns.voxel_depths``, in its order."""
-    cx, cy, sx, sy = logs
-    # top = max(sx, sy) and e^(s − top), with exp(0) = 1 exactly not called for.
-    if sx >= sy:
-        top, ex, ey = sx, 1.0, math.exp(sy - sx)
-    else:
-        top, ex, ey = sy, math.exp(sx - sy), 1.0
-    term_xy = shape[_RATIO] * (math.log(ex + ey) + top)
-    soft_x, soft_y = ex / (ex + ey), ey / (ex + ey)
-    square_xy = cx * cx + cy * cy
-    box_xy = min(shape[_A] - abs(qx), shape[_A + 1] - abs(qy))
-    t0 = _sign(qx) if cx > _COORD_EPS else 0.0  # d|q|/dq where the clamp passes it
-    t1 = _sign(qy) if cy > _COORD_EPS else 0.0
-    return PlanarTerms(
-        qx, qy, cx, cy, sx, sy, term_xy, soft_x, soft_y, square_xy, box_xy, t0, t1
-    )  # fmt: skip
-
-
-@_jit()
-def point_depth(
-    xy: PlanarTerms, qz: float, shape: F64, normalized: bool
-) -> tuple[float, float, float, float]:
-    """δ_p at q = (xy.qx, xy.qy, qz) (metres, the object's frame) and ∂δ_p/∂q.
-
-    The arithmetic of ``columns.voxel_depths`` and ``columns.voxel_depth_gradient`` for one
-    point inside an object of (10,) shape constants: returns (δ_p, ∂δ_p/∂q_x, ∂/∂q_y, ∂/∂q_z),
-    all 0 where δ_p is 0 (outside, ``log f ≥ 0``, or on the surface).
-    """
-    two_e1, half_e1 = shape[_TWO_E1], shape[_HALF_E1]
-    cx, cy = xy.cx, xy.cy
-    cz = max(abs(qz), _COORD_EPS)
-    term_z = two_e1 * (math.log(cz) - shape[_LOG_A + 2])
-    # _logaddexp (both terms are finite), keeping e^−|Δ| for the sigmoid w = 1/(1 + e^−Δ).
-    difference = xy.term_xy - term_z
-    small = math.exp(-abs(difference))
-    log_f = max(xy.term_xy, term_z) + math.log1p(small)
-    if not log_f < 0:
-        return 0.0, 0.0, 0.0, 0.0  # outside: δ_p = 0, no gradient
-    square = xy.square_xy + cz * cz
-    norm = math.sqrt(square)
-    surface = math.exp(0.5 * math.log(square) - half_e1 * log_f)
-    radial = norm - surface
-    weight = 1.0 / (1.0 + (small if difference >= 0 else math.exp(-difference)))
-    # ĝ = ∇_c log F, c = max(|q|, ε).
-    soft_x, soft_y = xy.soft_x, xy.soft_y
-    g0, g1, g2 = weight * soft_x / cx, weight * soft_y / cy, (1.0 - weight) / cz
-    a2 = shape[_A + 2]
-    box = max(min(xy.box_xy, a2 - abs(qz)), 0.0)
-    cosine = 1.0 / (norm * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2))
-    depth = min(max(-(radial * cosine), 0.0), box) if normalized else max(-radial, 0.0)
-    if not depth > 0:
-        return 0.0, 0.0, 0.0, 0.0
-
-    t0, t1 = xy.t0, xy.t1
-    t2 = _sign(qz) if cz > _COORD_EPS else 0.0
-    # ∂δ_s/∂c = c/N (1 − 1/F) + (N/F) ĝ; surface = N/F.
-    ratio_s = 1 - surface / norm
-    dr0 = cx / norm * ratio_s + surface * g0
-    dr1 = cy / norm * ratio_s + surface * g1
-    dr2 = cz / norm * ratio_s + surface * g2
-    if not normalized:
-        return depth, -t0 * dr0, -t1 * dr1, -t2 * dr2
-    # ∂(δ_s cos φ)/∂c, cos φ = 1/(N ‖ĝ‖); h = ∂(‖ĝ‖²/2)/∂ log c.
-    gg0, gg1, gg2 = g0 * g0, g1 * g1, g2 * g2
-    k1 = two_e1 * ((1 - weight) * (gg0 + gg1) - weight * gg2)
-    k2 = shape[_TWO_E2] * (gg0 * soft_y - gg1 * soft_x)
-    h0, h1, h2 = k1 * soft_x + k2 - gg0, k1 * soft_y + -k2 - gg1, -k1 - gg2
-    gsum, nn = gg0 + gg1 + gg2, norm * norm
-    gx = -t0 * (cosine * (dr0 - radial * (cx / nn + h0 / (gsum * cx))))
-    gy = -t1 * (cosine * (dr1 - radial * (cy / nn + h1 / (gsum * cy))))
-    gz = -t2 * (cosine * (dr2 - radial * (cz / nn + h2 / (gsum * cz))))
-    estimate = radial * cosine
-    if estimate <= -box:
-        # The box cap is the depth: −sign(q_k) on its minimal axes, ties split as autograd
-        # splits them (evenly; half to the estimate on a tie).
-        share = 0.5 if estimate == -box else 0.0
-        l0, l1, l2 = shape[_A] - abs(xy.qx), shape[_A + 1] - abs(xy.qy), a2 - abs(qz)
-        low = min(l0, l1, l2)
-        e0 = 1.0 if l0 == low else 0.0
-        e1 = 1.0 if l1 == low else 0.0
-        e2 = 1.0 if l2 == low else 0.0
-        ties = e0 + e1 + e2
-        gx = share * gx + (1 - share) * (-_sign(xy.qx) * e0 / ties)
-        gy = share * gy + (1 - share) * (-_sign(xy.qy) * e1 / ties)
-        gz = share * gz + (1 - share) * (-_sign(qz) * e2 / ties)
-    return depth, gx, gy, gz
-
-
-@_jit()
-def _point_depths(points: F64, shape: F64, normalized: bool, out: F64) -> None:
-    """:func:`point_depth` of (E, 3) points in objects of (E, 10) shape constants, into (E, 4)
-    rows (δ_p, ∂δ_p/∂q): a test hook."""
-    for e in range(points.shape[0]):
-        q, constants = points[e], shape[e]
-        xy = planar_terms(q[0], q[1], planar_logs(q[0], q[1], constants), constants)
-        out[e, 0], out[e, 1], out[e, 2], out[e, 3] = point_depth(xy, q[2], constants, normalized)
-
-
-def point_depths(points: Tensor, shape: Tensor, distance: Distance = "normalized") -> Tensor:
-    """(E, 4) δ_p and ∂δ_p/∂q of (E, 3) points (metres, each in its object's frame) in objects
-    of (E, 10) shape constants (``columns._shape_table``), by :func:`point_depth`: what
-    ``columns.voxel_depths`` and ``columns.voxel_depth_gradient`` give (a test hook)."""
-    out = np.empty((points.shape[0], 4))
-    _point_depths(
-        np.ascontiguousarray(points.detach().to(torch.float64).numpy()),
-        np.ascontiguousarray(shape.detach().to(torch.float64).numpy()),
-        distance == "normalized",
-        out,
-    )
-    return torch.from_numpy(out)
 
 
 class _Samples(NamedTuple):

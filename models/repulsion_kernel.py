@@ -40,19 +40,19 @@ The arithmetic mirrors the torch code it replaces (``columns.upright_candidates`
 ``candidate_points``, ``voxel_depths``, ``voxel_depth_gradient``, ``planar_gradient``,
 ``geometry._column_layout``, ``repulsion._LoopState``) operation by operation, so the two differ
 only where libm and torch round a transcendental differently. The per-column terms of δ_p that
-depend on q_x, q_y alone are computed once per column, not per voxel.
+depend on q_x, q_y alone are computed once per column, not per voxel; the per-voxel depth is
+:func:`~sqpd.models.depth_kernel.point_depth`, shared with the measurement and the surface
+stage.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from typing import TYPE_CHECKING, Any, NamedTuple, TypeVar, cast
+from typing import TYPE_CHECKING, NamedTuple
 
 import numba
 import numpy as np
 import torch
-from numpy.typing import NDArray
 from torch import Tensor
 
 # A module import, not `from … import`: repulsion.py may import this module while it is itself
@@ -68,30 +68,27 @@ from sqpd.models.columns import (
     _TWO_E2,
     ColumnObjects,
 )
-from sqpd.models.geometry import _COORD_EPS, ColumnGrid
+from sqpd.models.depth_kernel import (
+    F64,
+    I64,
+    Flags,
+    _jit,
+    _logaddexp,
+    column_base,
+    planar_logs,
+    planar_terms,
+    point_depth,
+)
+from sqpd.models.geometry import ColumnGrid
 from sqpd.models.penetration import Distance
 from sqpd.models.scene import SceneBatch
 
 if TYPE_CHECKING:
     from sqpd.models.repulsion_loop import RepulsionConfig, RepulsionResult
 
-F64 = NDArray[np.float64]
-I64 = NDArray[np.int64]
-Flags = NDArray[np.bool_]
-
 #: From this many scenes on (and with more than one numba thread) a batch runs in parallel over
 #: scenes; smaller ones take the serial variant, which has no thread launch to pay.
 PARALLEL_MIN_SCENES = 16
-
-_F = TypeVar("_F", bound=Callable[..., Any])
-
-
-def _jit(parallel: bool = False) -> Callable[[_F], _F]:
-    """``numba.njit(cache=True, nogil=True)``, typed so that mypy keeps the decorated function's
-    signature. ``nogil``: a kernel releases the GIL while it runs, so that the service's event
-    loop (probes, other requests' parsing) goes on while the model worker computes."""
-    # A numba Dispatcher is called like the function it compiles.
-    return cast(Callable[[_F], _F], numba.njit(cache=True, parallel=parallel, nogil=True))
 
 
 class _Objects(NamedTuple):
@@ -151,19 +148,6 @@ class _Loop(NamedTuple):
     converged: Flags
     depth: F64
     initial_depth: F64
-
-
-@_jit()
-def _logaddexp(a: float, b: float) -> float:
-    """log(eᵃ + eᵇ), as torch.logaddexp computes it."""
-    if math.isinf(a) and a == b:
-        return a
-    return max(a, b) + math.log1p(math.exp(-abs(a - b)))
-
-
-@_jit()
-def _sign(x: float) -> float:
-    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
 
 
 @_jit()
@@ -307,9 +291,7 @@ def _pair(
     deepest = 0.0
     ri, rj = frame[i], frame[j]
     shape = objects.shape[j]
-    a0, a1, a2 = shape[_A], shape[_A + 1], shape[_A + 2]
-    two_e1, two_e2 = shape[_TWO_E1], shape[_TWO_E2]
-    ratio, half_e1 = shape[_RATIO], shape[_HALF_E1]
+    a2, ratio, half_e1 = shape[_A + 2], shape[_RATIO], shape[_HALF_E1]
     reach = objects.reach[j]
 
     # The columns of i in the bounding rectangle, in i's frame, of j's inflated footprint.
@@ -324,17 +306,10 @@ def _pair(
             if n == 0:
                 continue  # the column misses i (the torch path gets an empty cut)
             x, y = (ix - off_x) * d, (iy - off_y) * d
-            # The column's base T_j⁻¹ T_i (x, y, 0), as penetration._column_segments has it.
-            w0 = ri[0, 0] * x + ri[0, 1] * y + origin[i, 0] - origin[j, 0]
-            w1 = ri[1, 0] * x + ri[1, 1] * y + origin[i, 1] - origin[j, 1]
-            w2 = ri[2, 0] * x + ri[2, 1] * y + origin[i, 2] - origin[j, 2]
-            qx = rj[0, 0] * w0 + rj[1, 0] * w1 + rj[2, 0] * w2
-            qy = rj[0, 1] * w0 + rj[1, 1] * w1 + rj[2, 1] * w2
-            base_z = rj[0, 2] * w0 + rj[1, 2] * w1 + rj[2, 2] * w2
+            # The column's base T_j⁻¹ T_i (x, y, 0), as penetration._column_segments has it …
+            qx, qy, base_z = column_base(ri, rj, origin[i], origin[j], x, y)
             # … each cut to |z| < a3 (1 + slack − g^(e2/e1))^(e1/2) at its (x, y) in j's frame.
-            cx, cy = max(abs(qx), _COORD_EPS), max(abs(qy), _COORD_EPS)
-            sx = two_e2 * (math.log(cx) - shape[_LOG_A])
-            sy = two_e2 * (math.log(cy) - shape[_LOG_A + 1])
+            cx, cy, sx, sy = planar_logs(qx, qy, shape)
             radial_xy = math.exp(ratio * _logaddexp(sx, sy))
             height = a2 * max(1 + _CULL_SLACK - radial_xy, 0.0) ** half_e1
             nf = float(n)
@@ -344,69 +319,14 @@ def _pair(
                 continue
             start = kf - nf + 0.5
 
-            # The terms of δ_p that depend on q_x, q_y only.
-            top = max(sx, sy)
-            ex, ey = math.exp(sx - top), math.exp(sy - top)
-            term_xy = ratio * (math.log(ex + ey) + top)
-            soft_x, soft_y = ex / (ex + ey), ey / (ex + ey)
-            square_xy = cx * cx + cy * cy
-            box_xy = min(a0 - abs(qx), a1 - abs(qy))
-            t0 = _sign(qx) if cx > _COORD_EPS else 0.0  # d|q|/dq where the clamp passes it
-            t1 = _sign(qy) if cy > _COORD_EPS else 0.0
-
+            # The terms of δ_p that depend on q_x, q_y only, then each voxel's δ_p and ∂δ_p/∂q.
+            xy = planar_terms(qx, qy, (cx, cy, sx, sy), shape)
             for r in range(int(kl - kf) + 1):
                 qz = base_z + (start + r) * d
-                cz = max(abs(qz), _COORD_EPS)
-                term_z = two_e1 * (math.log(cz) - shape[_LOG_A + 2])
-                log_f = _logaddexp(term_xy, term_z)
-                if not log_f < 0:
-                    continue  # outside j: δ_p = 0, no gradient
-                square = square_xy + cz * cz
-                norm = math.sqrt(square)
-                surface = math.exp(0.5 * math.log(square) - half_e1 * log_f)
-                radial = norm - surface
-                weight = 1.0 / (1.0 + math.exp(-(term_xy - term_z)))
-                # ĝ = ∇_c log F, c = max(|q|, ε).
-                g0, g1, g2 = weight * soft_x / cx, weight * soft_y / cy, (1.0 - weight) / cz
-                box = max(min(box_xy, a2 - abs(qz)), 0.0)
-                cosine = 1.0 / (norm * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2))
-                depth = min(max(-(radial * cosine), 0.0), box) if normalized else max(-radial, 0.0)
+                depth, gx, gy, gz = point_depth(xy, qz, shape, normalized)
                 if not depth > 0:
-                    continue
+                    continue  # outside j (or on its surface): δ_p = 0, no gradient
                 deepest = max(deepest, depth)
-
-                t2 = _sign(qz) if cz > _COORD_EPS else 0.0
-                # ∂δ_s/∂c = c/N (1 − 1/F) + (N/F) ĝ; surface = N/F.
-                ratio_s = 1 - surface / norm
-                dr0 = cx / norm * ratio_s + surface * g0
-                dr1 = cy / norm * ratio_s + surface * g1
-                dr2 = cz / norm * ratio_s + surface * g2
-                if normalized:
-                    # ∂(δ_s cos φ)/∂c, cos φ = 1/(N ‖ĝ‖); h = ∂(‖ĝ‖²/2)/∂ log c.
-                    gg0, gg1, gg2 = g0 * g0, g1 * g1, g2 * g2
-                    k1 = two_e1 * ((1 - weight) * (gg0 + gg1) - weight * gg2)
-                    k2 = two_e2 * (gg0 * soft_y - gg1 * soft_x)
-                    h0, h1, h2 = k1 * soft_x + k2 - gg0, k1 * soft_y + -k2 - gg1, -k1 - gg2
-                    gsum, nn = gg0 + gg1 + gg2, norm * norm
-                    gx = -t0 * (cosine * (dr0 - radial * (cx / nn + h0 / (gsum * cx))))
-                    gy = -t1 * (cosine * (dr1 - radial * (cy / nn + h1 / (gsum * cy))))
-                    gz = -t2 * (cosine * (dr2 - radial * (cz / nn + h2 / (gsum * cz))))
-                    estimate = radial * cosine
-                    if estimate <= -box:
-                        # The box cap is the depth: −sign(q_k) on its minimal axes, ties split
-                        # as autograd splits them (evenly; half to the estimate on a tie).
-                        share = 0.5 if estimate == -box else 0.0
-                        l0, l1, l2 = a0 - abs(qx), a1 - abs(qy), a2 - abs(qz)
-                        low = min(l0, l1, l2)
-                        e0 = 1.0 if l0 == low else 0.0
-                        e1 = 1.0 if l1 == low else 0.0
-                        e2 = 1.0 if l2 == low else 0.0
-                        ties = e0 + e1 + e2
-                        gx = share * gx + (1 - share) * (-_sign(qx) * e0 / ties)
-                        gy = share * gy + (1 - share) * (-_sign(qy) * e1 / ties)
-                        gz = share * gz + (1 - share) * (-_sign(qz) * e2 / ties)
-                else:
-                    gx, gy, gz = -t0 * dr0, -t1 * dr1, -t2 * dr2
                 sums[0] += gx
                 sums[1] += gy
                 sums[2] += gz

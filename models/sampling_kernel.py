@@ -25,9 +25,9 @@ import math
 
 import numpy as np
 
+from sqpd.models.depth_kernel import F64, I64, _jit, _logaddexp
 from sqpd.models.geometry import _COORD_EPS
 from sqpd.models.refinement import PATCH
-from sqpd.models.repulsion_kernel import F64, I64, _jit, _logaddexp
 
 
 @_jit()

@@ -22,7 +22,8 @@ from torch import Tensor
 import sqpd.models.repulsion_loop as _repulsion
 from sqpd.models import refinement_kernel as surface
 from sqpd.models import repulsion_kernel as voxel
-from sqpd.models.repulsion_kernel import F64, _jit, _Loop, _Objects
+from sqpd.models.depth_kernel import F64, _jit
+from sqpd.models.repulsion_kernel import _Loop, _Objects
 from sqpd.models.scene import SceneBatch
 
 if TYPE_CHECKING:

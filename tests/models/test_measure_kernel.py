@@ -11,6 +11,7 @@ import torch
 from numpy.typing import NDArray
 
 from sqpd.models import measure_kernel
+from sqpd.models.depth_kernel import _jit
 from sqpd.models.geometry import voxel_columns, voxelize_batch
 from sqpd.models.measure_kernel import measure_counts, measure_upright
 from sqpd.models.penetration import (
@@ -23,7 +24,7 @@ from sqpd.models.penetration import (
     inside_entries,
     measure_penetration,
 )
-from sqpd.models.repulsion_kernel import _jit, _lay_out, _Objects, _pack, evaluate_upright
+from sqpd.models.repulsion_kernel import _lay_out, _Objects, _pack, evaluate_upright
 from sqpd.models.scene import SceneBatch, SceneObjects
 from sqpd.models.scene_builder import BOX_EXPONENTS, SceneSpec, random_scenes
 
