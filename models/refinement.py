@@ -13,10 +13,13 @@ true boxes). This stage measures the overlap on the objects' surfaces instead an
    inside another (a corner, an edge or a face) is sampled.
 2. For each ordered pair (i, j) of a scene with overlapping bounding spheres, the samples of i
    inside j give residuals ``r = δ + margin`` (δ: the depth measure of the repulsion, exact on
-   flat faces) and their Jacobians with respect to both objects' planar poses (x, y, yaw).
-3. Every object takes a damped Gauss–Newton step on ``Σ r²`` over its own samples and the
-   samples inside it (half the step: both objects of a contact move), capped per step as the
-   voxel loop is. β scales the damping of translation (1 + β) against yaw (1 − β).
+   flat faces; margin: :data:`MARGIN_SHARE` of the tolerance) and their Jacobians with respect
+   to both objects' planar poses (x, y, yaw).
+3. Every object with a contact deeper than the tolerance takes a damped Gauss–Newton step on
+   ``Σ r²`` over its own samples and the samples inside it (half the step: both objects of a
+   contact move), capped per step as the voxel loop is; an object whose contacts are all within
+   the tolerance holds still (it need not move, and moving it only adds motion). β scales the
+   damping of translation (1 + β) against yaw (1 − β).
 4. A scene is separated when no sample of any object lies deeper than ``tolerance`` inside
    another; it then stops moving.
 
@@ -47,6 +50,11 @@ SURFACE_SPACING = 0.002
 
 #: Samples per side of a patch: samples are culled patch by patch before one by one.
 PATCH = 8
+
+#: The residual's margin as a share of the tolerance: a step aims this far past separation, so
+#: that a scene ends within the tolerance in few steps; a larger margin moves objects farther
+#: (0.5 → 0.25: Σ‖Δxy‖ −1 to −3 %, depth left still ≤ 1 mm, bench/RESULTS.md).
+MARGIN_SHARE = 0.25
 
 
 @dataclass(frozen=True)
@@ -286,7 +294,7 @@ def separate(
     steps = torch.zeros(b, dtype=torch.long)
     depth = base_position.new_zeros(b)
     initial = depth
-    margin = 0.5 * tolerance[scene_of]
+    margin = MARGIN_SHARE * tolerance[scene_of]
     weights = base_position.new_tensor([1 / (1 + balance), 1 / (1 + balance), 1 / (1 - balance)])
     for step in range(iterations + 1):
         rotations = yaw_matrix(yaw) @ base_rotation
@@ -317,7 +325,12 @@ def separate(
         damping = 1e-3 * h.diagonal(dim1=1, dim2=2).sum(-1).clamp_min(1e-12)
         h = h + torch.diag_embed(damping[:, None] * weights)
         delta = -0.5 * torch.linalg.solve(h, (gradient * scale)[:, :, None])[:, :, 0] * scale
+        # Objects with a contact deeper than the tolerance move (the others hold still).
+        worst = base_position.new_zeros(m)
+        for index in (entries.penetrator, entries.penetrated):
+            worst = worst.scatter_reduce(0, index, entries.depth, reduce="amax")
         moving = active[scene_of] & (hessian.diagonal(dim1=1, dim2=2).sum(-1) > 0)
+        moving &= worst > tolerance[scene_of]
         delta = torch.where(moving[:, None], delta, torch.zeros((), dtype=dtype))
         xy = xy + clip_norm(delta[:, :2], max_translation_step)
         yaw = yaw + clip_norm(delta[:, 2:], max_rotation_step)[:, 0]

@@ -20,9 +20,10 @@ The loop of one scene (scenes are independent, so a batch runs in parallel over 
                 for every sample p of the patch with q = R_jᵀ (R_i p + t_i − t_j) in j's box:
                     δ(q), and where δ > 0: G = R_j ∂δ/∂q, w = R_j q + t_j and
                     J_i = (G_x, G_y, [(w − t_i) × G]_z), J_j = −(G_x, G_y, [(w − t_j) × G]_z);
-                    g_m += (δ + margin) J_m, H_m += J_m J_mᵀ for m = i, j (margin: tolerance/2)
+                    g_m += (δ + margin) J_m, H_m += J_m J_mᵀ for m = i, j (margin: a share
+                    of the tolerance, refinement.MARGIN_SHARE)
         deepest = max δ; stop if deepest ≤ tolerance_b (separated) or step = iterations
-        every object with tr H_m > 0 takes the step
+        every object with tr H_m > 0 and a contact deeper than tolerance_b takes the step
             Δ = −½ S (S H_m S + λ diag(w))⁻¹ S g_m,  S = diag(1, 1, 1/‖a_m‖),
             λ = 10⁻³ tr(S H_m S), w = (1/(1 + β), 1/(1 + β), 1/(1 − β)),
         with (Δx, Δy) and Δθ capped; iterations += 1
@@ -55,7 +56,7 @@ from torch import Tensor
 from sqpd.models.columns import _A
 from sqpd.models.depth_kernel import F64, I64, _jit, planar_logs, planar_terms, point_depth
 from sqpd.models.penetration import Distance
-from sqpd.models.refinement import SURFACE_SPACING, Separation
+from sqpd.models.refinement import MARGIN_SHARE, SURFACE_SPACING, Separation
 from sqpd.models.repulsion_kernel import _Loop, _new_loop, _Objects, _pack, _pose
 from sqpd.models.sampling_kernel import object_samples
 from sqpd.models.scene import SceneBatch
@@ -283,11 +284,13 @@ def _evaluate_scene(
     normalized: bool,
     margin: float,
     hessian: F64,
+    worst: F64,
 ) -> float:
     """Scene b at the poses ``loop.frame``, ``loop.origin``: returns its deepest δ (metres) and
-    writes its objects' Σ r J into ``loop.gradient`` (M, 3) and Σ J Jᵀ (upper triangle) into
-    ``hessian`` (M, 3, 3)."""
+    writes its objects' Σ r J into ``loop.gradient`` (M, 3), Σ J Jᵀ (upper triangle) into
+    ``hessian`` (M, 3, 3) and the deepest δ of each slot's contacts into ``worst`` (N,)."""
     slots = objects.object_of[b]
+    worst[:] = 0.0
     for m in slots:
         if m >= 0:
             loop.gradient[m] = 0.0
@@ -308,6 +311,7 @@ def _evaluate_scene(
                 continue
             pair = _pair(i, j, objects, samples, loop, normalized, margin, hessian)
             deepest = max(deepest, pair)
+            worst[si], worst[sj] = max(worst[si], pair), max(worst[sj], pair)
     return deepest
 
 
@@ -366,13 +370,16 @@ def _separate_scene(
 ) -> None:
     """Scene b's loop (``refinement.separate``'s, for one scene); ``loop.converged``: separated."""
     slots = objects.object_of[b]
+    worst = np.empty(slots.shape[0])
     tolerance = settings.tolerance[b]
-    margin = 0.5 * tolerance
+    margin = MARGIN_SHARE * tolerance
     for step in range(settings.iterations + 1):
         for m in slots:
             if m >= 0:
                 _pose(m, objects, loop.xy, loop.yaw, loop.frame, loop.origin)
-        deepest = _evaluate_scene(b, objects, samples, loop, settings.normalized, margin, hessian)
+        deepest = _evaluate_scene(
+            b, objects, samples, loop, settings.normalized, margin, hessian, worst
+        )
         loop.depth[b] = deepest
         if step == 0:
             loop.initial_depth[b] = deepest
@@ -382,9 +389,11 @@ def _separate_scene(
         if step == settings.iterations:
             return
         loop.iterations[b] += 1
-        for m in slots:
-            if m >= 0:
-                _step(m, objects, settings, loop, hessian)
+        for slot in range(slots.shape[0]):
+            m = slots[slot]
+            if m < 0 or not worst[slot] > tolerance:
+                continue  # padding, or every contact of m is within the tolerance: it holds
+            _step(m, objects, settings, loop, hessian)
 
 
 @_jit()
