@@ -54,30 +54,27 @@ def _angles(dtype: torch.dtype, device: torch.device) -> tuple[Tensor, Tensor]:
     return theta.cos().to(device, dtype), theta.sin().to(device, dtype)
 
 
-def _radius(cos: Tensor, sin: Tensor, a1: Tensor, a2: Tensor, e2: Tensor) -> Tensor:
-    """Polar radius of the superellipse (a1, a2, e2) in the directions (cos, sin), computed in
-    logarithms so that small exponents neither overflow nor underflow."""
+def _radius(cos: Tensor, sin: Tensor, shape: Tensor) -> Tensor:
+    """Polar radius of the superellipses ``shape`` (..., 3: a1, a2, e2) in the directions
+    (cos, sin) (..., K), computed in logarithms so that small exponents neither overflow nor
+    underflow: (..., K)."""
+    a1, a2, e2 = shape[..., 0:1], shape[..., 1:2], shape[..., 2:3]
     power = 2.0 / e2
-    terms = torch.stack(
-        (
-            power * (cos.abs().clamp_min(1e-12) / a1).log(),
-            power * (sin.abs().clamp_min(1e-12) / a2).log(),
-        ),
-        -1,
-    )
-    return torch.exp(-e2 / 2.0 * torch.logsumexp(terms, -1))
+    log_x = power * torch.log(cos.abs().clamp_min(1e-12) / a1)
+    log_y = power * torch.log(sin.abs().clamp_min(1e-12) / a2)
+    return torch.exp(-0.5 * e2 * torch.logaddexp(log_x, log_y))
 
 
-def _radial_distance(points: Tensor, centre: Tensor, yaw: Tensor, shape: Tensor) -> Tensor:
+def _radial_distance(points: Tensor, centre: Tensor, turn: Tensor, shape: Tensor) -> Tensor:
     """Radial distance (m) of ``points`` (..., K, 2) outside the footprints of ``shape``
-    (..., 3: a1, a2, e2) at ``centre`` (..., 2) and ``yaw`` (...,); negative inside."""
+    (..., 3: a1, a2, e2) at ``centre`` (..., 2) turned by ``turn`` (..., 2: cos, sin of the
+    yaw); negative inside: (..., K)."""
     rel = points - centre.unsqueeze(-2)
-    c, s = yaw.cos().unsqueeze(-1), yaw.sin().unsqueeze(-1)
+    c, s = turn[..., 0:1], turn[..., 1:2]
     local_x = c * rel[..., 0] + s * rel[..., 1]
-    local_y = -s * rel[..., 0] + c * rel[..., 1]
-    length = torch.sqrt(local_x.square() + local_y.square()).clamp_min(1e-9)
-    a1, a2, e2 = (shape[..., k].unsqueeze(-1) for k in range(3))
-    return length - _radius(local_x / length, local_y / length, a1, a2, e2)
+    local_y = c * rel[..., 1] - s * rel[..., 0]
+    length = torch.hypot(local_x, local_y).clamp_min(1e-9)
+    return length - _radius(local_x / length, local_y / length, shape)
 
 
 def contact_features(x: Tensor, a: Tensor) -> Tensor:
@@ -92,31 +89,40 @@ def contact_features(x: Tensor, a: Tensor) -> Tensor:
     """
     e, _, m = x.shape
     cos, sin = _angles(x.dtype, x.device)
-    confidence = x[:, 0]  # (E, M)
-    centre = x[:, 1:3].transpose(1, 2)  # (E, M, 2)
-    yaw = 2.0 * torch.atan2(x[:, 6], x[:, 7])  # (E, M): the twist of the column's quaternion
+    columns = x.transpose(1, 2)  # (E, M, 13)
+    centre = columns[..., 1:3]  # (E, M, 2)
+    yaw = 2.0 * torch.atan2(columns[..., 6], columns[..., 7])  # the twist of the quaternion
+    turn = torch.stack((yaw.cos(), yaw.sin()), -1)  # (E, M, 2)
     shape = torch.stack(
-        (x[:, 8].clamp_min(1e-4), x[:, 9].clamp_min(1e-4), x[:, 12].clamp(0.05, 2.0)), -1
-    )  # (E, M, 3)
-    radius = _radius(cos, sin, shape[..., :1], shape[..., 1:2], shape[..., 2:3])  # (E, M, K)
-    turn_c, turn_s = yaw.cos().unsqueeze(-1), yaw.sin().unsqueeze(-1)
-    px = centre[..., :1] + radius * (turn_c * cos - turn_s * sin)
-    py = centre[..., 1:] + radius * (turn_s * cos + turn_c * sin)
-    outline = torch.stack((px, py), -1)  # (E, M, K, 2)
+        (
+            columns[..., 8].clamp_min(1e-4),
+            columns[..., 9].clamp_min(1e-4),
+            columns[..., 12].clamp(0.05, 2.0),
+        ),
+        -1,
+    )  # (E, M, 3): a1, a2, e2
+    radius = _radius(cos, sin, shape)  # (E, M, K)
+    # The outline points: centre + radius (cos(θ + yaw), sin(θ + yaw)).
+    c, s = turn[..., 0:1], turn[..., 1:2]
+    outline = centre.unsqueeze(-2) + radius.unsqueeze(-1) * torch.stack(
+        (c * cos - s * sin, s * cos + c * sin), -1
+    )  # (E, M, K, 2)
 
+    # In one call: the other objects' points against the ego (0), and the ego's points against
+    # each other object (1).
     ego = outline[:, :1].expand(e, m, -1, -1)
-    ego_shape, ego_centre, ego_yaw = shape[:, :1].expand(e, m, 3), centre[:, :1], yaw[:, :1]
-    # Other objects' points against the ego, and the ego's points against each other object.
-    other_to_ego = _radial_distance(
-        outline, ego_centre.expand(e, m, 2), ego_yaw.expand(e, m), ego_shape
-    )
-    ego_to_other = _radial_distance(ego, centre, yaw, shape)
-    d1, k1 = other_to_ego.min(-1)
-    d2, k2 = ego_to_other.min(-1)
+    distance = _radial_distance(
+        torch.stack((outline, ego)),
+        torch.stack((centre[:, :1].expand(e, m, 2), centre)),
+        torch.stack((turn[:, :1].expand(e, m, 2), turn)),
+        torch.stack((shape[:, :1].expand(e, m, 3), shape)),
+    )  # (2, E, M, K)
+    nearest, index = distance.min(-1)  # (2, E, M)
+    d1, d2 = nearest[0], nearest[1]
     first = d1 <= d2
     gap = torch.minimum(d1, d2).clamp_min(0.0)
-    other_point = outline.gather(2, k1[..., None, None].expand(e, m, 1, 2))[:, :, 0]
-    ego_point = ego.gather(2, k2[..., None, None].expand(e, m, 1, 2))[:, :, 0]
+    points = torch.stack((outline, ego)).gather(3, index[..., None, None].expand(2, e, m, 1, 2))
+    other_point, ego_point = points[0, :, :, 0], points[1, :, :, 0]
     # The ego's outline point of the pair: the radial foot of the other's point, or its own.
     foot = other_point * (1.0 - d1 / other_point.norm(dim=-1).clamp_min(1e-9)).unsqueeze(-1)
     contact = torch.where(first.unsqueeze(-1), foot, ego_point)
@@ -132,12 +138,10 @@ def contact_features(x: Tensor, a: Tensor) -> Tensor:
     v0, v1 = lateral, lateral.roll(-1, -1)
     u0, u1 = along, along.roll(-1, -1)
     crosses = (v0 * v1) <= 0
-    share = v0 / torch.where(v0 == v1, torch.ones_like(v0), v0 - v1)
+    share = v0 / torch.where(v0 == v1, 1.0, v0 - v1)
     cut = u0 + (u1 - u0) * share - PUSHER_RADIUS
-    reach = torch.minimum(
-        torch.where(hit, meet, torch.full_like(meet, NO_REACH)).amin(-1),
-        torch.where(crosses, cut, torch.full_like(cut, NO_REACH)).amin(-1),
-    ).clamp(*REACH_RANGE)
+    candidates = torch.where(torch.stack((hit, crosses)), torch.stack((meet, cut)), NO_REACH)
+    reach = candidates.amin(-1).amin(0).clamp(*REACH_RANGE)
     # Clearance: outside, the line's distance to the outline; crossing, minus how far it cuts
     # in (the smaller lateral extent on either side), both less the pusher's radius.
     crossing = crosses.any(-1)
@@ -145,18 +149,10 @@ def contact_features(x: Tensor, a: Tensor) -> Tensor:
     clearance = torch.where(crossing, -inside, lateral.abs().amin(-1)) - PUSHER_RADIUS
     clearance = clearance.clamp(-CLEARANCE_LIMIT, CLEARANCE_LIMIT)
 
-    is_ego = torch.zeros(m, dtype=torch.bool, device=x.device)
-    is_ego[0] = True
-    pair = ~is_ego[None, :, None]
     features = torch.cat(
-        (
-            (gap.unsqueeze(-1) * pair),
-            direction * pair,
-            contact * pair,
-            reach.unsqueeze(-1),
-            clearance.unsqueeze(-1),
-        ),
-        -1,
+        (gap.unsqueeze(-1), direction, contact, reach.unsqueeze(-1), clearance.unsqueeze(-1)), -1
     )
-    real = (confidence > 0).unsqueeze(-1)
-    return torch.where(real & features.isfinite(), features, torch.zeros_like(features))
+    # Zero: the ego's pair rows (0–4) of column 0, padded columns, anything not finite.
+    keep = (columns[..., 0] > 0).unsqueeze(-1) & features.isfinite()
+    keep[:, 0, :5] = False
+    return torch.where(keep, features, 0.0)

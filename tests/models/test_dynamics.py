@@ -793,11 +793,11 @@ def test_non_finite_pushes_name_the_argument() -> None:
     assert torch.isfinite(encode_push(scene, big, direction, 0.0, dtype=F64).a).any()
 
 
-@pytest.mark.parametrize(("weights", "limit"), [("thesis/dynamics", 1000), ("dynamics", 1500)])
+@pytest.mark.parametrize(("weights", "limit"), [("thesis/dynamics", 1000), ("dynamics", 1300)])
 def test_predict_dispatches_few_operators(weights: str, limit: int) -> None:
     """One 4-object prediction: 1 896 ATen calls before the vectorised encoding and network
     (torch 2.13, nested calls included), about 700 after; the contact features of the default
-    network add about 630."""
+    network add about 450 (630 before they were batched: 1 331 → 1 156 calls in all)."""
     from torch.profiler import ProfilerActivity, profile
 
     model = load_dynamics(BUNDLED_WEIGHTS / weights)
