@@ -269,8 +269,8 @@ def kernel_surface(scene: SceneBatch) -> Separation:
     return result
 
 
-def no_kernel(scene: SceneBatch, tolerance: torch.Tensor, **settings: Any) -> Separation | None:
-    """A ``separate_upright`` that takes no scene."""
+def no_kernel(*args: Any, **settings: Any) -> None:
+    """A ``separate_upright`` (or ``repulse_upright_surface``) that takes no scene."""
     return None
 
 
