@@ -271,7 +271,6 @@ def kernel_surface(scene: SceneBatch) -> Separation:
 
 def no_kernel(*args: Any, **settings: Any) -> None:
     """A ``separate_upright`` (or ``repulse_upright_surface``) that takes no scene."""
-    return None
 
 
 @contextlib.contextmanager
