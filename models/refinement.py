@@ -15,11 +15,11 @@ true boxes). This stage measures the overlap on the objects' surfaces instead an
    inside j give residuals ``r = δ + margin`` (δ: the depth measure of the repulsion, exact on
    flat faces; margin: :data:`MARGIN_SHARE` of the tolerance) and their Jacobians with respect
    to both objects' planar poses (x, y, yaw).
-3. Every object with a contact deeper than the tolerance takes a damped Gauss–Newton step on
-   ``Σ r²`` over its own samples and the samples inside it (half the step: both objects of a
-   contact move), capped per step as the voxel loop is; an object whose contacts are all within
-   the tolerance holds still (it need not move, and moving it only adds motion). β scales the
-   damping of translation (1 + β) against yaw (1 − β).
+3. Every object takes a damped Gauss–Newton step on ``Σ r²`` over its own samples and the
+   samples inside it (half the step: both objects of a contact move), capped per step as the
+   voxel loop is. β scales the damping of translation (1 + β) against yaw (1 − β). (Holding
+   still the objects whose contacts are all within the tolerance moved 1–2 % less but left a
+   scene of 8 objects stuck at 1.03 mm: a held object does not yield to a squeezed neighbour.)
 4. A scene is separated when no sample of any object lies deeper than ``tolerance`` inside
    another; it then stops moving.
 
@@ -53,7 +53,8 @@ PATCH = 8
 
 #: The residual's margin as a share of the tolerance: a step aims this far past separation, so
 #: that a scene ends within the tolerance in few steps; a larger margin moves objects farther
-#: (0.5 → 0.25: Σ‖Δxy‖ −1 to −3 %, depth left still ≤ 1 mm, bench/RESULTS.md).
+#: (0.5 → 0.25: Σ‖Δxy‖ / fcl bound −1 to −2 % on 3–8 objects, depth left still ≤ 1 mm,
+#: bench/RESULTS.md).
 MARGIN_SHARE = 0.25
 
 
@@ -325,12 +326,7 @@ def separate(
         damping = 1e-3 * h.diagonal(dim1=1, dim2=2).sum(-1).clamp_min(1e-12)
         h = h + torch.diag_embed(damping[:, None] * weights)
         delta = -0.5 * torch.linalg.solve(h, (gradient * scale)[:, :, None])[:, :, 0] * scale
-        # Objects with a contact deeper than the tolerance move (the others hold still).
-        worst = base_position.new_zeros(m)
-        for index in (entries.penetrator, entries.penetrated):
-            worst = worst.scatter_reduce(0, index, entries.depth, reduce="amax")
         moving = active[scene_of] & (hessian.diagonal(dim1=1, dim2=2).sum(-1) > 0)
-        moving &= worst > tolerance[scene_of]
         delta = torch.where(moving[:, None], delta, torch.zeros((), dtype=dtype))
         xy = xy + clip_norm(delta[:, :2], max_translation_step)
         yaw = yaw + clip_norm(delta[:, 2:], max_rotation_step)[:, 0]

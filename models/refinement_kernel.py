@@ -23,7 +23,7 @@ The loop of one scene (scenes are independent, so a batch runs in parallel over 
                     g_m += (δ + margin) J_m, H_m += J_m J_mᵀ for m = i, j (margin: a share
                     of the tolerance, refinement.MARGIN_SHARE)
         deepest = max δ; stop if deepest ≤ tolerance_b (separated) or step = iterations
-        every object with tr H_m > 0 and a contact deeper than tolerance_b takes the step
+        every object with tr H_m > 0 takes the step
             Δ = −½ S (S H_m S + λ diag(w))⁻¹ S g_m,  S = diag(1, 1, 1/‖a_m‖),
             λ = 10⁻³ tr(S H_m S), w = (1/(1 + β), 1/(1 + β), 1/(1 − β)),
         with (Δx, Δy) and Δθ capped; iterations += 1
@@ -284,13 +284,11 @@ def _evaluate_scene(
     normalized: bool,
     margin: float,
     hessian: F64,
-    worst: F64,
 ) -> float:
     """Scene b at the poses ``loop.frame``, ``loop.origin``: returns its deepest δ (metres) and
-    writes its objects' Σ r J into ``loop.gradient`` (M, 3), Σ J Jᵀ (upper triangle) into
-    ``hessian`` (M, 3, 3) and the deepest δ of each slot's contacts into ``worst`` (N,)."""
+    writes its objects' Σ r J into ``loop.gradient`` (M, 3) and Σ J Jᵀ (upper triangle) into
+    ``hessian`` (M, 3, 3)."""
     slots = objects.object_of[b]
-    worst[:] = 0.0
     for m in slots:
         if m >= 0:
             loop.gradient[m] = 0.0
@@ -311,7 +309,6 @@ def _evaluate_scene(
                 continue
             pair = _pair(i, j, objects, samples, loop, normalized, margin, hessian)
             deepest = max(deepest, pair)
-            worst[si], worst[sj] = max(worst[si], pair), max(worst[sj], pair)
     return deepest
 
 
@@ -370,16 +367,13 @@ def _separate_scene(
 ) -> None:
     """Scene b's loop (``refinement.separate``'s, for one scene); ``loop.converged``: separated."""
     slots = objects.object_of[b]
-    worst = np.empty(slots.shape[0])
     tolerance = settings.tolerance[b]
     margin = MARGIN_SHARE * tolerance
     for step in range(settings.iterations + 1):
         for m in slots:
             if m >= 0:
                 _pose(m, objects, loop.xy, loop.yaw, loop.frame, loop.origin)
-        deepest = _evaluate_scene(
-            b, objects, samples, loop, settings.normalized, margin, hessian, worst
-        )
+        deepest = _evaluate_scene(b, objects, samples, loop, settings.normalized, margin, hessian)
         loop.depth[b] = deepest
         if step == 0:
             loop.initial_depth[b] = deepest
@@ -389,11 +383,9 @@ def _separate_scene(
         if step == settings.iterations:
             return
         loop.iterations[b] += 1
-        for slot in range(slots.shape[0]):
-            m = slots[slot]
-            if m < 0 or not worst[slot] > tolerance:
-                continue  # padding, or every contact of m is within the tolerance: it holds
-            _step(m, objects, settings, loop, hessian)
+        for m in slots:
+            if m >= 0:
+                _step(m, objects, settings, loop, hessian)
 
 
 @_jit()

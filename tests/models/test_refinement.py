@@ -10,7 +10,6 @@ from sqpd.models.geometry import log_implicit_function
 from sqpd.models.penetration import measure_penetration
 from sqpd.models.poses import yaw_quaternion_product
 from sqpd.models.refinement import separate, surface_depth, surface_samples
-from sqpd.models.refinement_kernel import separate_upright
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 
@@ -75,22 +74,3 @@ def test_separated_scenes_do_not_move_and_each_scene_has_its_tolerance() -> None
     assert int(result.iterations[0]) > 0
     assert int(result.iterations[1]) == 0  # already within its 2 cm tolerance
     assert float(result.xy.reshape(2, 2, 2)[1].abs().max()) == 0.0
-
-
-def test_an_object_whose_contacts_are_within_the_tolerance_holds_still() -> None:
-    # Three 6 cm boxes: A and B overlap by 6 mm along x; C rests on A's +y face 0.5 mm deep,
-    # within the 1 mm tolerance. A and B separate; C need not move, and does not.
-    sizes = torch.full((1, 3, 3), 0.03, dtype=F64)
-    exponents = torch.full((1, 3, 2), 0.2, dtype=F64)
-    positions = torch.tensor([[[0.0, 0.0, 0.03], [0.054, 0.0, 0.03], [-0.01, 0.0595, 0.03]]],
-                             dtype=F64)  # fmt: skip
-    quaternions = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=F64).repeat(1, 3, 1)
-    scene = SceneBatch(sizes, exponents, positions, quaternions, torch.ones(1, 3, dtype=torch.bool))
-    tolerance = torch.full((1,), 0.001, dtype=F64)
-    for result in (separate(scene, tolerance), separate_upright(scene, tolerance)):
-        assert result is not None
-        assert bool(result.separated.all())
-        assert float(result.initial_depth[0]) > 0.005
-        assert float(result.xy[:2].norm(dim=-1).sum()) > 0.005  # A and B moved apart
-        assert float(result.xy[2].abs().max()) == 0.0
-        assert float(result.yaw[2]) == 0.0
