@@ -406,13 +406,26 @@ def _separate_parallel(
         _separate_scene(b, objects, samples, settings, loop, hessian)
 
 
+@_jit()
+def _append_shape(
+    points: Any, patches: Any, bounds: Any, size: F64, exponents: F64, spacing: float
+) -> None:
+    """Sample one shape and append its arrays to the library's lists (appending to a numba
+    list from the interpreter costs ~0.06 ms per array, here next to nothing)."""
+    samples, ends, rows = object_samples(size, exponents, spacing)
+    points.append(samples)
+    patches.append(rows)
+    bounds.append(ends)
+
+
 class _Library:
     """The samples of the shapes seen so far, kept for the kernel as numba lists of arrays.
 
     A shape's samples are those of :func:`~sqpd.models.refinement.surface_samples` (the torch
     reference), made by :func:`~sqpd.models.sampling_kernel.object_samples` (~0.1 ms per shape
-    at 2 mm) with a box around each patch's samples for a second cull. Up to :attr:`LIMIT`
-    shapes are kept between calls (~0.4 MB each at 2 mm); past that the library starts afresh.
+    at 2 mm, appended in compiled code) with a box around each patch's samples for a second
+    cull. Up to :attr:`LIMIT` shapes are kept between calls (~0.4 MB each at 2 mm); past that
+    the library starts afresh.
     """
 
     LIMIT = 4096
@@ -451,11 +464,8 @@ class _Library:
         found = self.index.get(key)
         if found is not None:
             return found
-        points, bounds, patches = object_samples(size, exponents, key[5])
         assert self._lists is not None
-        self._lists[0].append(points)
-        self._lists[1].append(patches)
-        self._lists[2].append(bounds)
+        _append_shape(*self._lists, size, exponents, key[5])
         self.index[key] = len(self.index)
         return self.index[key]
 
