@@ -13,10 +13,13 @@ true boxes). This stage measures the overlap on the objects' surfaces instead an
    inside another (a corner, an edge or a face) is sampled.
 2. For each ordered pair (i, j) of a scene with overlapping bounding spheres, the samples of i
    inside j give residuals ``r = δ + margin`` (δ: the depth measure of the repulsion, exact on
-   flat faces) and their Jacobians with respect to both objects' planar poses (x, y, yaw).
+   flat faces; margin: :data:`MARGIN_SHARE` of the tolerance) and their Jacobians with respect
+   to both objects' planar poses (x, y, yaw).
 3. Every object takes a damped Gauss–Newton step on ``Σ r²`` over its own samples and the
    samples inside it (half the step: both objects of a contact move), capped per step as the
-   voxel loop is. β scales the damping of translation (1 + β) against yaw (1 − β).
+   voxel loop is. β scales the damping of translation (1 + β) against yaw (1 − β). (Holding
+   still the objects whose contacts are all within the tolerance moved 1–2 % less but left a
+   scene of 8 objects stuck at 1.03 mm: a held object does not yield to a squeezed neighbour.)
 4. A scene is separated when no sample of any object lies deeper than ``tolerance`` inside
    another; it then stops moving.
 
@@ -41,6 +44,12 @@ from sqpd.models.scene import SceneBatch
 
 #: Samples per side of a patch: samples are culled patch by patch before one by one.
 PATCH = 8
+
+#: The residual's margin as a share of the tolerance: a step aims this far past separation, so
+#: that a scene ends within the tolerance in few steps; a larger margin moves objects farther
+#: (0.5 → 0.25: Σ‖Δxy‖ / fcl bound −1 to −2 % on 3–8 objects, depth left still ≤ 1 mm,
+#: bench/RESULTS.md).
+MARGIN_SHARE = 0.25
 
 
 @dataclass(frozen=True)
@@ -280,7 +289,7 @@ def separate(
     steps = torch.zeros(b, dtype=torch.long)
     depth = base_position.new_zeros(b)
     initial = depth
-    margin = 0.5 * tolerance[scene_of]
+    margin = MARGIN_SHARE * tolerance[scene_of]
     weights = base_position.new_tensor([1 / (1 + balance), 1 / (1 + balance), 1 / (1 - balance)])
     for step in range(iterations + 1):
         rotations = yaw_matrix(yaw) @ base_rotation

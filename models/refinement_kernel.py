@@ -3,8 +3,9 @@
 The torch separation spends ~10 ms per Gauss–Newton step of one scene dispatching small tensor
 operations. For scenes whose objects are all upright (z-axis ±e_z, the test of
 :mod:`~sqpd.models.repulsion_kernel`) this module runs the same algorithm as float64 scalar
-loops compiled by numba: the same samples (:func:`~sqpd.models.refinement.surface_samples`),
-the same samples inside other objects, depths δ and gradients ∂δ/∂q
+loops compiled by numba: the same samples (:func:`~sqpd.models.refinement.surface_samples`,
+made by :mod:`~sqpd.models.sampling_kernel`), the same samples inside other objects, depths δ
+and gradients ∂δ/∂q
 (:func:`~sqpd.models.columns.voxel_depths`, :func:`~sqpd.models.columns.voxel_depth_gradient`),
 normal equations and capped steps, so the result is the torch path's up to float rounding
 (~1e-15 m in float64).
@@ -19,7 +20,8 @@ The loop of one scene (scenes are independent, so a batch runs in parallel over 
                 for every sample p of the patch with q = R_jᵀ (R_i p + t_i − t_j) in j's box:
                     δ(q), and where δ > 0: G = R_j ∂δ/∂q, w = R_j q + t_j and
                     J_i = (G_x, G_y, [(w − t_i) × G]_z), J_j = −(G_x, G_y, [(w − t_j) × G]_z);
-                    g_m += (δ + margin) J_m, H_m += J_m J_mᵀ for m = i, j (margin: tolerance/2)
+                    g_m += (δ + margin) J_m, H_m += J_m J_mᵀ for m = i, j (margin: a share
+                    of the tolerance, refinement.MARGIN_SHARE)
         deepest = max δ; stop if deepest ≤ tolerance_b (separated) or step = iterations
         every object with tr H_m > 0 takes the step
             Δ = −½ S (S H_m S + λ diag(w))⁻¹ S g_m,  S = diag(1, 1, 1/‖a_m‖),
@@ -31,10 +33,8 @@ The patch's bounding box, and for objects j with e2 ≥ 1 (round footprints) the
 only samples that lie outside j by far more than rounding, so the samples inside, and the
 result, are those of the torch path.
 
-The per-point depth (:func:`planar_logs`, :func:`planar_terms`, :func:`point_depth`) is the
-voxel kernel's arithmetic (``repulsion_kernel._pair``) operation by operation, split into the
-terms that depend on (q_x, q_y) only and the rest, so that a column of voxels and a single sample
-can share one implementation.
+The per-point depth is :func:`~sqpd.models.depth_kernel.point_depth`, the one implementation
+the voxel kernel and the measurement use too.
 
 Shapes: B scenes of N slots, M packed objects, Q_k patches and T_k samples of shape k. Metres,
 radians, world frame.
@@ -53,25 +53,12 @@ import torch
 from numba.typed import List
 from torch import Tensor
 
-from sqpd.models.columns import _A, _HALF_E1, _LOG_A, _RATIO, _TWO_E1, _TWO_E2
+from sqpd.models.columns import _A
 from sqpd.models.configs import SURFACE_SPACING, Distance
-from sqpd.models.geometry import _COORD_EPS
-from sqpd.models.refinement import (
-    Separation,
-    _object_samples,
-)
-from sqpd.models.repulsion_kernel import (
-    F64,
-    I64,
-    Flags,
-    _jit,
-    _Loop,
-    _new_loop,
-    _Objects,
-    _pack,
-    _pose,
-    _sign,
-)
+from sqpd.models.depth_kernel import F64, I64, Flags, _jit, planar_logs, planar_terms, point_depth
+from sqpd.models.refinement import MARGIN_SHARE, Separation
+from sqpd.models.repulsion_kernel import _Loop, _new_loop, _Objects, _pack, _pose
+from sqpd.models.sampling_kernel import object_samples
 from sqpd.models.scene import SceneBatch
 
 #: From this many scenes on (and with more than one numba thread) a batch runs in parallel over
@@ -93,161 +80,6 @@ _ELLIPSE = 1 + 1e-9
 _PATCH_SLACK = 1e-9
 
 
-class PlanarTerms(NamedTuple):
-    """The terms of δ_p at q = (q_x, q_y, ·) that do not depend on q_z (:func:`planar_terms`).
-
-    Attributes:
-        qx, qy: the point's x and y in the penetrated object's frame, metres.
-        cx, cy: max(|q_x|, ε), max(|q_y|, ε). sx, sy: (2/e2) log(c_x,y / a_1,2).
-        term_xy: (e2/e1) log(e^sx + e^sy), as torch's logsumexp computes it.
-        soft_x, soft_y: the softmax of (sx, sy). square_xy: c_x² + c_y².
-        box_xy: min(a1 − |q_x|, a2 − |q_y|), metres. t0, t1: d|q_x,y|/dq where the clamp
-            passes it (sign, else 0).
-    """
-
-    qx: float
-    qy: float
-    cx: float
-    cy: float
-    sx: float
-    sy: float
-    term_xy: float
-    soft_x: float
-    soft_y: float
-    square_xy: float
-    box_xy: float
-    t0: float
-    t1: float
-
-
-@_jit()
-def planar_logs(qx: float, qy: float, shape: F64) -> tuple[float, float, float, float]:
-    """c_x = max(|q_x|, ε), c_y and s_x = (2/e2) log(c_x / a1), s_y at (q_x, q_y) for an object
-    of (10,) shape constants (``columns._shape_table``)."""
-    two_e2 = shape[_TWO_E2]
-    cx, cy = max(abs(qx), _COORD_EPS), max(abs(qy), _COORD_EPS)
-    sx = two_e2 * (math.log(cx) - shape[_LOG_A])
-    sy = two_e2 * (math.log(cy) - shape[_LOG_A + 1])
-    return cx, cy, sx, sy
-
-
-@_jit()
-def planar_terms(
-    qx: float, qy: float, logs: tuple[float, float, float, float], shape: F64
-) -> PlanarTerms:
-    """The q_z-free terms of δ_p at (q_x, q_y), with ``logs`` = :func:`planar_logs` there, for
-    an object of (10,) shape constants: those of ``columns.voxel_depths``, in its order."""
-    cx, cy, sx, sy = logs
-    # top = max(sx, sy) and e^(s − top), with exp(0) = 1 exactly not called for.
-    if sx >= sy:
-        top, ex, ey = sx, 1.0, math.exp(sy - sx)
-    else:
-        top, ex, ey = sy, math.exp(sx - sy), 1.0
-    term_xy = shape[_RATIO] * (math.log(ex + ey) + top)
-    soft_x, soft_y = ex / (ex + ey), ey / (ex + ey)
-    square_xy = cx * cx + cy * cy
-    box_xy = min(shape[_A] - abs(qx), shape[_A + 1] - abs(qy))
-    t0 = _sign(qx) if cx > _COORD_EPS else 0.0  # d|q|/dq where the clamp passes it
-    t1 = _sign(qy) if cy > _COORD_EPS else 0.0
-    return PlanarTerms(
-        qx, qy, cx, cy, sx, sy, term_xy, soft_x, soft_y, square_xy, box_xy, t0, t1
-    )  # fmt: skip
-
-
-@_jit()
-def point_depth(
-    xy: PlanarTerms, qz: float, shape: F64, normalized: bool
-) -> tuple[float, float, float, float]:
-    """δ_p at q = (xy.qx, xy.qy, qz) (metres, the object's frame) and ∂δ_p/∂q.
-
-    The arithmetic of ``columns.voxel_depths`` and ``columns.voxel_depth_gradient`` for one
-    point inside an object of (10,) shape constants: returns (δ_p, ∂δ_p/∂q_x, ∂/∂q_y, ∂/∂q_z),
-    all 0 where δ_p is 0 (outside, ``log f ≥ 0``, or on the surface).
-    """
-    two_e1, half_e1 = shape[_TWO_E1], shape[_HALF_E1]
-    cx, cy = xy.cx, xy.cy
-    cz = max(abs(qz), _COORD_EPS)
-    term_z = two_e1 * (math.log(cz) - shape[_LOG_A + 2])
-    # _logaddexp (both terms are finite), keeping e^−|Δ| for the sigmoid w = 1/(1 + e^−Δ).
-    difference = xy.term_xy - term_z
-    small = math.exp(-abs(difference))
-    log_f = max(xy.term_xy, term_z) + math.log1p(small)
-    if not log_f < 0:
-        return 0.0, 0.0, 0.0, 0.0  # outside: δ_p = 0, no gradient
-    square = xy.square_xy + cz * cz
-    norm = math.sqrt(square)
-    surface = math.exp(0.5 * math.log(square) - half_e1 * log_f)
-    radial = norm - surface
-    weight = 1.0 / (1.0 + (small if difference >= 0 else math.exp(-difference)))
-    # ĝ = ∇_c log F, c = max(|q|, ε).
-    soft_x, soft_y = xy.soft_x, xy.soft_y
-    g0, g1, g2 = weight * soft_x / cx, weight * soft_y / cy, (1.0 - weight) / cz
-    a2 = shape[_A + 2]
-    box = max(min(xy.box_xy, a2 - abs(qz)), 0.0)
-    cosine = 1.0 / (norm * math.sqrt(g0 * g0 + g1 * g1 + g2 * g2))
-    depth = min(max(-(radial * cosine), 0.0), box) if normalized else max(-radial, 0.0)
-    if not depth > 0:
-        return 0.0, 0.0, 0.0, 0.0
-
-    t0, t1 = xy.t0, xy.t1
-    t2 = _sign(qz) if cz > _COORD_EPS else 0.0
-    # ∂δ_s/∂c = c/N (1 − 1/F) + (N/F) ĝ; surface = N/F.
-    ratio_s = 1 - surface / norm
-    dr0 = cx / norm * ratio_s + surface * g0
-    dr1 = cy / norm * ratio_s + surface * g1
-    dr2 = cz / norm * ratio_s + surface * g2
-    if not normalized:
-        return depth, -t0 * dr0, -t1 * dr1, -t2 * dr2
-    # ∂(δ_s cos φ)/∂c, cos φ = 1/(N ‖ĝ‖); h = ∂(‖ĝ‖²/2)/∂ log c.
-    gg0, gg1, gg2 = g0 * g0, g1 * g1, g2 * g2
-    k1 = two_e1 * ((1 - weight) * (gg0 + gg1) - weight * gg2)
-    k2 = shape[_TWO_E2] * (gg0 * soft_y - gg1 * soft_x)
-    h0, h1, h2 = k1 * soft_x + k2 - gg0, k1 * soft_y + -k2 - gg1, -k1 - gg2
-    gsum, nn = gg0 + gg1 + gg2, norm * norm
-    gx = -t0 * (cosine * (dr0 - radial * (cx / nn + h0 / (gsum * cx))))
-    gy = -t1 * (cosine * (dr1 - radial * (cy / nn + h1 / (gsum * cy))))
-    gz = -t2 * (cosine * (dr2 - radial * (cz / nn + h2 / (gsum * cz))))
-    estimate = radial * cosine
-    if estimate <= -box:
-        # The box cap is the depth: −sign(q_k) on its minimal axes, ties split as autograd
-        # splits them (evenly; half to the estimate on a tie).
-        share = 0.5 if estimate == -box else 0.0
-        l0, l1, l2 = shape[_A] - abs(xy.qx), shape[_A + 1] - abs(xy.qy), a2 - abs(qz)
-        low = min(l0, l1, l2)
-        e0 = 1.0 if l0 == low else 0.0
-        e1 = 1.0 if l1 == low else 0.0
-        e2 = 1.0 if l2 == low else 0.0
-        ties = e0 + e1 + e2
-        gx = share * gx + (1 - share) * (-_sign(xy.qx) * e0 / ties)
-        gy = share * gy + (1 - share) * (-_sign(xy.qy) * e1 / ties)
-        gz = share * gz + (1 - share) * (-_sign(qz) * e2 / ties)
-    return depth, gx, gy, gz
-
-
-@_jit()
-def _point_depths(points: F64, shape: F64, normalized: bool, out: F64) -> None:
-    """:func:`point_depth` of (E, 3) points in objects of (E, 10) shape constants, into (E, 4)
-    rows (δ_p, ∂δ_p/∂q): a test hook."""
-    for e in range(points.shape[0]):
-        q, constants = points[e], shape[e]
-        xy = planar_terms(q[0], q[1], planar_logs(q[0], q[1], constants), constants)
-        out[e, 0], out[e, 1], out[e, 2], out[e, 3] = point_depth(xy, q[2], constants, normalized)
-
-
-def point_depths(points: Tensor, shape: Tensor, distance: Distance = "normalized") -> Tensor:
-    """(E, 4) δ_p and ∂δ_p/∂q of (E, 3) points (metres, each in its object's frame) in objects
-    of (E, 10) shape constants (``columns._shape_table``), by :func:`point_depth`: what
-    ``columns.voxel_depths`` and ``columns.voxel_depth_gradient`` give (a test hook)."""
-    out = np.empty((points.shape[0], 4))
-    _point_depths(
-        np.ascontiguousarray(points.detach().to(torch.float64).numpy()),
-        np.ascontiguousarray(shape.detach().to(torch.float64).numpy()),
-        distance == "normalized",
-        out,
-    )
-    return torch.from_numpy(out)
-
-
 class _Samples(NamedTuple):
     """The surface samples of the M packed objects, by shape (see :class:`_Library`).
 
@@ -265,7 +97,7 @@ class _Samples(NamedTuple):
     shape_of: I64
 
 
-class _Settings(NamedTuple):
+class _SurfaceSettings(NamedTuple):
     """The separation's settings: the depth measure, each scene's tolerance (B,) (metres), the
     damping weights 1/(1 ± β), the translation and yaw caps (≤ 0 for none), the step cap and
     the stop flag (a (1,) bool array another thread may set: the loop then ends before its next
@@ -493,7 +325,7 @@ def _capped(x: float, y: float, cap: float) -> tuple[float, float]:
 
 
 @_jit()
-def _step(m: int, objects: _Objects, settings: _Settings, loop: _Loop, hessian: F64) -> None:
+def _step(m: int, objects: _Objects, settings: _SurfaceSettings, loop: _Loop, hessian: F64) -> None:
     """Object m's damped Gauss–Newton step (see the module docstring), when tr H_m > 0.
 
     The 3 × 3 system is solved by Cholesky (S H S is a Gram matrix, the damping makes it
@@ -529,12 +361,17 @@ def _step(m: int, objects: _Objects, settings: _Settings, loop: _Loop, hessian: 
 
 @_jit()
 def _separate_scene(
-    b: int, objects: _Objects, samples: _Samples, settings: _Settings, loop: _Loop, hessian: F64
+    b: int,
+    objects: _Objects,
+    samples: _Samples,
+    settings: _SurfaceSettings,
+    loop: _Loop,
+    hessian: F64,
 ) -> None:
     """Scene b's loop (``refinement.separate``'s, for one scene); ``loop.converged``: separated."""
     slots = objects.object_of[b]
     tolerance = settings.tolerance[b]
-    margin = 0.5 * tolerance
+    margin = MARGIN_SHARE * tolerance
     for step in range(settings.iterations + 1):
         if settings.stop[0]:
             return
@@ -558,7 +395,7 @@ def _separate_scene(
 
 @_jit()
 def _separate_serial(
-    objects: _Objects, samples: _Samples, settings: _Settings, loop: _Loop, hessian: F64
+    objects: _Objects, samples: _Samples, settings: _SurfaceSettings, loop: _Loop, hessian: F64
 ) -> None:
     """:func:`_separate_scene` of every scene, one after the other."""
     for b in range(objects.object_of.shape[0]):
@@ -567,23 +404,33 @@ def _separate_serial(
 
 @_jit(parallel=True)
 def _separate_parallel(
-    objects: _Objects, samples: _Samples, settings: _Settings, loop: _Loop, hessian: F64
+    objects: _Objects, samples: _Samples, settings: _SurfaceSettings, loop: _Loop, hessian: F64
 ) -> None:
     """:func:`_separate_scene` of every scene, in parallel: scenes touch disjoint rows."""
     for b in numba.prange(objects.object_of.shape[0]):
         _separate_scene(b, objects, samples, settings, loop, hessian)
 
 
+@_jit()
+def _append_shape(
+    points: Any, patches: Any, bounds: Any, size: F64, exponents: F64, spacing: float
+) -> None:
+    """Sample one shape and append its arrays to the library's lists (appending to a numba
+    list from the interpreter costs ~0.06 ms per array, here next to nothing)."""
+    samples, ends, rows = object_samples(size, exponents, spacing)
+    points.append(samples)
+    patches.append(rows)
+    bounds.append(ends)
+
+
 class _Library:
     """The samples of the shapes seen so far, kept for the kernel as numba lists of arrays.
 
-    A shape's points, patches' centres and radii are those of
-    :func:`~sqpd.models.refinement.surface_samples` (its cache ``refinement._object_samples``,
-    shared without a copy), with a box around each patch's samples for a second cull. Putting a
-    batch's samples together per call instead (``surface_samples`` of the batch) costs ~1 ms per
-    4 objects in torch and copies ~0.4 MB per object. Up to :attr:`LIMIT` shapes are kept between
-    calls (at 2 mm about as many as ``refinement._object_samples`` keeps, ~0.4 MB each); past
-    that the library starts afresh. A new shape costs ~2–6 ms, mostly its sampling in torch.
+    A shape's samples are those of :func:`~sqpd.models.refinement.surface_samples` (the torch
+    reference), made by :func:`~sqpd.models.sampling_kernel.object_samples` (~0.1 ms per shape
+    at 2 mm, appended in compiled code) with a box around each patch's samples for a second
+    cull. Up to :attr:`LIMIT` shapes are kept between calls (~0.4 MB each at 2 mm); past that
+    the library starts afresh.
     """
 
     LIMIT = 4096
@@ -608,34 +455,50 @@ class _Library:
             new = sum(key not in self.index for key in set(keys))
             if self._lists is None or len(self.index) + new > self.LIMIT:
                 self._reset()
-            shape_of = np.array([self._shape(key) for key in keys], dtype=np.int64)
+            shape_of = np.array(
+                [self._shape(key, sizes[m], exponents[m]) for m, key in enumerate(keys)],
+                dtype=np.int64,
+            )
             # The lists of this moment: a later reset makes new ones, these stay as they are.
             assert self._lists is not None
             return _Samples(*self._lists, shape_of)
 
-    def _shape(self, key: tuple[float, ...]) -> int:
-        """The index of the shape (a1, a2, a3, e1, e2, spacing), added if new."""
+    def _shape(self, key: tuple[float, ...], size: F64, exponents: F64) -> int:
+        """The index of the shape ``key`` = (a1, a2, a3, e1, e2, spacing) of (3,) ``size`` and
+        (2,) ``exponents``, added if new."""
         found = self.index.get(key)
         if found is not None:
             return found
-        size, exponents, spacing = key[:3], key[3:5], key[5]
-        points, counts, centre, radius = _object_samples(size, exponents, spacing)
-        bounds = torch.nn.functional.pad(torch.cumsum(counts, 0), (1, 0)).numpy()
-        grid = np.ascontiguousarray(points.numpy())
-        low = np.minimum.reduceat(grid, bounds[:-1], axis=0)
-        high = np.maximum.reduceat(grid, bounds[:-1], axis=0)
-        patches = np.concatenate(
-            (centre.numpy(), radius.numpy()[:, None], (low + high) / 2, (high - low) / 2), axis=-1
-        )
         assert self._lists is not None
-        self._lists[0].append(grid)
-        self._lists[1].append(patches)
-        self._lists[2].append(np.ascontiguousarray(bounds))
+        _append_shape(*self._lists, size, exponents, key[5])
         self.index[key] = len(self.index)
         return self.index[key]
 
 
 _LIBRARY = _Library()
+
+
+def surface_settings(
+    tolerance: Tensor,
+    *,
+    distance: Distance,
+    iterations: int,
+    balance: float,
+    max_translation_step: float | None,
+    max_rotation_step: float | None,
+    stop: Flags | None = None,
+) -> _SurfaceSettings:
+    """The separation's settings (arguments as for :func:`separate_upright`)."""
+    return _SurfaceSettings(
+        normalized=distance == "normalized",
+        tolerance=np.ascontiguousarray(tolerance.detach().to(torch.float64).numpy()),
+        weight_xy=1 / (1 + balance),
+        weight_yaw=1 / (1 - balance),
+        cap_xy=float(max_translation_step or -1.0),
+        cap_yaw=float(max_rotation_step or -1.0),
+        iterations=int(iterations),
+        stop=np.zeros(1, dtype=np.bool_) if stop is None else stop,
+    )
 
 
 def separate_upright(
@@ -678,15 +541,14 @@ def separate_upright(
     if packed is None:
         return None
     objects = packed.objects
-    settings = _Settings(
-        normalized=distance == "normalized",
-        tolerance=np.ascontiguousarray(tolerance.detach().to(torch.float64).numpy()),
-        weight_xy=1 / (1 + balance),
-        weight_yaw=1 / (1 - balance),
-        cap_xy=float(max_translation_step or -1.0),
-        cap_yaw=float(max_rotation_step or -1.0),
-        iterations=int(iterations),
-        stop=np.zeros(1, dtype=np.bool_) if stop is None else stop,
+    settings = surface_settings(
+        tolerance,
+        distance=distance,
+        iterations=iterations,
+        balance=balance,
+        max_translation_step=max_translation_step,
+        max_rotation_step=max_rotation_step,
+        stop=stop,
     )
     samples = _LIBRARY.samples(objects.sizes, objects.exponents, float(spacing))
     m = packed.scene.shape[0]
