@@ -45,6 +45,7 @@ def test_the_compiled_voxel_loop_stops_once_its_flag_is_set_from_another_thread(
     scene = _pile(16, 0.07)
     config = RepulsionConfig()
     tolerance = torch.full((1,), config.coarse_tolerance, dtype=torch.float64)
+    repulse_upright(_pile(2, 0.03), config, config.balance, tolerance)  # compiled before timing
     flag = np.zeros(1, dtype=np.bool_)
     timer = threading.Timer(1.0, flag.__setitem__, (0, True))
     start = time.perf_counter()
@@ -59,6 +60,7 @@ def test_the_compiled_voxel_loop_stops_once_its_flag_is_set_from_another_thread(
 
 def test_repulse_raises_cancelled_at_the_deadline_and_runs_fully_without_one() -> None:
     scene = _pile(16, 0.07)
+    repulse(_pile(2, 0.03))  # compiled before timing
     deadline = Deadline.of([time.perf_counter() + 1.0])
     timer = threading.Timer(1.0, deadline.stop)
     start = time.perf_counter()
