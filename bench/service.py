@@ -463,7 +463,8 @@ def breakdown(repeats: int = 200) -> str:
         ("repulsion", lambda: repulse(predicted, core.repulsion_config)),
         ("measurement (input, predicted, repulsed: one call)",
          lambda: core.gt.measure_before_after(predicted, repulsed, scene)),
-        ("SceneBatch → wire objects", lambda: _predicted_objects(step, [objects])),
+        ("SceneBatch → wire objects",
+         lambda: _predicted_objects(step, [objects], [list(range(len(objects)))])),
         ("core.predict (all of the above but decoding)", lambda: core.predict([request])),
     ]  # fmt: skip
     rows = []

@@ -4,7 +4,8 @@ Imports and runs without torch. Units: metres, radians, quaternions (x, y, z, w)
 
 ``SqpdClient`` / ``AsyncSqpdClient`` (HTTP, :mod:`sqpd.client.http`), ``ZenohClient``
 (:mod:`sqpd.client.zenoh_client`, needs ``eclipse-zenoh``; imported on first use), ``SqpdError``
-and ``RetryPolicy``; sources in :mod:`sqpd.client.sources`.
+and ``RetryPolicy``; ``prior_from`` (the prior of a closed loop from the last answer); sources
+in :mod:`sqpd.client.sources`.
 """
 
 from __future__ import annotations
@@ -12,12 +13,15 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 from sqpd.client._common import RetryPolicy, SqpdError
+from sqpd.client._operations import prior_from
 from sqpd.client.http import AsyncSqpdClient, SqpdClient
 
 if TYPE_CHECKING:
     from sqpd.client.zenoh_client import ZenohClient
 
-__all__ = ["AsyncSqpdClient", "RetryPolicy", "SqpdClient", "SqpdError", "ZenohClient"]
+__all__ = [
+    "AsyncSqpdClient", "RetryPolicy", "SqpdClient", "SqpdError", "ZenohClient", "prior_from",
+]  # fmt: skip
 
 
 def __getattr__(name: str) -> Any:

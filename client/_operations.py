@@ -28,6 +28,15 @@ R = TypeVar("R", bound=WireModel)
 Objects = Sequence[SceneObject | Mapping[str, Any]]
 
 
+def prior_from(answer: PredictResponse | RolloutResponse) -> list[SceneObject]:
+    """The prior for the next request of a closed loop: the objects of a predict answer (or
+    of a rollout's last step) at their final pose (repulsed, else predicted), in answer order,
+    so that the next answer's ``identity`` i < len(prior) names the object ``answer`` listed
+    at index i."""
+    objects = answer.objects if isinstance(answer, PredictResponse) else answer.steps[-1].objects
+    return [SceneObject(shape=o.shape, pose=o.pose_repulsed or o.pose_predicted) for o in objects]
+
+
 class SyncOperations:
     """predict, repulse, recognize and rollout over ``self._op``."""
 
@@ -47,6 +56,7 @@ class SyncOperations:
         repulsion: bool | None = None,
         segmentation: SegmenterName | None = None,
         tolerance: float | None = None,
+        prior: Objects | None = None,
     ) -> PredictResponse:
         """Poses after one push (``POST /v1/predict``).
 
@@ -62,10 +72,14 @@ class SyncOperations:
                 service's default when None).
             tolerance: deepest penetration repulsion may leave, metres, in [0.0002, 0.01]
                 (the service's setting when None).
+            prior: R path: the objects expected in the cloud, normally
+                :func:`prior_from` the last answer; each answer object's ``identity`` then
+                says which of them it continues (< len(prior)) or that it is new.
         """
         fields = {"objects": objects, "point_cloud": point_cloud, "push": push,
                   "table_z": table_z, "repulsion": repulsion,
-                  "segmentation": segmentation, "tolerance": tolerance}  # fmt: skip
+                  "segmentation": segmentation, "tolerance": tolerance,
+                  "prior": prior}  # fmt: skip
         return self._op("predict", request, fields, PredictResponse)
 
     def repulse(
@@ -88,9 +102,12 @@ class SyncOperations:
         point_cloud: Any = None,
         table_z: float | None = None,
         segmentation: SegmenterName | None = None,
+        prior: Objects | None = None,
     ) -> RecognizeResponse:
-        """Superquadrics and poses in a point cloud ((N, 3) metres) (``POST /v1/recognize``)."""
-        fields = {"point_cloud": point_cloud, "table_z": table_z, "segmentation": segmentation}
+        """Superquadrics and poses in a point cloud ((N, 3) metres) (``POST /v1/recognize``);
+        ``segmentation`` and ``prior`` as in :meth:`predict`."""
+        fields = {"point_cloud": point_cloud, "table_z": table_z,
+                  "segmentation": segmentation, "prior": prior}  # fmt: skip
         return self._op("recognize", request, fields, RecognizeResponse)
 
     def rollout(
@@ -104,10 +121,12 @@ class SyncOperations:
         repulsion: bool | None = None,
         segmentation: SegmenterName | None = None,
         tolerance: float | None = None,
+        prior: Objects | None = None,
     ) -> RolloutResponse:
         """Chained predictions, one step per push (``POST /v1/rollout``); fields as
         :meth:`predict`, ``pushes`` a list of pushes in order."""
         fields = {"objects": objects, "point_cloud": point_cloud, "pushes": pushes,
                   "table_z": table_z, "repulsion": repulsion,
-                  "segmentation": segmentation, "tolerance": tolerance}  # fmt: skip
+                  "segmentation": segmentation, "tolerance": tolerance,
+                  "prior": prior}  # fmt: skip
         return self._op("rollout", request, fields, RolloutResponse)

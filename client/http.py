@@ -284,11 +284,13 @@ class AsyncSqpdClient(_Base):
         repulsion: bool | None = None,
         segmentation: SegmenterName | None = None,
         tolerance: float | None = None,
+        prior: Objects | None = None,
     ) -> PredictResponse:
         """See :meth:`SqpdClient.predict`."""
         fields = {"objects": objects, "point_cloud": point_cloud, "push": push,
                   "table_z": table_z, "repulsion": repulsion,
-                  "segmentation": segmentation, "tolerance": tolerance}  # fmt: skip
+                  "segmentation": segmentation, "tolerance": tolerance,
+                  "prior": prior}  # fmt: skip
         return await self._op("predict", request, fields, PredictResponse)
 
     async def repulse(
@@ -310,9 +312,11 @@ class AsyncSqpdClient(_Base):
         point_cloud: Any = None,
         table_z: float | None = None,
         segmentation: SegmenterName | None = None,
+        prior: Objects | None = None,
     ) -> RecognizeResponse:
         """See :meth:`SqpdClient.recognize`."""
-        fields = {"point_cloud": point_cloud, "table_z": table_z, "segmentation": segmentation}
+        fields = {"point_cloud": point_cloud, "table_z": table_z,
+                  "segmentation": segmentation, "prior": prior}  # fmt: skip
         return await self._op("recognize", request, fields, RecognizeResponse)
 
     async def rollout(
@@ -326,11 +330,13 @@ class AsyncSqpdClient(_Base):
         repulsion: bool | None = None,
         segmentation: SegmenterName | None = None,
         tolerance: float | None = None,
+        prior: Objects | None = None,
     ) -> RolloutResponse:
         """See :meth:`SqpdClient.rollout`."""
         fields = {"objects": objects, "point_cloud": point_cloud, "pushes": pushes,
                   "table_z": table_z, "repulsion": repulsion,
-                  "segmentation": segmentation, "tolerance": tolerance}  # fmt: skip
+                  "segmentation": segmentation, "tolerance": tolerance,
+                  "prior": prior}  # fmt: skip
         return await self._op("rollout", request, fields, RolloutResponse)
 
     async def models(self) -> ModelsResponse:

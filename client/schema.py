@@ -376,6 +376,46 @@ Tolerance = Annotated[
 ]
 
 
+# ------------------------------------------------------------------- prior (closed loop)
+PRIOR_DESCRIPTION = (
+    f"R path only: the objects expected in the cloud, 0 to {MAX_OBJECTS} (normally the poses "
+    "the service predicted for the last push: pose_repulsed, else pose_predicted, with their "
+    "shapes), metres, quaternions (x, y, z, w), request frame. Each point of the cloud goes to "
+    "the prior object whose surface is nearest within 2 cm; the points none claims are "
+    "segmented (segmentation) into new objects; every object is then recognised from its "
+    "points. Each answer object's identity says which prior object it continues. Null: no "
+    "prior."
+)
+Prior = Annotated[
+    list[SceneObject] | None,
+    Field(default=None, max_length=MAX_OBJECTS, description=PRIOR_DESCRIPTION),
+]
+Identity = Annotated[
+    int | None,
+    Field(
+        default=None,
+        ge=0,
+        description="the object's identity across a closed loop: with a request prior of K "
+        "objects, i < K means the object continues prior[i], i >= K a new object (numbered "
+        "K, K+1, … in answer order); without a prior the object's index in the answer. "
+        "Null from a service that does not report it.",
+    ),
+]
+
+
+def _check_prior(value: list[SceneObject] | None, info: ValidationInfo) -> None:
+    """The bounds of ``objects`` (count, workspace, volume) for a request's prior."""
+    if value:
+        _check_objects(value, info)
+
+
+def _prior_needs_cloud(prior: list[SceneObject] | None, cloud: PointCloud | None) -> None:
+    if prior is not None and cloud is None:
+        raise PydanticCustomError(
+            "prior_without_point_cloud", "prior is for the R path: it needs point_cloud"
+        )
+
+
 class _SceneInput(WireModel):
     """Either ``objects`` (GT path) or ``point_cloud`` (R path), exactly one."""
 
@@ -388,6 +428,7 @@ class _SceneInput(WireModel):
     )
     table_z: TableZ
     segmentation: Segmentation
+    prior: Prior
 
     @field_validator("objects")
     @classmethod
@@ -397,12 +438,21 @@ class _SceneInput(WireModel):
         _check_objects(value, info)
         return value
 
+    @field_validator("prior")
+    @classmethod
+    def _prior_cap(
+        cls, value: list[SceneObject] | None, info: ValidationInfo
+    ) -> list[SceneObject] | None:
+        _check_prior(value, info)
+        return value
+
     @model_validator(mode="after")
     def _one_input(self) -> Any:
         if (self.objects is None) == (self.point_cloud is None):
             raise PydanticCustomError(
                 "objects_xor_point_cloud", "exactly one of 'objects' and 'point_cloud' is required"
             )
+        _prior_needs_cloud(self.prior, self.point_cloud)
         return self
 
 
@@ -441,6 +491,15 @@ class RecognizeRequest(WireModel):
     point_cloud: PointCloud
     table_z: TableZ
     segmentation: Segmentation
+    prior: Prior
+
+    @field_validator("prior")
+    @classmethod
+    def _prior_cap(
+        cls, value: list[SceneObject] | None, info: ValidationInfo
+    ) -> list[SceneObject] | None:
+        _check_prior(value, info)
+        return value
 
 
 class RolloutRequest(_SceneInput):
@@ -518,6 +577,7 @@ class PredictedObject(WireModel):
         default=None, description="the predicted pose after repulsion; null when it was off"
     )
     penetration: PredictedPenetration
+    identity: Identity
 
 
 class RepulsedObject(WireModel):
@@ -535,6 +595,7 @@ class RecognizedObject(WireModel):
     shape: Shape
     pose: Pose
     num_points: int = Field(ge=0, description="points of the cloud assigned to the object")
+    identity: Identity
 
 
 ModelVersions = Annotated[

@@ -438,21 +438,23 @@ class RPipeline:
         prior: SceneBatch,
         mask: Tensor | None = None,
         reach: float = PRIOR_REACH,
+        segmenter: Segmenter | None = None,
     ) -> tuple[SceneBatch, Tensor]:
         """Recognise B scene clouds with a prior: the objects predicted for them (e.g. the
         last push's answer), whose identities the result keeps.
 
-        Each point goes to the prior object whose surface is nearest, within ``reach``
-        (:func:`~sqpd.models.prior.claim`); the points no prior object claims are segmented
-        (the pipeline's segmenter), each segment a new object. The claims are then refined on
-        the cloud's radius graph (:func:`~sqpd.models.prior.tidy`: each object keeps its
-        largest connected piece, stray pieces join their neighbours) and each object is
-        recognised from its points (the prior's shapes and poses are not copied). Objects with
-        fewer than ``min_points`` points are dropped.
+        The cloud is segmented (the pipeline's segmenter, or ``segmenter``) and each point
+        claimed by the prior object whose surface is nearest, within ``reach``; each prior
+        object names the segment holding most of its claims, a segment two prior objects
+        name is split along their claims (objects the segmenter merged), the other segments
+        are new objects (:func:`~sqpd.models.prior.segment_with_prior`). Each object is then
+        recognised from its points (the prior's shapes and poses are not copied). Objects
+        with fewer than ``min_points`` points are dropped.
 
         Args:
             clouds, table_z, mask: as :meth:`recognize_with_counts`.
             prior: B scenes of the objects expected, world frame (any slots, padding masked).
+            segmenter: segments the cloud (the pipeline's when None).
 
         Returns:
             The recognised scene (as :meth:`recognize`: upright, on the table; slots in the
@@ -461,7 +463,7 @@ class RPipeline:
         """
         from sqpd.models.prior import recognize_with_prior
 
-        return recognize_with_prior(self, clouds, table_z, prior, mask, reach)
+        return recognize_with_prior(self, clouds, table_z, prior, mask, reach, segmenter)
 
     def _recognise(
         self, samples: list[Tensor], per_scene: list[int], table: Tensor

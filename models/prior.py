@@ -1,5 +1,6 @@
-"""Segmentation from a prior: the objects the service predicted for the last push claim the
-points of the new cloud near their surfaces, so a closed loop keeps each object's identity.
+"""Segmentation with a prior: the objects the service predicted for the last push claim the
+points of the new cloud near their surfaces; the claims name the segmenter's segments (so a
+closed loop keeps each object's identity) and split those that hold two prior objects.
 
 Used by :meth:`sqpd.models.pipeline.RPipeline.recognize_with_prior`. World frame, metres.
 """
@@ -10,10 +11,12 @@ from typing import Protocol
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 from sqpd.models.geometry import normalized_distance
-from sqpd.models.point_graph import fill_by_vote, main_piece_only, neighbour_graph
+from sqpd.models.point_graph import components, neighbour_graph, renumber
 from sqpd.models.poses import inverse_transform_points, quaternion_to_matrix
 from sqpd.models.scene import SceneBatch
 from sqpd.models.segmenters import Segmenter, SubsampledSegmenter
@@ -75,22 +78,103 @@ def compact(labels: Tensor, min_points: int) -> tuple[Tensor, list[list[int]]]:
     return out, kept
 
 
-def tidy(clouds: Tensor, labels: Tensor, mask: Tensor, radius_factor: float = 2.0) -> Tensor:
-    """Claims cleaned on each cloud's radius graph (:func:`~sqpd.models.segmenters.
-    neighbour_graph`): a label keeps only its largest connected piece, and points of its other
-    pieces take the label most of their neighbours carry (a slightly misplaced prior claims a
-    strip of its neighbour along the contact)."""
-    out = labels.clone()
-    for b in range(labels.shape[0]):
-        real = torch.nonzero(mask[b]).squeeze(1)
-        if len(real) < 2:
+def _name_segments(
+    points: NDArray[np.float32],
+    segments: NDArray[np.int64],
+    claims: NDArray[np.int64],
+    nearest: NDArray[np.float64],
+    n: int,
+    min_points: int,
+    far: float,
+) -> NDArray[np.int64]:
+    """One cloud's keys: prior slot j (< ``n``) or a new object (≥ ``n``), −1 none.
+
+    Each prior slot names the segment holding most of its claims (if at least ``min_points``);
+    a segment named by several slots (objects the segmenter merged) is split along their
+    claims, its other points going to the nearest claimed point; a segment named by none is a
+    new object. Inside a named segment, a connected piece of unclaimed points of at least
+    ``min_points`` points whose median distance to the prior surfaces (``nearest``) exceeds
+    ``far`` is a new object too (one the prior does not hold, merged with one it holds)."""
+    keys = np.full_like(segments, -1)
+    real = segments >= 0
+    pairs, votes = np.unique(np.stack([claims[real], segments[real]], 1)[claims[real] >= 0],
+                             axis=0, return_counts=True)  # fmt: skip
+    namers: dict[int, list[int]] = {}
+    for slot in np.unique(pairs[:, 0]) if len(pairs) else []:
+        mine = pairs[:, 0] == slot
+        best = int(np.argmax(np.where(mine, votes, -1)))
+        if votes[best] >= min_points:
+            namers.setdefault(int(pairs[best, 1]), []).append(int(slot))
+    fresh = n
+    rows, cols = neighbour_graph(points, 2.0) if namers else (np.zeros(0, np.int64),) * 2
+    for segment in np.unique(segments[real]).tolist():
+        inside = np.flatnonzero(segments == segment)
+        slots = namers.get(segment, [])
+        if not slots:
+            keys[inside], fresh = fresh, fresh + 1
             continue
-        points = clouds[b][real].numpy()
-        rows, cols = neighbour_graph(points, radius_factor)
-        keys = labels[b][real].numpy().astype(np.int64)
-        keys = fill_by_vote(main_piece_only(keys, rows, cols), rows, cols)
-        out[b, real] = torch.from_numpy(keys)
-    return out
+        own = np.where(np.isin(claims[inside], slots), claims[inside], -1)
+        loose = np.zeros(len(segments), dtype=bool)
+        loose[inside[own < 0]] = True
+        linked = loose[rows] & loose[cols] & (segments[rows] == segments[cols])
+        pieces = components(len(segments), rows[linked], cols[linked])
+        for piece in np.unique(pieces[loose]).tolist():
+            members = loose & (pieces == piece)
+            if members.sum() >= min_points and np.median(nearest[members]) > far:
+                keys[members], fresh = fresh, fresh + 1
+        claimed = own >= 0
+        keys[inside[claimed]] = own[claimed]
+        rest = inside[~claimed & (keys[inside] < 0)]
+        if len(rest):
+            _, near = cKDTree(points[inside[claimed]]).query(points[rest])
+            keys[rest] = own[claimed][near]
+    return keys
+
+
+def segment_with_prior(
+    pipeline: Recogniser,
+    clouds: Tensor,
+    prior: SceneBatch,
+    mask: Tensor | None = None,
+    reach: float = PRIOR_REACH,
+    segmenter: Segmenter | None = None,
+) -> tuple[Tensor, Tensor]:
+    """The segmentation half of :func:`recognize_with_prior`: (B, P) long labels 0 … S_b−1
+    (−1 for dropped points and padding; slots in the prior's order, new objects after them),
+    as :meth:`~sqpd.models.pipeline.RPipeline.segment` returns them, and (B, S) long
+    identities: the prior slot each label continues, −1 for a new object or padding.
+
+    The cloud is segmented first (``segmenter``, the pipeline's when None); each point is
+    claimed by the prior object whose surface is nearest within ``reach``
+    (:func:`claim`), and the claims name, split and extend the segments
+    (:func:`_name_segments`): the prior never splits an object the segmenter found whole
+    unless two prior objects claim it, so a prediction a few cm off does not cut an object."""
+    b, p = clouds.shape[:2]
+    if prior.num_scenes != b:
+        raise ValueError(f"prior has {prior.num_scenes} scenes, clouds {b}")
+    mask = torch.ones(b, p, dtype=torch.bool) if mask is None else mask.cpu()
+    cpu_clouds = clouds.detach().to("cpu", torch.float32)
+    n = prior.max_objects
+    distances = surface_distances(cpu_clouds, prior)
+    claims = claim(distances, mask, reach)
+    nearest = distances.min(-1).values
+    chosen = SubsampledSegmenter(segmenter or pipeline.segmenter, pipeline.segmentation_points)
+    segmented = renumber(chosen(clouds, mask).cpu(), pipeline.min_points).masked_fill(~mask, -1)
+    labels = torch.full_like(segmented, -1)
+    for k in range(b):
+        real = torch.nonzero(mask[k]).squeeze(1)
+        keys = _name_segments(
+            cpu_clouds[k][real].numpy(), segmented[k][real].numpy().astype(np.int64),
+            claims[k][real].numpy().astype(np.int64), nearest[k][real].numpy(), n,
+            pipeline.min_points, 2 * reach,
+        )  # fmt: skip
+        labels[k, real] = torch.from_numpy(keys)
+    labels, kept = compact(labels, pipeline.min_points)
+    identities = torch.full((b, max([1, *map(len, kept)])), -1, dtype=torch.long)
+    for k, old in enumerate(kept):
+        ids = torch.tensor(old, dtype=torch.long)
+        identities[k, : len(old)] = torch.where(ids < n, ids, torch.full_like(ids, -1))
+    return labels, identities
 
 
 def recognize_with_prior(
@@ -100,23 +184,12 @@ def recognize_with_prior(
     prior: SceneBatch,
     mask: Tensor | None = None,
     reach: float = PRIOR_REACH,
+    segmenter: Segmenter | None = None,
 ) -> tuple[SceneBatch, Tensor]:
     """:meth:`sqpd.models.pipeline.RPipeline.recognize_with_prior` (see there)."""
-    b, p = clouds.shape[:2]
-    if prior.num_scenes != b:
-        raise ValueError(f"prior has {prior.num_scenes} scenes, clouds {b}")
-    mask = torch.ones(b, p, dtype=torch.bool) if mask is None else mask.cpu()
+    b = clouds.shape[0]
     table = torch.as_tensor(table_z, dtype=torch.float64).cpu().reshape(-1).expand(b)
+    labels, identities = segment_with_prior(pipeline, clouds, prior, mask, reach, segmenter)
     cpu_clouds = clouds.detach().to("cpu", torch.float32)
-    n = prior.max_objects
-    labels = claim(surface_distances(cpu_clouds, prior), mask, reach)
-    segmenter = SubsampledSegmenter(pipeline.segmenter, pipeline.segmentation_points)
-    segmented = segmenter(clouds, mask).cpu()
-    labels = torch.where((labels < 0) & (segmented >= 0), n + segmented, labels)
-    labels, kept = compact(tidy(cpu_clouds, labels, mask), pipeline.min_points)
     scene, _ = pipeline.recognize_segments(cpu_clouds, labels, table)
-    identities = torch.full(scene.mask.shape, -1, dtype=torch.long)
-    for k, old in enumerate(kept):
-        ids = torch.tensor(old, dtype=torch.long)
-        identities[k, : len(old)] = torch.where(ids < n, ids, torch.full_like(ids, -1))
-    return scene, identities
+    return scene, identities[:, : scene.max_objects]

@@ -186,11 +186,14 @@ def _push_tensors(pushes: Sequence[Push]) -> tuple[Tensor, Tensor]:
 
 
 def _predicted_objects(
-    step: GTPrediction, before: Sequence[Sequence[SceneObject]]
+    step: GTPrediction,
+    before: Sequence[Sequence[SceneObject]],
+    identities: Sequence[Sequence[int]],
 ) -> tuple[list[list[PredictedObject]], list[RepulsionInfo | None]]:
     """The answer objects and repulsion info of each scene of one pipeline step.
 
-    ``before`` gives each scene's objects as the answer echoes them (shape, pose before)."""
+    ``before`` gives each scene's objects as the answer echoes them (shape, pose before),
+    ``identities`` their identities (:class:`~sqpd.service.r_path.Recognised`)."""
     counts = [len(objects) for objects in before]
     predicted = _wire_poses(step.predicted.positions, step.predicted.quaternions, counts)
     pen_predicted = _wire_stats(step.penetration_predicted, counts)
@@ -220,6 +223,7 @@ def _predicted_objects(
                         predicted=pen_predicted[s][i],
                         repulsed=pen_repulsed[s][i] if rep and pen_repulsed is not None else None,
                     ),
+                    identity=identities[s][i],
                 )
                 for i, obj in enumerate(objects)
             ]
@@ -451,6 +455,7 @@ class ModelCore:
                 _cloud(r),
                 self._table(r),
                 self.segmenter if r.segmentation is None else r.segmentation,
+                None if r.prior is None else _scene_objects(r.prior),
             )
             for r in requests
         ]
@@ -470,8 +475,10 @@ class ModelCore:
             result if isinstance(result, RequestError)
             else RecognizeResponse(
                 objects=[
-                    RecognizedObject(shape=o.shape, pose=o.pose, num_points=n)
-                    for o, n in zip(next(wire), result.points, strict=True)
+                    RecognizedObject(shape=o.shape, pose=o.pose, num_points=n, identity=identity)
+                    for o, n, identity in zip(
+                        next(wire), result.points, result.identities, strict=True
+                    )
                 ],
                 models=versions,
                 timing_ms=_NO_TIMING,
@@ -481,16 +488,18 @@ class ModelCore:
 
     def _initial(
         self, operation: str, requests: Sequence[PredictRequest | RolloutRequest]
-    ) -> tuple[SceneBatch, list[list[SceneObject]], list[BaseException | None]]:
+    ) -> tuple[SceneBatch, list[list[SceneObject]], list[list[int]], list[BaseException | None]]:
         """Each request's scene before its first push (given objects, or recognised from its
-        cloud) as one float32 batch, the objects as the answers echo them, and a per-request
-        error (None where the request can go on)."""
+        cloud) as one float32 batch, the objects as the answers echo them, their identities
+        (given objects: their indices) and a per-request error (None where the request can go
+        on)."""
         errors: list[BaseException | None] = [None] * len(requests)
         echo: list[list[SceneObject]] = [list(r.objects or []) for r in requests]
+        identities = [list(range(len(objects))) for objects in echo]
         lists = [_scene_objects(objects) for objects in echo]
         clouds = [i for i, r in enumerate(requests) if r.point_cloud is not None]
         if not clouds:
-            return SceneBatch.from_list(lists, dtype=DTYPE), echo, errors
+            return SceneBatch.from_list(lists, dtype=DTYPE), echo, identities, errors
         try:
             results: list[Recognised | RequestError] | None = self._recognize(
                 operation, [requests[i] for i in clouds], bound_volume=True
@@ -510,8 +519,8 @@ class ModelCore:
         if ok:
             shown = _wire_objects(SceneBatch.from_list([r.objects for _, r in ok], dtype=DTYPE))
             for (i, result), objects in zip(ok, shown, strict=True):
-                lists[i], echo[i] = result.objects, objects
-        return SceneBatch.from_list(lists, dtype=DTYPE), echo, errors
+                lists[i], echo[i], identities[i] = result.objects, objects, result.identities
+        return SceneBatch.from_list(lists, dtype=DTYPE), echo, identities, errors
 
     def _over_budget(
         self, request: PredictRequest | RolloutRequest, found: Recognised
@@ -523,19 +532,20 @@ class ModelCore:
 
     def _pending(
         self, operation: str, requests: Sequence[PredictRequest | RolloutRequest]
-    ) -> tuple[SceneBatch, list[list[SceneObject]], list[int], list[Any]]:
+    ) -> tuple[SceneBatch, list[list[SceneObject]], list[list[int]], list[int], list[Any]]:
         """What predict and rollout start from: the scenes of the requests that can go on
-        (:meth:`_initial`), their objects as echoed, their indices, and the result list with
-        each other request's error in place."""
+        (:meth:`_initial`), their objects as echoed, their identities, their indices, and the
+        result list with each other request's error in place."""
         self._need_dynamics(operation)
-        scene, echo, errors = self._initial(operation, requests)
+        scene, echo, identities, errors = self._initial(operation, requests)
         ok = [i for i, e in enumerate(errors) if e is None]
         out: list[Any] = [e or _PENDING for e in errors]
-        return scene.select(torch.tensor(ok, dtype=torch.long)), [echo[i] for i in ok], ok, out
+        chosen = scene.select(torch.tensor(ok, dtype=torch.long))
+        return chosen, [echo[i] for i in ok], [identities[i] for i in ok], ok, out
 
     def predict(self, requests: Sequence[PredictRequest]) -> list[PredictResponse | BaseException]:
         """One push per request: (recognition →) dynamics → repulsion, one pipeline call."""
-        scene, echo, ok, out = self._pending("predict", requests)
+        scene, echo, identities, ok, out = self._pending("predict", requests)
         if not ok:
             return out
         start, direction = _push_tensors([requests[i].push for i in ok])
@@ -545,7 +555,7 @@ class ModelCore:
             torch.tensor([requests[i].repulsion for i in ok]), check_overlap=True,
             tolerance=self._tolerance([requests[i] for i in ok]),
         )  # fmt: skip
-        answers, infos = _predicted_objects(step, echo)
+        answers, infos = _predicted_objects(step, echo, identities)
         assert step.overlapping_before is not None
         overlapping = step.overlapping_before.tolist()
         bad = _out_of_range(step.predicted, step.repulsed).tolist()
@@ -565,7 +575,7 @@ class ModelCore:
 
     def rollout(self, requests: Sequence[RolloutRequest]) -> list[RolloutResponse | BaseException]:
         """Chained pushes (thesis §5.2.2): every request in one ragged pipeline rollout."""
-        scene, echo, ok, out = self._pending("rollout", requests)
+        scene, echo, identities, ok, out = self._pending("rollout", requests)
         if not ok:
             return out
         longest = max(len(requests[i].pushes) for i in ok)
@@ -583,12 +593,15 @@ class ModelCore:
         )  # fmt: skip
         answers: dict[int, list[RolloutStep]] = {i: [] for i in ok}
         current = dict(zip(ok, echo, strict=True))
+        identity = dict(zip(ok, identities, strict=True))
         bad: set[int] = set()
         for k, step in enumerate(steps):
             active = [ok[j] for j in step.scenes.tolist()]
             wrong = _out_of_range(step.predicted, step.repulsed).tolist()
             bad.update(i for i, w in zip(active, wrong, strict=True) if w)
-            objects, infos = _predicted_objects(step, [current[i] for i in active])
+            objects, infos = _predicted_objects(
+                step, [current[i] for i in active], [identity[i] for i in active]
+            )
             finals = _wire_poses(step.final.positions, step.final.quaternions,
                                  [len(current[i]) for i in active])  # fmt: skip
             for j, i in enumerate(active):

@@ -2,6 +2,10 @@
 more segments than the object cap *before* recognition runs on them, recognise the rest, and
 refuse recognised objects that a request could not have given as ``objects``.
 
+A request may carry a ``prior`` (the objects it expects, normally the last push's prediction):
+its cloud is then segmented by :func:`sqpd.models.prior.segment_with_prior`, and each
+recognised object reports the prior object it continues (:func:`answer_identities`).
+
 Every refusal is a 422 :class:`~sqpd.service.errors.RequestError` for that request alone
 (field ``point_cloud.points``), returned in its place: the other requests of the batch go on.
 Units: metres; frames: the requests' frame (robot base).
@@ -19,7 +23,8 @@ from torch import Tensor
 
 from sqpd.client.schema import COORDINATE_MAX, SIZE_MAX, SIZE_MIN, check_total_volume
 from sqpd.models.pipeline import RPipeline, pad_clouds
-from sqpd.models.scene import SceneObjects
+from sqpd.models.prior import segment_with_prior
+from sqpd.models.scene import SceneBatch, SceneObjects
 from sqpd.models.segmenters import Segmenter
 from sqpd.service.errors import RequestError, invalid
 
@@ -31,22 +36,34 @@ class Recognised:
     """One request's recognised scene.
 
     Attributes:
-        objects: the objects, float32 (K, ·) tensors, by decreasing point count.
+        objects: the objects, float32 (K, ·) tensors, by decreasing point count (with a
+            prior: the prior's order, new objects after them).
         points: the cloud's points segmented to each object.
+        identities: each object's identity on the wire (:func:`answer_identities`).
     """
 
     objects: SceneObjects
     points: list[int]
+    identities: list[int]
 
 
 @dataclass(frozen=True)
 class CloudJob:
-    """One request's R-path input: (P, 3) float32 points (metres), its table height (metres)
-    and the segmenter's name."""
+    """One request's R-path input: (P, 3) float32 points (metres), its table height (metres),
+    the segmenter's name and the prior objects it expects (None: no prior)."""
 
     points: Tensor
     table_z: float
     segmenter: str
+    prior: SceneObjects | None = None
+
+
+def answer_identities(continued: Sequence[int], prior_count: int) -> list[int]:
+    """Wire identities of a scene's recognised objects: ``continued[k]`` (the prior slot object
+    k continues, −1 for a new one) where it is one, else ``prior_count``, ``prior_count + 1``,
+    … in answer order. Without a prior (``prior_count`` 0, all −1) the answer's indices."""
+    fresh = iter(range(prior_count, prior_count + len(continued)))
+    return [c if c >= 0 else next(fresh) for c in continued]
 
 
 def too_many_segments(count: int, cap: int) -> RequestError:
@@ -85,6 +102,18 @@ def check_recognised(objects: SceneObjects, bound_volume: bool) -> RequestError 
     return None
 
 
+def _segment(
+    r_path: RPipeline, segmenter: Segmenter, jobs: Sequence[CloudJob], clouds: Tensor, mask: Tensor
+) -> tuple[Tensor, Tensor | None]:
+    """(B, P) labels of ``jobs``' padded clouds and, when they carry a prior (all or none do),
+    (B, S) the prior slot each label continues (−1 new)."""
+    priors = [job.prior for job in jobs]
+    if priors[0] is None:
+        return r_path.segment(clouds, mask, segmenter), None
+    expected = SceneBatch.from_list([p for p in priors if p is not None])
+    return segment_with_prior(r_path, clouds, expected, mask, segmenter=segmenter)
+
+
 def recognise(
     r_path: RPipeline,
     segmenters: Mapping[str, Segmenter],
@@ -95,13 +124,17 @@ def recognise(
     dtype: torch.dtype = torch.float32,
 ) -> list[Recognised | RequestError]:
     """Each job's recognised scene or its 422, in job order (one segmentation and one
-    recognition call per segmenter named). A cloud with more than ``max_objects`` segments is
-    refused before recognition and costs no recognition work."""
+    recognition call per segmenter named, with and without a prior). A cloud with more than
+    ``max_objects`` segments is refused before recognition and costs no recognition work."""
     out: list[Recognised | RequestError | None] = [None] * len(jobs)
-    for name in dict.fromkeys(job.segmenter for job in jobs):
-        index = [i for i, job in enumerate(jobs) if job.segmenter == name]
+    for name, with_prior in dict.fromkeys((job.segmenter, job.prior is not None) for job in jobs):
+        index = [
+            i for i, job in enumerate(jobs)
+            if job.segmenter == name and (job.prior is not None) == with_prior
+        ]  # fmt: skip
         clouds, mask = pad_clouds([jobs[i].points for i in index])
-        labels = r_path.segment(clouds, mask, segmenters[name])
+        labels, continued = _segment(r_path, segmenters[name], [jobs[i] for i in index], clouds,
+                                     mask)  # fmt: skip
         segments = (labels.max(-1).values + 1).tolist()
         for k, (i, count) in enumerate(zip(index, segments, strict=True)):
             if count > max_objects:
@@ -113,8 +146,19 @@ def recognise(
             if out[i] is not None:
                 continue
             error = check_recognised(found, bound_volume)
-            out[i] = error or Recognised(found, counts[k][scene.mask[k]].tolist())
+            real = scene.mask[k]
+            prior = jobs[i].prior
+            ids = (
+                [-1] * int(real.sum())
+                if continued is None
+                else continued[k, : len(real)][real].tolist()
+            )
+            identities = answer_identities(ids, 0 if prior is None else len(prior.sizes))
+            out[i] = error or Recognised(found, counts[k][real].tolist(), identities)
     return [o if o is not None else invalid(FIELD, "internal", "not recognised") for o in out]
 
 
-__all__ = ["CloudJob", "Recognised", "check_recognised", "recognise", "too_many_segments"]
+__all__ = [
+    "CloudJob", "Recognised", "answer_identities", "check_recognised", "recognise",
+    "too_many_segments",
+]  # fmt: skip
