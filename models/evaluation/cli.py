@@ -14,13 +14,15 @@ from sqpd.models import BUNDLED_WEIGHTS
 if TYPE_CHECKING:
     from sqpd.models.nets.recognition import RecognitionNetwork
     from sqpd.models.nets.segmentation import SegmentationNetwork
+    from sqpd.models.pipeline import GTPipeline
     from sqpd.models.repulsion import RepulsionConfig
 
 #: The models bundled with the package (``models/weights``), found without importing torch.
 
 #: The sections of ``sqpd eval``, in the order they run.
 EVAL_SECTIONS = (
-    "gt", "many", "fresh", "bullet", "ablation", "r", "segmentation", "steps", "figures",
+    "gt", "many", "fresh", "bullet", "ablation", "r", "segmentation", "steps", "loop",
+    "figures",
 )  # fmt: skip
 #: GT-path sections: section → (report key, the argument naming its dataset).
 GT_SECTIONS = {
@@ -85,7 +87,7 @@ def _run_eval(args: argparse.Namespace) -> int:
                      ablation["json"], ablation["notes"])],
         )  # fmt: skip
         print(ablation["markdown"])
-    if {"r", "segmentation", "steps", "figures"} & set(sections):
+    if {"r", "segmentation", "steps", "loop", "figures"} & set(sections):
         _run_eval_models(args, sections, models, dynamics, repulsion, command, out)
     print(f"wrote {out}")
     return 0
@@ -137,6 +139,8 @@ def _run_eval_models(
         )
         write_sections(out, [section("multistep", command, m["markdown"], m["json"], notes)])
         print(m["markdown"])
+    if "loop" in sections:
+        _run_eval_loop(args, gt, recognition, segmentation, command, out)
     if "figures" in sections:
         from sqpd.models.evaluation.figures import figure_4_6, figure_4_7, figures_section
 
@@ -186,6 +190,38 @@ def _run_eval_segmentation(
     )
     write_sections(
         out, [section("segmentation", command, result["markdown"], result["json"], notes)]
+    )
+    print(result["markdown"])
+
+
+def _run_eval_loop(
+    args: argparse.Namespace,
+    gt: GTPipeline,
+    recognition: RecognitionNetwork,
+    segmentation: SegmentationNetwork,
+    command: str,
+    out: Path,
+) -> None:
+    from sqpd.models.evaluation.closed_loop import evaluate_closed_loop
+    from sqpd.models.evaluation.report import section, write_sections
+
+    names = tuple(s.strip() for s in args.loop_segmenters.split(",") if s.strip())
+    result = evaluate_closed_loop(
+        args.fresh_data, gt, recognition, segmentation, names, args.steps, args.loop_limit
+    )
+    notes = (
+        f"{result['sequences']} sequences of {args.steps} clean pushes of the fresh sizes' "
+        f"sequences split (scenes by object count: {result['object_counts']}; "
+        f"{result['objects']} objects visible in every cloud). Before every push the camera "
+        "cloud of the scene the last push left is recognised and the push predicted with "
+        "repulsion; flow error of that push against the simulation, ÷ ground truth: over the "
+        "loop with the dataset's point labels at the same step. Identity kept: the objects "
+        "(visible in every cloud) whose segment (IoU ≥ 0.5) continues the one of every step "
+        "before; without a prior, by index in the answer. Prior: the last step's repulsed "
+        "prediction (`prior` on `/v1/recognize`, `/v1/predict`)."
+    )
+    write_sections(
+        out, [section("closed_loop", command, result["markdown"], result["json"], notes)]
     )
     print(result["markdown"])
 
@@ -257,7 +293,7 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         "--sections", default=",".join(EVAL_SECTIONS),
         help="comma list of gt (thesis test split), many (5 and 6 objects), fresh (fresh "
         "sizes), bullet (PyBullet), ablation, r (R path), segmentation (touching objects), "
-        "steps (multi-step), figures (Figures 4.6 and 4.7)",
+        "steps (multi-step), loop (closed loop from the camera), figures (Figures 4.6 and 4.7)",
     )  # fmt: skip
     ev.add_argument(
         "--figures", default=None, metavar="DIR",
@@ -270,7 +306,16 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     )  # fmt: skip
     ev.add_argument("--default-segmenter", default="euclidean", help="segmenter of the R path "
                     "in the multi-step section")  # fmt: skip
-    ev.add_argument("--steps", type=int, default=5, help="pushes per sequence (multi-step)")
+    ev.add_argument("--steps", type=int, default=5,
+                    help="pushes per sequence (multi-step, loop)")  # fmt: skip
+    ev.add_argument(
+        "--loop-segmenters", default="euclidean,contact",
+        help="segmenters of the 'loop' section, each run without and with the prior",
+    )  # fmt: skip
+    ev.add_argument(
+        "--loop-limit", type=int, default=None,
+        help="at most this many sequences in the 'loop' section (default: all)",
+    )  # fmt: skip
     ev.add_argument("--out", default="models/EVALUATION.md", help="Markdown report (+ .json)")
     ev.add_argument(
         "--limit", type=int, default=None,

@@ -59,8 +59,12 @@ class PushSequences:
         return self.before.mask.sum(-1)
 
 
-def load_sequences(data: str | Path, steps: int, limit: int | None = None) -> PushSequences:
-    """The clean sequences of the ``sequences`` split, cut to their first ``steps`` pushes.
+def sequence_arrays(
+    data: str | Path, steps: int, limit: int | None = None, fields: tuple[str, ...] = ()
+) -> dict[str, np.ndarray[Any, Any]]:
+    """The clean sequences of the ``sequences`` split as (B, ``steps``, ...) arrays of
+    :data:`SEQUENCE_FIELDS` and ``fields``, the first ``limit`` of them: sequences whose first
+    ``steps`` pushes all ended clean and that hold 2 or more objects.
 
     Raises:
         ValueError: ``steps`` < 1 or longer than the stored sequences, or no usable sequence.
@@ -71,9 +75,10 @@ def load_sequences(data: str | Path, steps: int, limit: int | None = None) -> Pu
     length = int(manifest["splits"]["sequences"]["pushes_per_scene"])
     if not 1 <= steps <= length:
         raise ValueError(f"steps must lie in 1..{length} (the stored sequence length), got {steps}")
+    wanted = tuple(dict.fromkeys((*SEQUENCE_FIELDS, *fields)))
     flat = {
         k: v.numpy()
-        for k, v in load_split_arrays(data, "sequences", SEQUENCE_FIELDS, clean_only=False).items()
+        for k, v in load_split_arrays(data, "sequences", wanted, clean_only=False).items()
     }
     order = np.lexsort((flat["step"], flat["scene_index"]))
     grouped = {k: v[order].reshape(-1, length, *v.shape[1:]) for k, v in flat.items()}
@@ -81,9 +86,16 @@ def load_sequences(data: str | Path, steps: int, limit: int | None = None) -> Pu
     keep = np.flatnonzero(clean)[:limit]
     if len(keep) == 0:
         raise ValueError(f"no clean sequence of {steps} pushes with 2 or more objects in {data}")
+    return {k: v[keep, :steps] for k, v in grouped.items()}
+
+
+def load_sequences(data: str | Path, steps: int, limit: int | None = None) -> PushSequences:
+    """The clean sequences of the ``sequences`` split, cut to their first ``steps`` pushes
+    (:func:`sequence_arrays`)."""
+    grouped = sequence_arrays(data, steps, limit)
 
     def at(step: int) -> dict[str, Tensor]:
-        return {k: torch.from_numpy(v[keep, step]) for k, v in grouped.items()}
+        return {k: torch.from_numpy(np.ascontiguousarray(v[:, step])) for k, v in grouped.items()}
 
     first = at(0)
     return PushSequences(

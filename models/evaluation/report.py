@@ -26,6 +26,7 @@ SECTIONS = {
     "r_path": "R path by segmenter (Tables 4.2 and 4.3 layout)",
     "segmentation": "Segmentation of touching objects (after the push, packed placements)",
     "multistep": "Multi-step prediction (thesis §5.2.2)",
+    "closed_loop": "Closed loop from the camera (5 pushes, re-observed after each)",
     "figures": "Figures (Figures 4.6 and 4.7 layout)",
 }
 
