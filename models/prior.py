@@ -131,6 +131,50 @@ def _name_segments(
     return keys
 
 
+class PriorSegmenter:
+    """A segmenter whose segments a prior names (:func:`_name_segments`): (B, P) labels are
+    prior slots (< ``prior.max_objects``) or new objects (≥), −1 none, not renumbered.
+
+    Args:
+        segmenter: segments the clouds first.
+        prior: B scenes of the objects expected, world frame.
+        reach: how far from a prior surface a point may be claimed, metres.
+        min_points: fewest claims that name a segment, fewest points of a segment or of a
+            new piece.
+    """
+
+    name = "prior"
+
+    def __init__(
+        self, segmenter: Segmenter, prior: SceneBatch, reach: float, min_points: int
+    ) -> None:
+        self.segmenter, self.prior, self.reach, self.min_points = (
+            segmenter,
+            prior,
+            reach,
+            min_points,
+        )
+
+    def __call__(self, clouds: Tensor, mask: Tensor) -> Tensor:
+        mask = mask.cpu()
+        cpu_clouds = clouds.detach().to("cpu", torch.float32)
+        distances = surface_distances(cpu_clouds, self.prior)
+        claims = claim(distances, mask, self.reach)
+        nearest = distances.min(-1).values
+        segmented = renumber(self.segmenter(clouds, mask).cpu(), self.min_points)
+        segmented = segmented.masked_fill(~mask, -1)
+        labels = torch.full_like(segmented, -1)
+        for k in range(len(labels)):
+            real = torch.nonzero(mask[k]).squeeze(1)
+            keys = _name_segments(
+                cpu_clouds[k][real].numpy(), segmented[k][real].numpy().astype(np.int64),
+                claims[k][real].numpy().astype(np.int64), nearest[k][real].numpy(),
+                self.prior.max_objects, self.min_points, 2 * self.reach,
+            )  # fmt: skip
+            labels[k, real] = torch.from_numpy(keys)
+        return labels
+
+
 def segment_with_prior(
     pipeline: Recogniser,
     clouds: Tensor,
@@ -145,31 +189,19 @@ def segment_with_prior(
     identities: the prior slot each label continues, −1 for a new object or padding.
 
     The cloud is segmented first (``segmenter``, the pipeline's when None); each point is
-    claimed by the prior object whose surface is nearest within ``reach``
-    (:func:`claim`), and the claims name, split and extend the segments
-    (:func:`_name_segments`): the prior never splits an object the segmenter found whole
-    unless two prior objects claim it, so a prediction a few cm off does not cut an object."""
+    claimed by the prior object whose surface is nearest within ``reach`` (:func:`claim`),
+    and the claims name, split and extend the segments (:class:`PriorSegmenter`): the prior
+    never splits an object the segmenter found whole unless two prior objects claim it, so a
+    prediction a few cm off does not cut an object. Clouds of more than the pipeline's
+    ``segmentation_points`` are named on a subsample, as they are segmented."""
     b, p = clouds.shape[:2]
     if prior.num_scenes != b:
         raise ValueError(f"prior has {prior.num_scenes} scenes, clouds {b}")
     mask = torch.ones(b, p, dtype=torch.bool) if mask is None else mask.cpu()
-    cpu_clouds = clouds.detach().to("cpu", torch.float32)
     n = prior.max_objects
-    distances = surface_distances(cpu_clouds, prior)
-    claims = claim(distances, mask, reach)
-    nearest = distances.min(-1).values
-    chosen = SubsampledSegmenter(segmenter or pipeline.segmenter, pipeline.segmentation_points)
-    segmented = renumber(chosen(clouds, mask).cpu(), pipeline.min_points).masked_fill(~mask, -1)
-    labels = torch.full_like(segmented, -1)
-    for k in range(b):
-        real = torch.nonzero(mask[k]).squeeze(1)
-        keys = _name_segments(
-            cpu_clouds[k][real].numpy(), segmented[k][real].numpy().astype(np.int64),
-            claims[k][real].numpy().astype(np.int64), nearest[k][real].numpy(), n,
-            pipeline.min_points, 2 * reach,
-        )  # fmt: skip
-        labels[k, real] = torch.from_numpy(keys)
-    labels, kept = compact(labels, pipeline.min_points)
+    named = PriorSegmenter(segmenter or pipeline.segmenter, prior, reach, pipeline.min_points)
+    chosen = SubsampledSegmenter(named, pipeline.segmentation_points, renumbered=False)
+    labels, kept = compact(chosen(clouds, mask).cpu().masked_fill(~mask, -1), pipeline.min_points)
     identities = torch.full((b, max([1, *map(len, kept)])), -1, dtype=torch.long)
     for k, old in enumerate(kept):
         ids = torch.tensor(old, dtype=torch.long)

@@ -232,12 +232,17 @@ class SubsampledSegmenter:
         segmenter: the segmenter to run on the subsample.
         points: subsample size (clouds with fewer real points are segmented whole).
         seed: seed of the subsample (fixed: the same cloud gets the same labels).
+        renumbered: labels renumbered by decreasing count (else the segmenter's own, for
+            labels that mean something, as the prior's object slots).
     """
 
-    def __init__(self, segmenter: Segmenter, points: int = 2048, seed: int = 0) -> None:
+    def __init__(
+        self, segmenter: Segmenter, points: int = 2048, seed: int = 0, renumbered: bool = True
+    ) -> None:
         if points < 1:
             raise ValueError(f"points must be >= 1, got {points}")
         self.segmenter, self.points, self.seed = segmenter, points, seed
+        self.renumbered = renumbered
         self.name = segmenter.name
 
     def __call__(self, clouds: Tensor, mask: Tensor) -> Tensor:
@@ -264,4 +269,4 @@ class SubsampledSegmenter:
             tree = cKDTree(sub[i][have].numpy())
             nearest = tree.query(clouds[i].cpu()[real].numpy(), k=1)[1]
             out[i, real] = sub_labels[i][have][torch.from_numpy(np.asarray(nearest))]
-        return renumber(out)
+        return renumber(out) if self.renumbered else out

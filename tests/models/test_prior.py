@@ -96,3 +96,21 @@ def test_claim_and_compact_keep_the_prior_order() -> None:
     compacted, kept = compact(torch.tensor([[5, 5, 2, 2, 2, -1, 7]]), min_points=2)
     assert compacted.tolist() == [[1, 1, 0, 0, 0, -1, -1]]
     assert kept == [[2, 5]]
+
+
+def test_a_cloud_beyond_the_segmentation_points_is_named_on_a_subsample(
+    packed: list[dict[str, NDArray[Any]]], bundled_weights: Path
+) -> None:
+    torch.set_num_threads(1)
+    pipeline = RPipeline(EuclideanSegmenter(), load_recognition(bundled_weights / "recognition"),
+                         None, segmentation_points=1024)  # fmt: skip
+    record = packed[0]
+    n = int(record["n_objects"])
+    cloud = torch.from_numpy(record["cloud_before"]).float()[None]  # 2048 points > 1024
+    order = list(range(n))[::-1]
+    prior = SceneBatch.from_list([_prior(record, order, 3)])
+    scene, identities = pipeline.recognize_with_prior(cloud, TABLE_Z, prior)
+    assert sorted(identities[0][scene.mask[0]].tolist()) == list(range(n))
+    for slot in range(n):
+        truth = record["positions_before"][order[int(identities[0, slot])], :2]
+        assert float(np.linalg.norm(scene.positions[0, slot, :2].numpy() - truth)) < 0.01
