@@ -6,7 +6,9 @@ Run: ``python bench/models.py [--quick] [--threads 1 2]``. Prints Markdown table
     the segmentation network on (1, P, 3) (P = 2048), the recognition network on k objects ×
     512 points, the dynamics model (encoding + network + decoding) on k = 1–4 objects, the GT
     path (:meth:`GTPipeline.predict` with repulsion and its two penetration measures) and the
-    R path (:meth:`RPipeline.predict` on a P-point cloud); p50/p90 over scenes, with the ratio
+    R path (:meth:`RPipeline.predict` on a P-point cloud; also with the ``contact`` segmenter,
+    and with it and a prior, the true objects standing in for the last push's prediction:
+    :meth:`RPipeline.recognize_with_prior`); p50/p90 over scenes, with the ratio
     to the GT path of the same k and threads (the baseline, run in the same process) and the
     speed-up over one thread;
 (b) segmenters: each entry of :func:`segmenters` on (1, P, 3) clouds: latency, ratio to
@@ -244,6 +246,7 @@ class Models:
     repulsion: RepulsionConfig
     gt: GTPipeline
     r: RPipeline
+    r_contact: RPipeline
 
 
 def load_models(folder: Path | None) -> Models:
@@ -254,7 +257,8 @@ def load_models(folder: Path | None) -> Models:
         raise SystemExit(f"models missing: {found.missing}")
     gt = GTPipeline(dynamics, found.repulsion)
     r_path = RPipeline(make_segmenter(DEFAULT_SEGMENTER, seg), rec, gt)
-    return Models(dynamics, seg, rec, found.repulsion, gt, r_path)
+    r_contact = RPipeline(make_segmenter("contact", seg), rec, gt)
+    return Models(dynamics, seg, rec, found.repulsion, gt, r_path, r_contact)
 
 
 def segmenters(models: Models) -> dict[str, Segmenter]:
@@ -317,6 +321,22 @@ def r_path(models: Models, work: Workload, r: int) -> int:
     return int(step.before.mask.sum())
 
 
+def r_path_contact(models: Models, work: Workload, r: int, with_prior: bool) -> int:
+    """One R-path prediction of scene r with the contact segmenter, with a prior (the true
+    objects, standing in for the last push's prediction) or without; returns the objects
+    recognised."""
+    start, direction = work.push_start[r : r + 1], work.push_direction[r : r + 1]
+    cloud, pipeline = work.clouds[r : r + 1], models.r_contact
+    if with_prior:
+        scene, _ = pipeline.recognize_with_prior(cloud, TABLE_Z, work.scene(r))
+    else:
+        scene = pipeline.recognize(cloud, TABLE_Z)
+    if not bool(scene.mask.any()):
+        return 0
+    models.gt.predict(scene, start, direction, TABLE_Z)
+    return int(scene.mask.sum())
+
+
 def gt_path(models: Models, work: Workload, r: int) -> Any:
     """One GT-path prediction of scene r (with repulsion)."""
     start, direction = work.push_start[r : r + 1], work.push_direction[r : r + 1]
@@ -336,7 +356,11 @@ GT_ROW = "GT path (+ repulsion, 2 measures)"
 #: The R path's segmenter (the service's default, ``Settings.segmenter``).
 DEFAULT_SEGMENTER = "euclidean"
 R_ROW = f"R path ({DEFAULT_SEGMENTER} segmenter)"
-PATH_ROWS = ("recognition net", "dynamics model (encode + net)", GT_ROW, R_ROW)
+#: The candidate default segmenter for touching objects, and the prior of a closed loop.
+CONTACT_ROW = "R path (contact segmenter)"
+PRIOR_ROW = "R path (contact + prior)"
+R_ROWS = (R_ROW, CONTACT_ROW, PRIOR_ROW)
+PATH_ROWS = ("recognition net", "dynamics model (encode + net)", GT_ROW, *R_ROWS)
 
 
 def path_calls(models: Models, work: Workload) -> dict[str, tuple[str, list[Callable[[], Any]]]]:
@@ -353,6 +377,14 @@ def path_calls(models: Models, work: Workload) -> dict[str, tuple[str, list[Call
         PATH_ROWS[1]: ("1 scene", [partial(dynamics, models, work, r) for r in scenes]),
         GT_ROW: ("1 scene", [partial(gt_path, models, work, r) for r in scenes]),
         R_ROW: (f"(1, {points}, 3)", [partial(r_path, models, work, r) for r in scenes]),
+        CONTACT_ROW: (
+            f"(1, {points}, 3)",
+            [partial(r_path_contact, models, work, r, False) for r in scenes],
+        ),
+        PRIOR_ROW: (
+            f"(1, {points}, 3) + prior",
+            [partial(r_path_contact, models, work, r, True) for r in scenes],
+        ),
     }
 
 
@@ -404,7 +436,7 @@ def latency_row(key: Key, done: dict[Key, tuple[str, Timed]]) -> list[str]:
     gt = done.get((GT_ROW, objects, threads))
     single = done.get((name, objects, 1))
     notes = ""
-    if name == R_ROW:
+    if name in R_ROWS:
         found = timed.results
         notes = f"{statistics.mean(found):.1f} objects recognised (true {objects})"
         notes += f"; {found.count(0)} scene(s) refused" if 0 in found else ""
