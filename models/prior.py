@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from sqpd.models.geometry import normalized_distance
-from sqpd.models.point_graph import components, neighbour_graph, renumber
+from sqpd.models.point_graph import renumber
 from sqpd.models.poses import inverse_transform_points, quaternion_to_matrix
 from sqpd.models.scene import SceneBatch
 from sqpd.models.segmenters import Segmenter, SubsampledSegmenter
@@ -82,19 +82,18 @@ def _name_segments(
     points: NDArray[np.float32],
     segments: NDArray[np.int64],
     claims: NDArray[np.int64],
-    nearest: NDArray[np.float64],
     n: int,
     min_points: int,
-    far: float,
 ) -> NDArray[np.int64]:
     """One cloud's keys: prior slot j (< ``n``) or a new object (≥ ``n``), −1 none.
 
     Each prior slot names the segment holding most of its claims (if at least ``min_points``);
     a segment named by several slots (objects the segmenter merged) is split along their
     claims, its other points going to the nearest claimed point; a segment named by none is a
-    new object. Inside a named segment, a connected piece of unclaimed points of at least
-    ``min_points`` points whose median distance to the prior surfaces (``nearest``) exceeds
-    ``far`` is a new object too (one the prior does not hold, merged with one it holds)."""
+    new object. Unclaimed points of a named segment stay with it: a pushed object often ends
+    a few cm from its prediction, and cutting off its unclaimed part (tried: as a new object
+    where it lies over 4 cm from every prior surface) split objects in the closed loop: wrong
+    count 12.5 % after 5 pushes with the contact segmenter, 2.5 % without the prior)."""
     keys = np.full_like(segments, -1)
     real = segments >= 0
     pairs, votes = np.unique(np.stack([claims[real], segments[real]], 1)[claims[real] >= 0],
@@ -106,28 +105,20 @@ def _name_segments(
         if votes[best] >= min_points:
             namers.setdefault(int(pairs[best, 1]), []).append(int(slot))
     fresh = n
-    rows, cols = neighbour_graph(points, 2.0) if namers else (np.zeros(0, np.int64),) * 2
     for segment in np.unique(segments[real]).tolist():
         inside = np.flatnonzero(segments == segment)
         slots = namers.get(segment, [])
         if not slots:
             keys[inside], fresh = fresh, fresh + 1
-            continue
-        own = np.where(np.isin(claims[inside], slots), claims[inside], -1)
-        loose = np.zeros(len(segments), dtype=bool)
-        loose[inside[own < 0]] = True
-        linked = loose[rows] & loose[cols] & (segments[rows] == segments[cols])
-        pieces = components(len(segments), rows[linked], cols[linked])
-        for piece in np.unique(pieces[loose]).tolist():
-            members = loose & (pieces == piece)
-            if members.sum() >= min_points and np.median(nearest[members]) > far:
-                keys[members], fresh = fresh, fresh + 1
-        claimed = own >= 0
-        keys[inside[claimed]] = own[claimed]
-        rest = inside[~claimed & (keys[inside] < 0)]
-        if len(rest):
-            _, near = cKDTree(points[inside[claimed]]).query(points[rest])
-            keys[rest] = own[claimed][near]
+        elif len(slots) == 1:
+            keys[inside] = slots[0]
+        else:
+            own = np.where(np.isin(claims[inside], slots), claims[inside], -1)
+            claimed = own >= 0
+            keys[inside[claimed]] = own[claimed]
+            if not claimed.all():
+                _, near = cKDTree(points[inside[claimed]]).query(points[inside[~claimed]])
+                keys[inside[~claimed]] = own[claimed][near]
     return keys
 
 
@@ -139,8 +130,7 @@ class PriorSegmenter:
         segmenter: segments the clouds first.
         prior: B scenes of the objects expected, world frame.
         reach: how far from a prior surface a point may be claimed, metres.
-        min_points: fewest claims that name a segment, fewest points of a segment or of a
-            new piece.
+        min_points: fewest claims that name a segment, fewest points of a segment.
     """
 
     name = "prior"
@@ -158,9 +148,7 @@ class PriorSegmenter:
     def __call__(self, clouds: Tensor, mask: Tensor) -> Tensor:
         mask = mask.cpu()
         cpu_clouds = clouds.detach().to("cpu", torch.float32)
-        distances = surface_distances(cpu_clouds, self.prior)
-        claims = claim(distances, mask, self.reach)
-        nearest = distances.min(-1).values
+        claims = claim(surface_distances(cpu_clouds, self.prior), mask, self.reach)
         segmented = renumber(self.segmenter(clouds, mask).cpu(), self.min_points)
         segmented = segmented.masked_fill(~mask, -1)
         labels = torch.full_like(segmented, -1)
@@ -168,8 +156,8 @@ class PriorSegmenter:
             real = torch.nonzero(mask[k]).squeeze(1)
             keys = _name_segments(
                 cpu_clouds[k][real].numpy(), segmented[k][real].numpy().astype(np.int64),
-                claims[k][real].numpy().astype(np.int64), nearest[k][real].numpy(),
-                self.prior.max_objects, self.min_points, 2 * self.reach,
+                claims[k][real].numpy().astype(np.int64), self.prior.max_objects,
+                self.min_points,
             )  # fmt: skip
             labels[k, real] = torch.from_numpy(keys)
         return labels

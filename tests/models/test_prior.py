@@ -16,7 +16,7 @@ from sqpd.models.checkpoints import load_recognition
 from sqpd.models.pipeline import RPipeline
 from sqpd.models.prior import claim, compact, surface_distances
 from sqpd.models.scene import SceneBatch, SceneObjects
-from sqpd.models.segmenters import EuclideanSegmenter, segment_counts
+from sqpd.models.segmenters import EuclideanSegmenter, make_segmenter, segment_counts
 
 
 @pytest.fixture(scope="module")
@@ -78,9 +78,14 @@ def test_the_prior_keeps_identities_and_separates_touching_objects(
     # Recognised from the points, not the prior (12 mm off every object) copied back.
     assert float(np.median(errors)) < 0.004
     assert max(errors) < 0.02
-    # An object the prior does not hold is found as a new one (identity -1).
+    # An object the prior does not hold is a new one (identity -1) where the segmenter finds
+    # it apart; the clustering merges it with a held one, which then keeps it.
     partial = SceneBatch.from_list([_prior(packed[1], [0, 1, 2], 9)])
     scene, identities = pipeline.recognize_with_prior(clouds[1:2], TABLE_Z, partial)
+    assert sorted(identities[0][scene.mask[0]].tolist()) == [0, 1, 2]
+    contact = make_segmenter("contact", None)
+    scene, identities = pipeline.recognize_with_prior(clouds[1:2], TABLE_Z, partial,
+                                                      segmenter=contact)  # fmt: skip
     assert sorted(identities[0][scene.mask[0]].tolist()) == [-1, 0, 1, 2]
 
 
