@@ -111,7 +111,7 @@ def plan_requests(
     # PlanRequest has the scene fields of PredictRequest (objects or point_cloud, table_z,
     # segmentation): the core builds its scene as for predict.
     try:
-        scene, echo, ok, out, tables, _ = core._pending("plan", cast(Any, requests), deadline)
+        scene, echo, _, ok, out, tables, _ = core._pending("plan", cast(Any, requests), deadline)
     except ModelNotLoaded as exc:
         return [exc] * len(requests)
     planner = Planner(core.gt)

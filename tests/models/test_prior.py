@@ -16,7 +16,7 @@ from sqpd.models.checkpoints import load_recognition
 from sqpd.models.pipeline import RPipeline
 from sqpd.models.prior import claim, compact, surface_distances
 from sqpd.models.scene import SceneBatch, SceneObjects
-from sqpd.models.segmenters import EuclideanSegmenter, segment_counts
+from sqpd.models.segmenters import EuclideanSegmenter, make_segmenter, segment_counts
 
 
 @pytest.fixture(scope="module")
@@ -78,9 +78,14 @@ def test_the_prior_keeps_identities_and_separates_touching_objects(
     # Recognised from the points, not the prior (12 mm off every object) copied back.
     assert float(np.median(errors)) < 0.004
     assert max(errors) < 0.02
-    # An object the prior does not hold is found as a new one (identity -1).
+    # An object the prior does not hold is a new one (identity -1) where the segmenter finds
+    # it apart; the clustering merges it with a held one, which then keeps it.
     partial = SceneBatch.from_list([_prior(packed[1], [0, 1, 2], 9)])
     scene, identities = pipeline.recognize_with_prior(clouds[1:2], TABLE_Z, partial)
+    assert sorted(identities[0][scene.mask[0]].tolist()) == [0, 1, 2]
+    contact = make_segmenter("contact", None)
+    scene, identities = pipeline.recognize_with_prior(clouds[1:2], TABLE_Z, partial,
+                                                      segmenter=contact)  # fmt: skip
     assert sorted(identities[0][scene.mask[0]].tolist()) == [-1, 0, 1, 2]
 
 
@@ -96,3 +101,21 @@ def test_claim_and_compact_keep_the_prior_order() -> None:
     compacted, kept = compact(torch.tensor([[5, 5, 2, 2, 2, -1, 7]]), min_points=2)
     assert compacted.tolist() == [[1, 1, 0, 0, 0, -1, -1]]
     assert kept == [[2, 5]]
+
+
+def test_a_cloud_beyond_the_segmentation_points_is_named_on_a_subsample(
+    packed: list[dict[str, NDArray[Any]]], bundled_weights: Path
+) -> None:
+    torch.set_num_threads(1)
+    pipeline = RPipeline(EuclideanSegmenter(), load_recognition(bundled_weights / "recognition"),
+                         None, segmentation_points=1024)  # fmt: skip
+    record = packed[0]
+    n = int(record["n_objects"])
+    cloud = torch.from_numpy(record["cloud_before"]).float()[None]  # 2048 points > 1024
+    order = list(range(n))[::-1]
+    prior = SceneBatch.from_list([_prior(record, order, 3)])
+    scene, identities = pipeline.recognize_with_prior(cloud, TABLE_Z, prior)
+    assert sorted(identities[0][scene.mask[0]].tolist()) == list(range(n))
+    for slot in range(n):
+        truth = record["positions_before"][order[int(identities[0, slot])], :2]
+        assert float(np.linalg.norm(scene.positions[0, slot, :2].numpy() - truth)) < 0.01
