@@ -104,7 +104,7 @@ def _face_patches(size: Tensor, spacing: float) -> tuple[Tensor, Tensor]:
     return torch.cat(points)[order], torch.bincount(ids, minlength=offset)
 
 
-@functools.lru_cache(maxsize=4096)
+@functools.lru_cache(maxsize=512)
 def _object_samples(
     size: tuple[float, ...], exponents: tuple[float, ...], spacing: float
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:

@@ -429,11 +429,12 @@ class _Library:
     A shape's samples are those of :func:`~sqpd.models.refinement.surface_samples` (the torch
     reference), made by :func:`~sqpd.models.sampling_kernel.object_samples` (~0.1 ms per shape
     at 2 mm, appended in compiled code) with a box around each patch's samples for a second
-    cull. Up to :attr:`LIMIT` shapes are kept between calls (~0.4 MB each at 2 mm); past that
-    the library starts afresh.
+    cull. Up to :attr:`LIMIT` shapes are kept between calls (~0.4 MB each at 2 mm, so ~200 MB
+    at most: the R path brings new sizes with every cloud); past that the library starts afresh,
+    which costs ~0.2 ms per shape to sample again.
     """
 
-    LIMIT = 4096
+    LIMIT = 512
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
