@@ -429,12 +429,13 @@ class _Library:
     A shape's samples are those of :func:`~sqpd.models.refinement.surface_samples` (the torch
     reference), made by :func:`~sqpd.models.sampling_kernel.object_samples` (~0.1 ms per shape
     at 2 mm, appended in compiled code) with a box around each patch's samples for a second
-    cull. Up to :attr:`LIMIT` shapes are kept between calls (~0.4 MB each at 2 mm, so ~200 MB
-    at most: the R path brings new sizes with every cloud); past that the library starts afresh,
-    which costs ~0.2 ms per shape to sample again.
+    cull. Up to :attr:`LIMIT` shapes are kept between calls (~0.4 MB each at 2 mm, so ~0.8 GB
+    at most; the R path brings new sizes with every cloud); past that the library starts
+    afresh, which costs ~0.2 ms per shape to sample again. The limit holds a batch of 512
+    four-object scenes, so a batch seen again is not resampled.
     """
 
-    LIMIT = 512
+    LIMIT = 2048
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
