@@ -2,10 +2,11 @@
 
 Run: ``python bench/service.py --replicas 1,2 [--quick]`` (or ``python bench/replicas.py``).
 For each replica count N: one ``sqpd router`` process, N ``sqpd serve --replica-id rK
---zenoh-mode client`` processes on the bundled models (one torch thread each, batching delay
-2 ms), and :class:`~sqpd.client.zenoh_client.ZenohClient` threads in this process sending R-path
-predictions (2048-point clouds of 4 objects, repulsion on, the default segmenter; the clouds of
-``bench/service.py``'s R-path cells) to the replica with the fewest outstanding requests.
+--zenoh-mode client`` processes on the bundled models (one torch and one numba thread each,
+batching delay 2 ms), and :class:`~sqpd.client.zenoh_client.ZenohClient` threads in this
+process sending R-path predictions (2048-point clouds of 4 objects, repulsion on, the default
+segmenter; the clouds of ``bench/service.py``'s R-path cells) to the replica with the fewest
+outstanding requests.
 
 Prints a table: answers/s, p50/p99 latency, errors, failovers, the share of each replica, and
 the CPU (in cores) of the client (this process), of the router, of the replicas, and of other
@@ -43,7 +44,7 @@ TARGET_RATIO = 1.5
 
 
 def _sqpd(*args: str) -> subprocess.Popen[bytes]:
-    env = {**os.environ, "PYTHONPATH": str(SRC), "OMP_NUM_THREADS": "1"}
+    env = {**os.environ, "PYTHONPATH": str(SRC), "OMP_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
     return subprocess.Popen([sys.executable, "-m", "sqpd.service.cli", *args], env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
 
@@ -204,7 +205,8 @@ def run(counts: list[int], seconds: float, data: Path = DATA) -> int:
     print(f"- machine: {os.cpu_count()} CPU cores; load average {os.getloadavg()} at the start")
     print(f"- {seconds:g} s per row after a warm-up of one answer per client thread; "
           f"{THREADS_PER_REPLICA} SDK threads per replica (closed loop), "
-          "one `sqpd router`, replicas with 1 torch thread and max_delay_ms 2")  # fmt: skip
+          "one `sqpd router`, replicas with 1 torch and 1 numba thread each, "
+          "max_delay_ms 2")  # fmt: skip
     print(f"- requests: `/v1/predict` R path ({R_POINTS} points, {R_OBJECTS} objects, "
           f"repulsion, default segmenter); clouds: {source}\n")  # fmt: skip
     rows = []

@@ -64,7 +64,11 @@ class Settings(BaseSettings):
         default=None, description="folder with the checkpoints; the bundled models when unset"
     )
     torch_threads: int = Field(
-        default=1, ge=1, description="torch intra-op threads for the model core"
+        default=1,
+        ge=1,
+        description="torch intra-op threads for the model core (the compiled repulsion and "
+        "measurement kernels take NUMBA_NUM_THREADS from the environment: all cores by "
+        "default; set it to 1 for one-thread replicas)",
     )
 
     # Micro-batcher
