@@ -244,7 +244,9 @@ def drive(
         http_send = make_http()
         n = 0
         while time.perf_counter() < stop_at:
-            request = rng.choice(mix[rng.choices(kinds, weights)[0]])
+            # Each kind once first, so that a short run (the test's) sees every kind.
+            kind = kinds[n] if n < len(kinds) else rng.choices(kinds, weights)[0]
+            request = rng.choice(mix[kind])
             over_zenoh = request.zenoh and (index + n) % 2 == 1
             n += 1
             asked = time.perf_counter()

@@ -20,7 +20,7 @@ pytestmark = [
 
 
 def test_a_short_soak_answers_every_request_as_it_must(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["--seconds", "6", "--warmup", "2", "--concurrency", "4", "--seed", "3"]) == 0
+    assert main(["--seconds", "8", "--warmup", "4", "--concurrency", "4", "--seed", "3"]) == 0
     out = capsys.readouterr().out
     assert "| 5xx answers | 0 |" in out
     assert "Unexpected statuses: 0" in out
