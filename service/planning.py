@@ -30,6 +30,7 @@ from sqpd.models.planning import PlanTask as ModelTask
 from sqpd.models.planning.candidates import START_OFFSETS
 from sqpd.service.core import _NO_TIMING, ModelCore, ModelNotLoaded, _wire_poses
 from sqpd.service.errors import invalid
+from sqpd.service.table_height import TableChoice
 
 
 def model_task(task: WireTask) -> ModelTask:
@@ -87,7 +88,11 @@ def _candidate(rank: int, sequence: PlannedSequence, count: int) -> PlanCandidat
 
 
 def _response(
-    result: PlanResult, objects: list[SceneObject], overlapping: bool, versions: dict[str, str]
+    result: PlanResult,
+    objects: list[SceneObject],
+    overlapping: bool,
+    versions: dict[str, str],
+    table: TableChoice,
 ) -> PlanResponse:
     return PlanResponse(
         objects=objects,
@@ -101,6 +106,8 @@ def _response(
         overlapping_before=overlapping,
         models=versions,
         timing_ms=_NO_TIMING,
+        table_z=table.table_z,
+        warnings=list(table.warnings),
     )
 
 
@@ -141,8 +148,5 @@ def plan_requests(
         except Cancelled as exc:
             out[i] = exc
             continue
-        answer = _response(result, echo[k], bool(overlapping[k]), versions)
-        out[i] = answer.model_copy(
-            update={"table_z": table.table_z, "warnings": list(table.warnings)}
-        )
+        out[i] = _response(result, echo[k], bool(overlapping[k]), versions, table)
     return out

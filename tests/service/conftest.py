@@ -71,6 +71,17 @@ def services() -> Iterator[Services]:
 
 
 @pytest.fixture(scope="session")
+def service() -> Iterator[ServiceProcess]:
+    """An HTTP-only service on the bundled models, default settings (a module that needs other
+    settings defines its own ``service``)."""
+    process = ServiceProcess(Settings(port=free_port(), zenoh_enabled=False)).start()
+    try:
+        yield process.wait()
+    finally:
+        process.stop()
+
+
+@pytest.fixture(scope="session")
 def zenoh_a(services: Services) -> Iterator[Any]:
     session = zenoh_session("peer", [services.a_zenoh])
     yield session

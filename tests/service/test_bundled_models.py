@@ -6,7 +6,6 @@ service adds transport and batching but changes nothing in the prediction.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -23,21 +22,12 @@ from sqpd.service.core import wire_scene
 from sqpd.service.loading import BUNDLED, find_models
 from sqpd.service.settings import Settings
 from tests.helpers import BUNDLED_WEIGHTS
-from tests.service.helpers import ServiceProcess, free_port, post, scene_objects
+from tests.service.helpers import ServiceProcess, post, scene_objects
 
 pytestmark = pytest.mark.skipif(
     not (BUNDLED_WEIGHTS / "dynamics.json").exists(), reason="no bundled dynamics checkpoint"
 )
 PUSH = {"start": [-0.2, 0.0, 0.02], "direction": [1.0, 0.0, 0.0]}
-
-
-@pytest.fixture(scope="module")
-def service() -> Iterator[ServiceProcess]:
-    process = ServiceProcess(Settings(port=free_port(), zenoh_enabled=False)).start()
-    try:
-        yield process.wait()
-    finally:
-        process.stop()
 
 
 def _scene(objects: list[dict[str, Any]]) -> SceneBatch:

@@ -5,7 +5,6 @@ cloud in millimetres. The scenes are real MuJoCo scenes and camera scans (``sqpd
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from typing import Any
 
 import httpx
@@ -16,10 +15,9 @@ from sqpd.client import codec
 from sqpd.client.sim.camera import CloudConfig
 from sqpd.client.sim.episode import SceneConfig, simulate_scene
 from sqpd.client.sim.world import TABLE_TOP
-from sqpd.service.settings import Settings
 from sqpd.service.table_height import TABLE_TOLERANCE
 from tests.helpers import BUNDLED_WEIGHTS
-from tests.service.helpers import ServiceProcess, free_port, post
+from tests.service.helpers import ServiceProcess, post
 
 pytestmark = [
     pytest.mark.skipif(
@@ -28,15 +26,6 @@ pytestmark = [
     pytest.mark.timeout(300),
 ]
 WRONG_BY = 0.24  # the case: the table given 24 cm below the objects
-
-
-@pytest.fixture(scope="module")
-def service() -> Iterator[ServiceProcess]:
-    process = ServiceProcess(Settings(port=free_port(), zenoh_enabled=False)).start()
-    try:
-        yield process.wait()
-    finally:
-        process.stop()
 
 
 @pytest.fixture(scope="module")
