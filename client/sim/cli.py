@@ -67,7 +67,12 @@ def _run_generate(args: argparse.Namespace) -> int:
         engine=args.engine,
     )
     t = time.perf_counter()
-    manifest, cost = generate(cfg)
+    if args.ray is not None:
+        from sqpd.client.sim.ray_generate import generate_on_ray
+
+        manifest, cost = generate_on_ray(cfg, args.ray)
+    else:
+        manifest, cost = generate(cfg)
     wall = time.perf_counter() - t
     records = {k: v["records"] for k, v in manifest["splits"].items()}
     print(
@@ -149,6 +154,11 @@ def add_data_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         "--seed", type=int, default=0, help="dataset seed (each scene derives its own)"
     )
     gen.add_argument("--workers", type=int, default=1, help="worker processes")
+    gen.add_argument(
+        "--ray", default=None, metavar="ADDRESS",
+        help="simulate the scenes as Ray tasks (extra 'ray'): local (a cluster in this "
+        "process), auto or HOST:PORT; the same shards as a local run (--workers is unused)",
+    )  # fmt: skip
     gen.add_argument("--shard-size", type=int, default=100, help="scenes per shard file")
     gen.add_argument("--points", type=int, default=2048, help="points per cloud")
     gen.add_argument("--width", type=int, default=640, help="camera image width (px)")

@@ -14,7 +14,7 @@ import multiprocessing
 import os
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -29,6 +29,7 @@ from sqpd.client.sim.episode import (
     MAX_OBJECTS,
     CostSplit,
     Engine,
+    Record,
     SceneConfig,
     simulate_scene,
 )
@@ -175,17 +176,24 @@ def shard_complete(task: ShardTask) -> bool:
     return bool(info.get("sha256") == fmt.file_sha256(task.path))
 
 
-def make_shard(task: ShardTask) -> ShardResult:
-    """Simulate the task's scenes and write the shard and its sidecar (run in a worker)."""
+def simulate_scenes(task: ShardTask, first: int, count: int) -> tuple[list[Record], CostSplit]:
+    """The records of scenes [first, first + count) of the task's split, in scene order, and
+    what simulating them cost (a worker's or a Ray task's job; the arrays depend only on the
+    dataset seed, the split and the scene index)."""
     cost = CostSplit()
-    records = []
-    for i in range(task.first, task.first + task.count):
+    records: list[Record] = []
+    for i in range(first, first + count):
         n = task.object_counts[i % len(task.object_counts)]
         cfg = dataclasses.replace(
             task.scene, n_objects=n, size_set=task.split.size_set, pushes=task.split.pushes,
             slots=max(DEFAULT_SLOTS, *task.object_counts),
         )  # fmt: skip
         records.extend(simulate_scene(cfg, task.seed, task.split.code, i, cost, task.engine))
+    return records, cost
+
+
+def write_shard(task: ShardTask, records: list[Record], cost: CostSplit) -> ShardResult:
+    """Write the task's shard of ``records`` (all its scenes', in order) and its sidecar."""
     with cost.measure("writing"):
         sha = fmt.write_shard(task.path, fmt.stack_records(records))
         fmt.write_json(
@@ -198,6 +206,11 @@ def make_shard(task: ShardTask) -> ShardResult:
             },
         )
     return ShardResult(task, len(records), sha, cost)
+
+
+def make_shard(task: ShardTask) -> ShardResult:
+    """Simulate the task's scenes and write the shard and its sidecar (run in a worker)."""
+    return write_shard(task, *simulate_scenes(task, task.first, task.count))
 
 
 def plan(cfg: GenerateConfig) -> list[ShardTask]:
@@ -225,7 +238,13 @@ def check_writable(out: Path) -> None:
         raise ValueError(f"cannot write to output folder {out}: {exc.strerror or exc}") from exc
 
 
-def _run(tasks: list[ShardTask], workers: int) -> Iterator[ShardResult]:
+#: How the shards still to make are made: the shard tasks in, the written shards out (in any
+#: order). :func:`run_local` by default; :mod:`sqpd.client.sim.ray_generate` on Ray.
+ShardRunner = Callable[[list[ShardTask]], Iterator[ShardResult]]
+
+
+def run_local(tasks: list[ShardTask], workers: int) -> Iterator[ShardResult]:
+    """Make the shards in this process, or in ``workers`` spawn-started processes."""
     if workers == 1 or len(tasks) <= 1:
         yield from map(make_shard, tasks)
         return
@@ -238,9 +257,13 @@ def _worker_init() -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-def generate(cfg: GenerateConfig) -> tuple[dict[str, Any], CostSplit]:
+def generate(
+    cfg: GenerateConfig, runner: ShardRunner | None = None
+) -> tuple[dict[str, Any], CostSplit]:
     """Make (or finish) the dataset in ``cfg.out``; returns the manifest and the cost split of the
-    shards made in this run (skipped shards cost nothing)."""
+    shards made in this run (skipped shards cost nothing). ``runner`` makes the missing shards
+    (default: :func:`run_local` with ``cfg.workers``); the settings, the resume check and the
+    manifest stay here."""
     check_writable(cfg.out)
     settings = cfg.settings()
     settings_path = cfg.out / fmt.SETTINGS
@@ -261,7 +284,8 @@ def generate(cfg: GenerateConfig) -> tuple[dict[str, Any], CostSplit]:
         total=total, initial=done_scenes, unit="scene", disable=not cfg.progress, file=sys.stderr
     )
     with bar:
-        for result in _run(todo, cfg.workers):
+        make = runner or (lambda tasks: run_local(tasks, cfg.workers))
+        for result in make(todo):
             cost.add(result.cost)
             bar.update(result.task.count)
     manifest = _manifest(cfg, tasks, settings)
