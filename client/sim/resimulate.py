@@ -56,6 +56,9 @@ class ResimulationConfig:
         materials: the range friction is drawn from (the training data's range).
         physics: the simulation settings (the generator's defaults).
         workers: processes (spawn-started); 1 runs in this process.
+        ray: a Ray cluster's address (``local``, ``auto`` or ``host:port``; the extra
+            ``ray``): the chunks of pushes run as Ray tasks there instead (``workers`` is
+            then unused); the outcomes are the same, a push's draws depend on its index only.
     """
 
     draws: int = 6
@@ -63,6 +66,7 @@ class ResimulationConfig:
     materials: MaterialRanges = field(default_factory=MaterialRanges)
     physics: PhysicsParams = field(default_factory=PhysicsParams)
     workers: int = 1
+    ray: str | None = None
 
     def __post_init__(self) -> None:
         if self.draws < 1:
@@ -172,7 +176,12 @@ def resimulate(
         )
         for k in range(0, total, chunk)
     ]
-    if config.workers == 1 or len(tasks) <= 1:
+    if config.ray is not None:
+        from sqpd.client.sim.ray_cluster import map_ordered, ray_cluster
+
+        with ray_cluster(config.ray):
+            parts = map_ordered(_resimulate_chunk, tasks)
+    elif config.workers == 1 or len(tasks) <= 1:
         parts = [_resimulate_chunk(t) for t in tasks]
     else:
         ctx = multiprocessing.get_context("spawn")

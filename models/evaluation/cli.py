@@ -6,12 +6,14 @@ torch is imported only when the command runs, so building the parser needs no to
 from __future__ import annotations
 
 import argparse
+import contextlib
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from sqpd.models import BUNDLED_WEIGHTS
 
 if TYPE_CHECKING:
+    from sqpd.client.sim.resimulate import ResimulationConfig
     from sqpd.models.nets.recognition import RecognitionNetwork
     from sqpd.models.nets.segmentation import SegmentationNetwork
     from sqpd.models.pipeline import GTPipeline
@@ -37,7 +39,6 @@ def _run_eval(args: argparse.Namespace) -> int:
     import shlex
 
     from sqpd.models.checkpoints import load_repulsion_config
-    from sqpd.models.evaluation.gt_path import write_report
     from sqpd.models.repulsion import RepulsionConfig
 
     sections = [s.strip() for s in args.sections.split(",") if s.strip()]
@@ -60,21 +61,23 @@ def _run_eval(args: argparse.Namespace) -> int:
     if thesis is None and (BUNDLED_WEIGHTS / "thesis" / "dynamics.json").exists():
         thesis = str(BUNDLED_WEIGHTS / "thesis" / "dynamics")
     resimulation = None
+    if args.ray is not None and not (args.resim_draws > 0 and set(GT_SECTIONS) & set(sections)):
+        raise ValueError(
+            "--ray spreads the re-simulation row of the GT sections: name one of "
+            f"{', '.join(GT_SECTIONS)} in --sections and keep --resim-draws above 0"
+        )
     if args.resim_draws > 0 and set(GT_SECTIONS) & set(sections):
         from sqpd.client.sim.resimulate import ResimulationConfig
 
-        resimulation = ResimulationConfig(draws=args.resim_draws, workers=args.resim_workers)
-    for name, (key, data_arg) in GT_SECTIONS.items():
-        if name not in sections:
-            continue
-        from sqpd.models.evaluation.gt_path import evaluate_gt_path
+        resimulation = ResimulationConfig(
+            draws=args.resim_draws, workers=args.resim_workers, ray=args.ray
+        )
+    with contextlib.ExitStack() as cluster:
+        if args.ray is not None:  # one cluster for every GT section
+            from sqpd.client.sim.ray_cluster import ray_cluster
 
-        result = evaluate_gt_path(
-            getattr(args, data_arg), dynamics, repulsion, args.official, args.limit,
-            thesis=thesis if thesis != dynamics else None, resimulation=resimulation,
-        )  # fmt: skip
-        write_report(result, out, command, key=key)
-        print(result["markdown"])
+            cluster.enter_context(ray_cluster(args.ray))
+        _run_gt_sections(args, sections, dynamics, repulsion, thesis, resimulation, command, out)
     if "ablation" in sections:
         from sqpd.models.evaluation.ablation import evaluate_ablation
 
@@ -95,6 +98,29 @@ def _run_eval(args: argparse.Namespace) -> int:
         run_plan_section(args, dynamics, repulsion, command, out)
     print(f"wrote {out}")
     return 0
+
+
+def _run_gt_sections(
+    args: argparse.Namespace,
+    sections: list[str],
+    dynamics: str,
+    repulsion: RepulsionConfig,
+    thesis: str | None,
+    resimulation: ResimulationConfig | None,
+    command: str,
+    out: Path,
+) -> None:
+    from sqpd.models.evaluation.gt_path import evaluate_gt_path, write_report
+
+    for name, (key, data_arg) in GT_SECTIONS.items():
+        if name not in sections:
+            continue
+        result = evaluate_gt_path(
+            getattr(args, data_arg), dynamics, repulsion, args.official, args.limit,
+            thesis=thesis if thesis != dynamics else None, resimulation=resimulation,
+        )  # fmt: skip
+        write_report(result, out, command, key=key)
+        print(result["markdown"])
 
 
 def _run_eval_models(
@@ -272,6 +298,11 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     ev.add_argument(
         "--resim-workers", type=int, default=2, help="processes of the re-simulation row"
     )
+    ev.add_argument(
+        "--ray", default=None, metavar="ADDRESS",
+        help="re-simulate the GT sections' pushes as Ray tasks (extra 'ray'): local (a "
+        "cluster in this process), auto or HOST:PORT; the same tables as without",
+    )  # fmt: skip
     ev.add_argument(
         "--ablation", default="runs/ablation",
         help="folder of the ablation's training runs (one sub-folder each, with best.json)",
