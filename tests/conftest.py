@@ -7,6 +7,7 @@ penetrate, or enough scenes to train on) make their own dataset with
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -30,3 +31,26 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
         tmp_path_factory.mktemp("tiny_dataset"), seed=5, train=8, val=4, test=8, sequences=6,
         sequence_length=3, shard_size=8, object_counts=(2, 3),
     )  # fmt: skip
+
+
+@pytest.fixture(scope="session")
+def two_node_ray() -> Iterator[str]:
+    """A 2-node Ray cluster on loopback (``ray.cluster_utils.Cluster``, one CPU per node, no
+    dashboard; about 8 s), this process connected to it; its address. Skipped without Ray."""
+    pytest.importorskip("ray", reason="the 'ray' extra is not installed")
+    import ray
+    from ray.cluster_utils import Cluster
+
+    from sqpd.client.sim.ray_cluster import use_loopback
+
+    use_loopback()
+    node = {"num_cpus": 1, "include_dashboard": False, "node_ip_address": "127.0.0.1"}
+    cluster = Cluster(initialize_head=True, head_node_args=node)
+    try:
+        cluster.add_node(**node)
+        cluster.wait_for_nodes(timeout=60)
+        ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
+        yield str(cluster.address)
+    finally:
+        ray.shutdown()
+        cluster.shutdown()

@@ -43,6 +43,10 @@ RESIMULATION_FIELDS = (
     "push_speed",
 )
 
+#: Pushes per Ray task (:attr:`ResimulationConfig.ray`): a few seconds of simulation each at
+#: 6 draws, so that a test split spreads over every node.
+RAY_PUSHES_PER_TASK = 4
+
 _KINDS: dict[int, Kind] = {code: kind for kind, code in KIND_CODES.items()}
 
 
@@ -168,6 +172,8 @@ def resimulate(
     if missing:
         raise ValueError(f"records lack the fields {missing}")
     total = len(records["n_objects"])
+    if config.ray is not None:
+        chunk = min(chunk, RAY_PUSHES_PER_TASK)
     tasks = [
         (
             {name: np.asarray(records[name])[k : k + chunk] for name in RESIMULATION_FIELDS},
