@@ -342,7 +342,7 @@ def fit(
     *,
     command: str | None,
     samples: int,
-    batch_loss: Callable[[Tensor], Tensor],
+    batch_loss: Callable[[Tensor, slice], Tensor],
     validate: Callable[[], dict[str, float]],
     save_best: Callable[[Path, Provenance], object],
     monitor: Monitor,
@@ -353,16 +353,20 @@ def fit(
 
     The run resumes from ``out/last.*`` when it is there. Each epoch of
     :func:`epoch_range` sets the :func:`cosine_lr` learning rate, steps once per batch of a
-    shuffled pass over the ``samples`` training samples (``batch_loss`` of the batch's sample
-    indices; the gradient norm clipped to ``grad_clip`` when given), then calls ``validate``.
+    shuffled pass over the ``samples`` training samples (``batch_loss(batch, rows)``: the mean
+    loss of the samples ``batch[rows]``, where ``batch`` holds the batch's sample indices and
+    ``rows`` is all of them in one process; the gradient norm clipped to ``grad_clip`` when
+    given), then calls ``validate``.
     When the monitored figure improves, ``save_best(out / "best", provenance)`` writes the
     checkpoint, with the network on the CPU and the provenance of :func:`data_provenance` with
     ``metrics = {"val": figures, "epoch": E, "train": asdict(config)}``. Every epoch then saves
     the resumable state, appends a row to ``curves.jsonl`` and prints a line (`` *`` marks a
     new best).
 
-    Under ``torchrun`` every process takes its share of each batch and the gradients are summed
-    before the step (:mod:`sqpd.models.training.distributed`); rank 0 writes the files.
+    Under ``torchrun`` every process takes its rows of each batch and the gradients are summed
+    before the step (:mod:`sqpd.models.training.distributed`); ``batch_loss`` draws any
+    per-sample random numbers for the whole batch and uses its rows, as one process does.
+    Rank 0 writes the files.
     """
     out = Path(config.out)
     ranks = distributed.join(config.device)
@@ -375,7 +379,7 @@ def fit(
             f"(best {monitor.best_format.format(state.best_metric)} at epoch {state.best_epoch})",
             flush=True,
         )
-    steps = math.ceil(samples / config.batch_size)
+    steps, rows = math.ceil(samples / config.batch_size), distributed.rows(ranks)
     for epoch in epoch_range(state.epoch, config.epochs, config.stop_after):
         lr = cosine_lr(config.lr, epoch, config.epochs)
         for group in optimizer.param_groups:
@@ -387,11 +391,11 @@ def fit(
                    disable=not ranks.main)  # fmt: skip
         for k in bar:
             batch = order[k * config.batch_size : (k + 1) * config.batch_size]
-            mine = distributed.share(batch, ranks)
+            mine = len(batch[rows])
             optimizer.zero_grad(set_to_none=True)
-            loss = torch.zeros(()) if len(mine) == 0 else batch_loss(mine)
+            loss = torch.zeros(()) if mine == 0 else batch_loss(batch, rows)
             if ranks.world > 1:  # this rank's part of the batch mean
-                loss = loss * (len(mine) / len(batch))
+                loss = loss * (mine / len(batch))
             if loss.requires_grad:
                 torch.autograd.backward(loss)
             distributed.sum_gradients(network, ranks)

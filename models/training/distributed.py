@@ -1,7 +1,15 @@
 """Data-parallel training under ``torchrun`` (``torchrun --standalone --nproc_per_node=N -m
 sqpd.service.cli train ...``): every process holds the whole network, takes every N-th sample of
 each batch, and the gradients are summed over the processes before each step, so that a step
-sees the same batch, and the same gradient up to float rounding, as one process would.
+sees the same batch, and the same gradient up to float rounding, as one process would. A
+trainer's per-sample random draws (point subsets, input noise) are drawn for the whole batch
+on every rank and cut to the rank's rows (:func:`rows`), so that every generator stays where
+one process's would be; drawing for the share alone gave rank 1 rank 0's draws.
+
+Float32 rounding is not the same: the summed gradient differs from one process's in its last
+bits, and early in a run Adam carries such differences onto a visibly different curve (a
+float64 run of one process and of two shares gives the same curve). Over a full run they
+land within 2 % of each other: ``python bench/torchrun_parity.py``.
 
 Without ``torchrun`` (no ``WORLD_SIZE`` in the environment, or 1) nothing here does anything and
 training runs as a single process. Backend: ``gloo`` on CPU, ``nccl`` on CUDA. Only rank 0
@@ -50,9 +58,14 @@ def same_order(order: Tensor, ranks: Ranks) -> Tensor:
     return order
 
 
+def rows(ranks: Ranks) -> slice:
+    """This rank's rows of a batch: every ``world``-th, from ``rank`` (all in one process)."""
+    return slice(None) if ranks.world == 1 else slice(ranks.rank, None, ranks.world)
+
+
 def share(batch: Tensor, ranks: Ranks) -> Tensor:
-    """This rank's samples of ``batch`` (sample indices): every ``world``-th, from ``rank``."""
-    return batch if ranks.world == 1 else batch[ranks.rank :: ranks.world]
+    """This rank's samples of ``batch`` (sample indices): ``batch[rows(ranks)]``."""
+    return batch if ranks.world == 1 else batch[rows(ranks)]
 
 
 def sum_gradients(network: nn.Module, ranks: Ranks) -> None:
@@ -76,4 +89,4 @@ def sum_value(value: float, ranks: Ranks) -> float:
     return float(total)
 
 
-__all__ = ["Ranks", "join", "same_order", "share", "sum_gradients", "sum_value"]
+__all__ = ["Ranks", "join", "rows", "same_order", "share", "sum_gradients", "sum_value"]

@@ -206,10 +206,17 @@ def evaluate(network: DynamicsNetwork, split: EncodedSplit, device: str) -> dict
     }
 
 
-def with_position_noise(x: Tensor, std: float, generator: torch.Generator) -> Tensor:
+def with_position_noise(
+    x: Tensor, std: float, generator: torch.Generator, rows: slice = slice(None),
+    drawn: int | None = None,
+) -> Tensor:  # fmt: skip
     """``x`` (E, 13, M) with N(0, std²) noise (m) on the other objects' ego-frame x, y (rows
-    1–2 of the real columns 1..M-1); the ego's own column stays at its origin."""
-    noise = torch.randn(x.shape[0], 2, x.shape[2], generator=generator, dtype=x.dtype) * std
+    1–2 of the real columns 1..M-1); the ego's own column stays at its origin.
+
+    ``drawn`` rows of noise are drawn (default E) and ``rows`` of them used: a rank's share of
+    a batch of ``drawn`` egos gets the noise one process would give those egos."""
+    count = x.shape[0] if drawn is None else drawn
+    noise = torch.randn(count, 2, x.shape[2], generator=generator, dtype=x.dtype)[rows] * std
     noise = noise.to(x.device)
     noise[:, :, 0] = 0.0
     out = x.clone()
@@ -283,11 +290,12 @@ def train_dynamics(config: DynamicsTrainConfig, command: str | None = None) -> P
             "--train-pushes 2 or more)"
         )
 
-    def batch_loss(idx: Tensor) -> Tensor:
+    def batch_loss(batch: Tensor, rows: slice) -> Tensor:
+        idx = batch[rows]
         x, a = x_all[idx].to(config.device), a_all[idx].to(config.device)
         contact = None if contact_all is None else contact_all[idx].to(config.device)
         if config.input_noise > 0.0:
-            x = with_position_noise(x, config.input_noise, generator)
+            x = with_position_noise(x, config.input_noise, generator, rows, len(batch))
         loss = training_loss(network(x, a, contact), y_all[idx].to(config.device), config)
         if config.rollout_weight > 0.0:
             pick = torch.randint(len(chained), (config.rollout_scenes,), generator=generator)

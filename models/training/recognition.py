@@ -188,8 +188,10 @@ def train_recognition(config: RecognitionTrainConfig, command: str | None = None
     network = RecognitionNetwork(config.network_config()).to(config.device)
     optimizer = torch.optim.Adam(network.parameters(), lr=config.lr)
 
-    def batch_loss(idx: Tensor) -> Tensor:
-        result = network(resample(train, idx, config.points, generator).to(config.device))
+    def batch_loss(batch: Tensor, rows: slice) -> Tensor:
+        idx = batch[rows]
+        clouds = resample(train, batch, config.points, generator)[rows]
+        result = network(clouds.to(config.device))
         return recognition_loss(
             result.size,
             result.exponents,

@@ -157,9 +157,10 @@ def train_segmentation(config: SegmentationTrainConfig, command: str | None = No
     network = SegmentationNetwork(network_config).to(config.device)
     optimizer = torch.optim.Adam(network.parameters(), lr=config.lr)
 
-    def batch_loss(idx: Tensor) -> Tensor:
-        index = subsample_indices(len(idx), train.clouds.shape[1], config.points, generator)
-        clouds, labels = _take(train.clouds[idx], train.labels[idx], index)
+    def batch_loss(batch: Tensor, rows: slice) -> Tensor:
+        idx = batch[rows]
+        index = subsample_indices(len(batch), train.clouds.shape[1], config.points, generator)
+        clouds, labels = _take(train.clouds[idx], train.labels[idx], index[rows])
         return hungarian_segmentation_loss(
             network(clouds.to(config.device)),
             labels.to(config.device),

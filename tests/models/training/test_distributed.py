@@ -65,3 +65,19 @@ def test_two_processes_train_like_one(tiny_dataset: Path, tmp_path: Path) -> Non
     for key, value in weights_one.items():
         if value.is_floating_point():
             assert torch.allclose(weights_two[key], value, rtol=1e-4, atol=1e-6), key
+
+
+@pytest.mark.skipif(not TORCHRUN.exists(), reason="torchrun is not installed beside python")
+def test_random_draws_per_sample_do_not_depend_on_the_share(
+    tiny_dataset: Path, tmp_path: Path
+) -> None:
+    """With input noise (a random draw per sample of each batch) two processes still follow
+    one: the batch's noise is drawn as one process draws it and each rank takes its rows (a
+    draw of the rank's share alone gave rank 1 rank 0's noise and moved the shuffling)."""
+    one, two = tmp_path / "one", tmp_path / "two"
+    noise = ("--input-noise", "0.003")
+    _train(tiny_dataset, one, 1, *noise)
+    _train(tiny_dataset, two, 2, *noise)
+    for a, b in zip(_curves(one), _curves(two), strict=True):
+        for key in ("train_loss", "val_loss", "val_position_error_cm"):
+            assert b[key] == pytest.approx(a[key], rel=1e-4), (a["epoch"], key)
