@@ -38,9 +38,7 @@ def _ray() -> Any:
     try:
         import ray
     except ImportError as exc:
-        raise ValueError(
-            "--ray needs Ray: pip install \"sqpd[ray]\" (tested with ray 2.61)"
-        ) from exc
+        raise ValueError('--ray needs Ray: pip install "sqpd[ray]" (tested with ray 2.61)') from exc
     return ray
 
 

@@ -13,6 +13,7 @@ check, resuming (complete shards are skipped) and the manifest stay in
 from __future__ import annotations
 
 from collections.abc import Iterator
+from typing import Any
 
 from sqpd.client.sim.episode import CostSplit, Record
 from sqpd.client.sim.generate import (
@@ -72,7 +73,7 @@ def run_on_ray(
         yield write_shard(task, records, cost)
 
 
-def generate_on_ray(cfg: GenerateConfig, address: str) -> tuple[dict[str, object], CostSplit]:
+def generate_on_ray(cfg: GenerateConfig, address: str) -> tuple[dict[str, Any], CostSplit]:
     """:func:`~sqpd.client.sim.generate.generate` with the scenes simulated on the Ray cluster
     at ``address`` (see :mod:`sqpd.client.sim.ray_cluster`)."""
     with ray_cluster(address):

@@ -49,15 +49,18 @@ def test_chunks_cover_every_scene_once(tmp_path: Path) -> None:
 
 
 def test_loopback_addresses() -> None:
-    assert is_loopback("local") and is_loopback("127.0.0.1:6379") and is_loopback("localhost")
-    assert not is_loopback("auto") and not is_loopback("10.0.0.5:6379")
+    for address in ("local", "127.0.0.1:6379", "localhost"):
+        assert is_loopback(address), address
+    for address in ("auto", "10.0.0.5:6379"):
+        assert not is_loopback(address), address
 
 
 def test_two_ray_nodes_write_the_shards_of_a_local_run(two_node_ray: str, tmp_path: Path) -> None:
     import ray
 
     alive = [n for n in ray.nodes() if n["Alive"]]
-    assert len(alive) == 2 and all(n["NodeManagerAddress"] == "127.0.0.1" for n in alive)
+    assert len(alive) == 2
+    assert all(n["NodeManagerAddress"] == "127.0.0.1" for n in alive)
     # With one CPU per node, two tasks at a time run on both nodes.
     assert len(set(map_ordered(_node_of_task, list(range(8))))) == 2
 
@@ -96,11 +99,12 @@ def test_a_cluster_that_does_not_answer_is_a_timeout(tmp_path: Path) -> None:
     code = (
         "from sqpd.client.sim.ray_cluster import ray_cluster\n"
         "try:\n"
-        "    with ray_cluster('127.0.0.1:9', timeout_s=20):\n"
+        "    with ray_cluster('127.0.0.1:9', timeout_s=5):\n"
         "        pass\n"
         "except (TimeoutError, ConnectionError) as exc:\n"
         "    print('refused:', exc)\n"
     )
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=120, check=False)  # fmt: skip
-    assert "refused:" in run.stdout and "127.0.0.1:9" in run.stdout, run.stdout + run.stderr[-2000:]
+    assert "refused:" in run.stdout, run.stdout + run.stderr[-2000:]
+    assert "127.0.0.1:9" in run.stdout
