@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -44,13 +45,15 @@ def two_node_ray() -> Iterator[str]:
     from sqpd.client.sim.ray_cluster import use_loopback
 
     use_loopback()
-    node = {"num_cpus": 1, "include_dashboard": False, "node_ip_address": "127.0.0.1"}
+    node: dict[str, Any] = {
+        "num_cpus": 1, "include_dashboard": False, "node_ip_address": "127.0.0.1"
+    }  # fmt: skip
     cluster = Cluster(initialize_head=True, head_node_args=node)
     try:
-        cluster.add_node(**node)
+        cluster.add_node(wait=True, **node)
         cluster.wait_for_nodes(timeout=60)
         ray.init(address=cluster.address, include_dashboard=False, log_to_driver=False)
         yield str(cluster.address)
     finally:
         ray.shutdown()
-        cluster.shutdown()
+        cluster.shutdown()  # type: ignore[no-untyped-call]

@@ -58,7 +58,7 @@ def test_loopback_addresses() -> None:
 def test_two_ray_nodes_write_the_shards_of_a_local_run(two_node_ray: str, tmp_path: Path) -> None:
     import ray
 
-    alive = [n for n in ray.nodes() if n["Alive"]]
+    alive = [n for n in ray.nodes() if n["Alive"]]  # type: ignore[no-untyped-call]
     assert len(alive) == 2
     assert all(n["NodeManagerAddress"] == "127.0.0.1" for n in alive)
     # With one CPU per node, two tasks at a time run on both nodes.
