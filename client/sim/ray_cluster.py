@@ -8,7 +8,7 @@ loopback, one CPU per core), ``auto`` (the cluster ``ray start`` made on this ma
 
 Every wait is bounded: connecting to a cluster (:data:`CONNECT_TIMEOUT_S`; starting a
 ``local`` one is bounded by Ray's own start-up timeouts) and each task's result
-(:data:`TASK_TIMEOUT_S` without any task finishing) raise :class:`TimeoutError` instead of
+(:data:`TASK_TIMEOUT_S` without any task finishing) raise :class:`RayUnavailableError` instead of
 hanging. Ray resolves a loopback address to the machine's interface address; a cluster that
 listens on loopback only is then never reached, so for loopback addresses (and ``local``)
 this module keeps Ray on loopback (:func:`use_loopback`).
@@ -23,11 +23,17 @@ from contextlib import contextmanager
 from typing import Any, TypeVar
 
 LOCAL = "local"
-#: Seconds to connect to (or start) a cluster.
-CONNECT_TIMEOUT_S = 120.0
+#: Seconds to connect to a running cluster (``SQPD_RAY_CONNECT_TIMEOUT_S`` overrides it).
+CONNECT_TIMEOUT_S = float(os.environ.get("SQPD_RAY_CONNECT_TIMEOUT_S", "30"))
 #: Seconds the driver waits for the next task to finish before giving up.
 TASK_TIMEOUT_S = 600.0
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
+
+
+class RayUnavailableError(ValueError):
+    """No Ray cluster answered at the address, or no task finished in time (a ValueError, so
+    that the ``sqpd`` commands report it in one line)."""
+
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -75,13 +81,13 @@ def _bounded(call: Callable[[], object], timeout_s: float, what: str) -> None:
     thread.start()
     thread.join(timeout_s)
     if thread.is_alive():
-        raise TimeoutError(f"{what}: no answer within {timeout_s:.0f} s")
+        raise TimeoutError(f"{what} within {timeout_s:.0f} s")
     if failure:
         raise failure[0]
 
 
 @contextmanager
-def ray_cluster(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[None]:
+def ray_cluster(address: str, timeout_s: float | None = None) -> Iterator[None]:
     """Be connected to the Ray cluster at ``address`` for the block (see the module docstring).
 
     A process already connected (``ray.init`` called before, by a caller or an outer block)
@@ -90,7 +96,8 @@ def ray_cluster(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[
 
     Raises:
         ValueError: Ray is not installed, or ``address`` is empty.
-        TimeoutError: the cluster did not answer within ``timeout_s``.
+        RayUnavailableError: the cluster refused the connection or did not answer within
+            ``timeout_s`` (default :data:`CONNECT_TIMEOUT_S`).
     """
     if not address:
         raise ValueError("--ray: give local, auto or HOST:PORT")
@@ -107,7 +114,11 @@ def ray_cluster(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> Iterator[
         # (PR_SET_PDEATHSIG), and Ray bounds its own start-up.
         ray.init(num_cpus=os.cpu_count() or 1, _node_ip_address="127.0.0.1", **options)
     else:
-        _bounded(lambda: ray.init(address=address, **options), timeout_s, f"Ray at {address}")
+        try:
+            wait = CONNECT_TIMEOUT_S if timeout_s is None else timeout_s
+            _bounded(lambda: ray.init(address=address, **options), wait, "no answer")
+        except (TimeoutError, ConnectionError) as exc:
+            raise RayUnavailableError(f"--ray {address}: no Ray cluster there ({exc})") from exc
     try:
         yield
     finally:
@@ -121,7 +132,7 @@ def map_unordered(
     the order they finish. Needs a connection (:func:`ray_cluster`).
 
     Raises:
-        TimeoutError: no task finished within ``timeout_s`` (the rest are cancelled).
+        RayUnavailableError: no task finished within ``timeout_s`` (the rest are cancelled).
         Whatever a task raised.
     """
     ray = _ray()
@@ -131,7 +142,7 @@ def map_unordered(
         while pending:
             done, _ = ray.wait(list(pending), num_returns=1, timeout=timeout_s)
             if not done:
-                raise TimeoutError(
+                raise RayUnavailableError(
                     f"Ray: no task of {function.__name__} finished within {timeout_s:.0f} s "
                     f"({len(pending)} of {len(items)} outstanding)"
                 )
@@ -155,6 +166,7 @@ __all__ = [
     "CONNECT_TIMEOUT_S",
     "LOCAL",
     "TASK_TIMEOUT_S",
+    "RayUnavailableError",
     "is_loopback",
     "map_ordered",
     "map_unordered",

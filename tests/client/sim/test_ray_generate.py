@@ -90,21 +90,21 @@ def test_two_ray_nodes_write_the_shards_of_a_local_run(two_node_ray: str, tmp_pa
     assert settings["seed"] == 11
 
 
-def test_a_cluster_that_does_not_answer_is_a_timeout(tmp_path: Path) -> None:
-    """Without a connection (a fresh process), an address nobody listens on fails in bounded
-    time with an error naming the address."""
+def test_a_cluster_that_does_not_answer_is_one_line_of_error(tmp_path: Path) -> None:
+    """In a fresh process (not connected), an address nobody listens on ends the command in
+    bounded time: exit 2 and one line naming the address, no traceback, no shard."""
+    import os
     import subprocess
     import sys
 
-    code = (
-        "from sqpd.client.sim.ray_cluster import ray_cluster\n"
-        "try:\n"
-        "    with ray_cluster('127.0.0.1:9', timeout_s=5):\n"
-        "        pass\n"
-        "except (TimeoutError, ConnectionError) as exc:\n"
-        "    print('refused:', exc)\n"
-    )
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120, check=False)  # fmt: skip
-    assert "refused:" in run.stdout, run.stdout + run.stderr[-2000:]
-    assert "127.0.0.1:9" in run.stdout
+    out = tmp_path / "never"
+    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "SQPD_RAY_CONNECT_TIMEOUT_S": "5"}
+    run = subprocess.run(
+        [sys.executable, "-m", "sqpd.service.cli", "data", "generate", str(out), "--train", "2",
+         "--val", "0", "--test", "0", "--no-progress", "--ray", "127.0.0.1:9"],
+        capture_output=True, text=True, timeout=300, check=False, env=env,
+    )  # fmt: skip
+    assert run.returncode == 2, run.stdout + run.stderr[-2000:]
+    assert "error: --ray 127.0.0.1:9: no Ray cluster there" in run.stderr
+    assert "Traceback" not in run.stderr
+    assert not list(out.rglob("*.npz"))
