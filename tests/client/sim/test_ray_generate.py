@@ -93,6 +93,7 @@ def test_two_ray_nodes_write_the_shards_of_a_local_run(two_node_ray: str, tmp_pa
 def test_a_cluster_that_does_not_answer_is_one_line_of_error(tmp_path: Path) -> None:
     """In a fresh process (not connected), an address nobody listens on ends the command in
     bounded time: exit 2 and one line naming the address, no traceback, no shard."""
+    pytest.importorskip("ray", reason="the 'ray' extra is not installed")
     import os
     import subprocess
     import sys
