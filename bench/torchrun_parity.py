@@ -1,14 +1,17 @@
 """Data-parallel training against one process: the same dynamics run, one process and
 ``torchrun`` with two, and the validation error each reaches.
 
-Run: ``python bench/torchrun_parity.py [--quick]`` (default: 12 000 training scenes of
-``data/push``, 15 epochs; ``--quick``: 1 000 scenes, 3 epochs, a check that it works).
+Run: ``python bench/torchrun_parity.py [--quick] [--control]`` (default: 12 000 training scenes
+of ``data/push``, 15 epochs, about 3 + 5 minutes on 2 cores; ``--quick``: 1 000 scenes, 3
+epochs, a check that it works).
 
-Three runs of ``sqpd train dynamics`` with the same data, seed and epochs: one process on one
-torch thread (the baseline); ``torchrun --standalone --nproc_per_node=2`` (gloo on loopback),
-one thread per process; and one process on two threads, whose matrix products round
-differently: the same arithmetic up to float32 rounding, so its distance from the baseline is
-what rounding alone moves a run (the control). Prints a table of the final and the best
+Runs of ``sqpd train dynamics`` with the same data, seed and epochs: one process on one torch
+thread (the baseline) and ``torchrun --standalone --nproc_per_node=2`` (gloo on loopback), one
+thread per process; with ``--control`` also one process on two threads, whose matrix products
+round differently: the same arithmetic up to float32 rounding, so its distance from the
+baseline is what rounding alone moves a run (on a quiet machine only: two threads on shared
+cores crawl). ``bench/training_rounding.py`` measures that spread in one process. Prints a
+table of the final and the best
 validation position error (cm) and yaw error (deg) of each run and their ratios to the
 baseline; the two-process run is within tolerance when its best error is within 2 % of the
 baseline's.
@@ -66,6 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-train", type=int, default=None, help="training scenes (12000)")
     parser.add_argument("--epochs", type=int, default=None, help="epochs (15)")
     parser.add_argument("--out", default=None, help="keep the runs here (default: a temp dir)")
+    parser.add_argument(
+        "--control", action="store_true", help="also one process on two threads (quiet machine)"
+    )
     args = parser.parse_args(argv)
     args.max_train = args.max_train or (1000 if args.quick else 12000)
     args.epochs = args.epochs or (3 if args.quick else 15)
@@ -73,8 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     runs = {
         "1 process, 1 thread": (1, ("--threads", "1")),
         "torchrun, 2 processes of 1 thread": (2, ("--threads", "1")),
-        "1 process, 2 threads (rounding control)": (1, ("--threads", "2")),
     }
+    if args.control:
+        runs["1 process, 2 threads (rounding control)"] = (1, ("--threads", "2"))
     rows = []
     for k, (name, (processes, extra)) in enumerate(runs.items()):
         folder = root / f"run{k}"
