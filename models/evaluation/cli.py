@@ -309,7 +309,16 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     ev.add_argument("--plan-tasks", default="singulate,move", help="plan section: tasks")
     ev.add_argument(
         "--plan-r-path", action="store_true",
-        help="plan section: also a row perceiving the scene from the camera cloud (R path)",
+        help="plan section: also rows perceiving the scene from the camera cloud (R path)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--plan-segmenter", default="contact",
+        help="plan section: segmenter of the R-path rows (default: contact, for touching objects)",
+    )  # fmt: skip
+    ev.add_argument(
+        "--plan-prior", choices=("prior", "none", "both"), default="prior",
+        help="plan section: the R-path rows recognise each cloud against the last push's "
+        "prediction (prior), from the cloud alone (none), or both rows",
     )  # fmt: skip
     ev.add_argument(
         "--plan-candidates", type=int, default=300,

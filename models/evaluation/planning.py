@@ -61,11 +61,34 @@ BOUNDS = (
     WORKSPACE_MAX[0] - BOUNDS_MARGIN, WORKSPACE_MAX[1] - BOUNDS_MARGIN,
 )  # fmt: skip
 
-#: A policy: (scene, table_z, task, seed) → one push (start (3,), direction (3,)) or None.
-Policy = Callable[[SceneBatch, float, PlanTask, int], tuple[Tensor, Tensor] | None]
-#: What a policy sees: (physics, the true scene, the task, seed) → the scene as perceived and
-#: the task on its objects, or None when nothing was perceived. None: the true scene (GT path).
-View = Callable[[Physics, SceneBatch, PlanTask, int], tuple[SceneBatch, PlanTask] | None]
+
+@dataclass(frozen=True)
+class Decision:
+    """One push a policy chose: tip ``start`` (3,) metres, unit ``direction`` (3,), and the
+    scene it saw at the poses its plan predicts after the push (None: no prediction)."""
+
+    start: Tensor
+    direction: Tensor
+    predicted: SceneBatch | None = None
+
+
+@dataclass(frozen=True)
+class LastStep:
+    """What a closed loop keeps from its last decision: the task on the objects it saw (their
+    slots) and the scene its chosen push was predicted to leave (the same slots)."""
+
+    task: PlanTask
+    predicted: SceneBatch
+
+
+#: A policy: (scene, table_z, task, seed) → the push it chose, or None.
+Policy = Callable[[SceneBatch, float, PlanTask, int], Decision | None]
+#: What a policy sees: (physics, the true scene, the task, seed, the last step of this episode
+#: or None before the first push) → the scene as perceived and the task on its objects, or None
+#: when nothing was perceived. A view of None: the true scene (GT path).
+View = Callable[
+    [Physics, SceneBatch, PlanTask, int, LastStep | None], tuple[SceneBatch, PlanTask] | None
+]
 
 
 @dataclass
@@ -150,6 +173,7 @@ def play(
     physics = Physics.build(episode.objects, PhysicsParams())
     physics.set_poses(episode.positions, episode.quaternions)
     outcome = Outcome(False, 0)
+    last: LastStep | None = None
     for step in range(max_pushes + 1):
         scene = perceive(episode.objects, physics)
         if bool(episode.task.holds(scene.positions, scene.quaternions, scene.mask)[0]):
@@ -159,12 +183,16 @@ def play(
             return outcome  # out of pushes, or an object fell off the table
         began = time.perf_counter()
         seed = episode.seed * 1000 + step
-        seen = (scene, episode.task) if view is None else view(physics, scene, episode.task, seed)
+        seen = (
+            (scene, episode.task) if view is None
+            else view(physics, scene, episode.task, seed, last)
+        )  # fmt: skip
         push = None if seen is None else policy(seen[0], TABLE_TOP, seen[1], seed)
         outcome.decision_seconds.append(time.perf_counter() - began)
-        if push is None:
+        if seen is None or push is None:
             return outcome
-        start, direction = (t.double().numpy() for t in push)
+        last = None if push.predicted is None else LastStep(seen[1], push.predicted)
+        start, direction = (t.double().numpy() for t in (push.start, push.direction))
         k = round(math.atan2(direction[1], direction[0]) / (math.pi / 4)) % 8
         execute_push(physics, PushAction(-1, k, 0.0, start, 0.10, PUSH_SPEED))
         physics.settle()
@@ -173,9 +201,10 @@ def play(
 
 
 def planner_policy(planner: Planner, budget: PlanBudget) -> Policy:
-    """The best first push of a plan (None when every candidate collided)."""
+    """The best first push of a plan and its predicted outcome (None when every candidate
+    collided)."""
 
-    def choose(scene: SceneBatch, table_z: float, task: PlanTask, seed: int) -> Any:
+    def choose(scene: SceneBatch, table_z: float, task: PlanTask, seed: int) -> Decision | None:
         plan = planner.plan(scene, table_z, task, PlanBudget(
             candidates=budget.candidates, horizon=budget.horizon, seed=seed,
             repulsion=budget.repulsion, cem_iterations=budget.cem_iterations, top=1,
@@ -183,45 +212,63 @@ def planner_policy(planner: Planner, budget: PlanBudget) -> Policy:
         if not plan.sequences:
             return None
         best = plan.sequences[0]
-        return best.starts[0], best.directions[0]
+        predicted = scene.with_poses(best.positions[:1], best.quaternions[:1])
+        return Decision(best.starts[0], best.directions[0], predicted)
 
     return choose
 
 
-def camera_view(recogniser: RPipeline) -> View:
+def camera_view(recogniser: RPipeline, prior: bool = True) -> View:
     """The R path: the official camera's cloud of the simulated scene (2048 points, the
-    dataset's noise and table removal), recognised by ``recogniser``; a ``move`` target is
-    the recognised object whose centre is nearest the true target's."""
+    dataset's noise and table removal), recognised by ``recogniser`` (its segmenter).
+
+    With ``prior``, from the second push on the cloud is recognised against the last push's
+    prediction (:meth:`~sqpd.models.pipeline.RPipeline.recognize_with_prior`), as a robot's
+    closed loop does, and a ``move`` target is the object that continues the last one; else,
+    and when no object continues it, the target is the recognised object whose centre is
+    nearest the true target's (how the goal is given at the start)."""
     from sqpd.client.sim.camera import CloudConfig, RayCamera, official_camera, resample
 
     camera = RayCamera([official_camera()], CloudConfig())
 
     def see(
-        physics: Physics, truth: SceneBatch, task: PlanTask, seed: int
+        physics: Physics, truth: SceneBatch, task: PlanTask, seed: int, last: LastStep | None
     ) -> tuple[SceneBatch, PlanTask] | None:
         rng = np.random.default_rng(seed)
         points, labels = camera.scan(physics.camera_view(), rng)
         if len(points) == 0:
             return None
         cloud, _ = resample(points, labels, CloudConfig().n_points, rng)
-        scene = recogniser.recognize(torch.as_tensor(cloud, dtype=torch.float32)[None],
-                                     TABLE_TOP).to(torch.float32)  # fmt: skip
+        clouds = torch.as_tensor(cloud, dtype=torch.float32)[None]
+        identities: Tensor | None = None
+        if prior and last is not None:
+            recognised, identities = recogniser.recognize_with_prior(
+                clouds, TABLE_TOP, last.predicted
+            )
+        else:
+            recognised = recogniser.recognize(clouds, TABLE_TOP)
+        scene = recognised.to(torch.float32)
         if not bool(scene.mask.any()):
             return None
         if task.move is None:
             return scene, task
-        true_xy = truth.positions[0, task.move.target, :2]
-        gaps = (
-            (scene.positions[0, :, :2] - true_xy).norm(dim=-1).masked_fill(~scene.mask[0], math.inf)
-        )
-        return scene, replace(task, move=replace(task.move, target=int(gaps.argmin())))
+        target = None
+        if identities is not None and last is not None and last.task.move is not None:
+            continuing = (identities[0] == last.task.move.target).nonzero().flatten()
+            target = int(continuing[0]) if len(continuing) else None
+        if target is None:
+            true_xy = truth.positions[0, task.move.target, :2]
+            gaps = (scene.positions[0, :, :2] - true_xy).norm(dim=-1)
+            target = int(gaps.masked_fill(~scene.mask[0], math.inf).argmin())
+        return scene, replace(task, move=replace(task.move, target=target))
 
     return see
 
 
-def random_policy(scene: SceneBatch, table_z: float, task: PlanTask, seed: int) -> Any:
-    """A uniformly random collision-free push."""
-    return random_push(scene, table_z, torch.Generator().manual_seed(seed))
+def random_policy(scene: SceneBatch, table_z: float, task: PlanTask, seed: int) -> Decision | None:
+    """A uniformly random collision-free push (no prediction)."""
+    push = random_push(scene, table_z, torch.Generator().manual_seed(seed))
+    return None if push is None else Decision(*push)
 
 
 def evaluate_planning(
@@ -281,6 +328,9 @@ def _table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+R_PATH_PRIORS = {"prior": (True,), "none": (False,), "both": (False, True)}
+
+
 def run_plan_section(
     args: Any, dynamics: str, repulsion: RepulsionConfig, command: str, out: Path
 ) -> None:
@@ -288,39 +338,55 @@ def run_plan_section(
     from sqpd.models.checkpoints import load_dynamics, load_recognition, load_segmentation
     from sqpd.models.evaluation.report import section, write_sections
     from sqpd.models.pipeline import GTPipeline
+    from sqpd.models.segmenters import make_segmenter
 
+    threads = args.threads or torch.get_num_threads()  # before numba's threads change it
     ours = Planner(GTPipeline(load_dynamics(dynamics), repulsion))
     budget = PlanBudget(candidates=args.plan_candidates, horizon=1)
+    no_repulsion = replace(budget, repulsion=False)
     policies: dict[str, Policy | tuple[Policy, View]] = {
         "ours, repulsion": planner_policy(ours, budget),
-        "ours, no repulsion": planner_policy(ours, replace(budget, repulsion=False)),
+        "ours, no repulsion": planner_policy(ours, no_repulsion),
     }
     if args.official is not None:
         official = Planner(GTPipeline(load_dynamics(args.official), repulsion))
         policies["official network, repulsion"] = planner_policy(official, budget)
+    priors = R_PATH_PRIORS[args.plan_prior]
     if args.plan_r_path:
         models = Path(args.models)
+        network = load_segmentation(args.segmentation or str(models / "segmentation"))
         recogniser = RPipeline(
-            load_segmentation(args.segmentation or str(models / "segmentation")),
+            make_segmenter(args.plan_segmenter, network),
             load_recognition(args.recognition or str(models / "recognition")), None,
         )  # fmt: skip
-        policies["ours, repulsion, R path (camera)"] = (
-            planner_policy(ours, budget),
-            camera_view(recogniser),
-        )
+        for name, chosen in (("repulsion", budget), ("no repulsion", no_repulsion)):
+            for prior in priors:
+                label = f"ours, {name}, R path (camera{', prior' if prior else ''})"
+                policies[label] = (planner_policy(ours, chosen), camera_view(recogniser, prior))
     policies["random pushes"] = random_policy
     counts = [int(c) for c in args.plan_objects.split(",") if c.strip()]
     tasks = [t.strip() for t in args.plan_tasks.split(",") if t.strip()]
     result = evaluate_planning(policies, counts, args.plan_episodes, tasks=tasks)
+    result["threads"] = threads
+    prior_note = {
+        "prior": "recognised against the last push's prediction from the second push on (the "
+        "prior of a closed loop, identities kept; a move target is the object continuing the "
+        "last one)",
+        "none": "recognised from each cloud alone (no prior)",
+        "both": "recognised from each cloud alone, and (rows marked prior) against the last "
+        "push's prediction from the second push on (identities kept; a move target is the "
+        "object continuing the last one)",
+    }[args.plan_prior]
     notes = (
         f"{args.plan_episodes} episodes per task and object count, the same scenes for every "
         f"row; at most {MAX_PUSHES} pushes; the planner: {args.plan_candidates} candidates of "
         "horizon 1 per decision (random shooting, as the official planner), re-planned after "
         "every push on the simulated objects' true shapes and poses (the GT path)"
         + (
-            "; in the R-path row on the objects recognised from the official camera's "
-            "2048-point cloud (default segmenter; a move target is the recognised object "
-            "nearest the true one; its decision time includes the recognition)"
+            "; in the R-path rows on the objects recognised from the official camera's "
+            f"2048-point cloud (segmenter `{args.plan_segmenter}`), {prior_note}; at the first "
+            "push a move target is the recognised object nearest the true one; the R-path "
+            "decision time includes the recognition"
             if args.plan_r_path
             else "; the R path (camera) is not evaluated (--plan-r-path)"
         )
@@ -329,7 +395,9 @@ def run_plan_section(
         f"{MOVE_DISTANCE[0]}–{MOVE_DISTANCE[1]} m away, within {MOVE_TOLERANCE} m; both keep "
         "every centre inside the workspace less 3 cm. Pushes to success: the mean over the "
         "successful episodes. Decision time: wall time of one planning call on this machine "
-        f"({torch.get_num_threads()} torch thread(s))."
+        f"({threads} torch thread(s) requested)."
     )
-    write_sections(out, [section("plan", command, result["markdown"], result, notes)])
+    write_sections(
+        out, [section("plan", command, result["markdown"], result, notes, threads=threads)]
+    )
     print(result["markdown"])

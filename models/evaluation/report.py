@@ -32,21 +32,30 @@ SECTIONS = {
 }
 
 
-def machine() -> str:
-    return f"{platform.platform()}, torch {torch.__version__}, {torch.get_num_threads()} threads"
+def machine(threads: int | None = None) -> str:
+    """The platform, torch version and torch threads (``threads`` as requested; else torch's
+    count now, which numba's thread pool can have changed)."""
+    count = torch.get_num_threads() if threads is None else threads
+    return f"{platform.platform()}, torch {torch.__version__}, {count} threads"
 
 
 def section(
-    key: str, command: str, markdown: str, data: dict[str, Any], notes: str = ""
+    key: str,
+    command: str,
+    markdown: str,
+    data: dict[str, Any],
+    notes: str = "",
+    threads: int | None = None,
 ) -> dict[str, Any]:
-    """One report section: its table (Markdown and JSON), provenance and a note above it."""
+    """One report section: its table (Markdown and JSON), provenance (``threads``: the torch
+    threads requested, see :func:`machine`) and a note above it."""
     if key not in SECTIONS:
         raise ValueError(f"section must be one of {sorted(SECTIONS)}, got {key!r}")
     return {
         "key": key,
         "command": command,
         "date": time.strftime("%Y-%m-%d"),
-        "machine": machine(),
+        "machine": machine(threads),
         "notes": notes,
         "markdown": markdown,
         "json": data,

@@ -5,7 +5,8 @@ level and a start offset. It aims through the object's centre; the pusher's tip 
 ``ceil(100·min(a1, a2))/100 + 0.03 + offset`` metres before the centre (offset one of
 :data:`START_OFFSETS`) and travels the trained 0.10 m. The tip's height is
 ``table_z + TIP_ABOVE_TABLE + level·HEIGHT_STEP`` with the levels kept 2 cm below the object's
-top and at most :data:`MAX_LEVEL` (the official controller's cap "to prevent fall-over").
+top, at most :data:`MAX_LEVEL` (the official controller's cap "to prevent fall-over"), and
+low enough not to tip a narrow object over (:data:`TOPPLE_FRICTION`).
 
 The choices are drawn before the rollout; the start positions are computed from the poses of
 each step (a sequence's later pushes aim at where its objects are predicted to be). Units:
@@ -36,6 +37,14 @@ HEIGHT_STEP = 0.048
 MAX_LEVEL = 1
 #: How far below an object's top the pusher's tip stays at least, metres.
 TOP_MARGIN = 0.02
+#: The highest object–table friction coefficient the planner allows for (the simulator draws
+#: 0.3–0.5). Pushed at height h, an upright object tips over an edge of its footprint before it
+#: slides once h > (the edge's distance from the centre) / friction; a pushed box turns, so the
+#: edge can be its nearest one: the tip stays at most min(a1, a2) / friction above the table.
+#: The dynamics never saw a tipping push (tipped pushes are not in the training data), and a
+#: tipped cylinder rolls off the table. Without this cap, level-1 pushes (5.6 cm) tipped planks
+#: and 4.8 cm wide cylinders in the closed-loop singulation of 5 objects.
+TOPPLE_FRICTION = 0.5
 
 
 @dataclass(frozen=True)
@@ -98,10 +107,13 @@ def direction_vectors(direction: Tensor, dtype: torch.dtype = torch.float32) -> 
 
 def allowed_levels(scene: SceneBatch, table_z: float) -> Tensor:
     """(B, N) long: the highest level whose tip stays :data:`TOP_MARGIN` below each object's
-    top (upright objects: top = centre z + a3), at most :data:`MAX_LEVEL`, at least 0."""
+    top (upright objects: top = centre z + a3) and at most min(a1, a2) /
+    :data:`TOPPLE_FRICTION` above the table, at most :data:`MAX_LEVEL`, at least 0."""
     top = scene.positions[..., 2] + scene.sizes[..., 2]
-    room = (top - TOP_MARGIN - (table_z + TIP_ABOVE_TABLE)).clamp(min=0.0)
-    return torch.floor(room / HEIGHT_STEP).long().clamp(max=MAX_LEVEL)
+    below_top = top - TOP_MARGIN
+    below_topple = table_z + scene.sizes[..., :2].amin(-1) / TOPPLE_FRICTION
+    room = (torch.minimum(below_top, below_topple) - (table_z + TIP_ABOVE_TABLE)).clamp(min=0.0)
+    return torch.floor(room / HEIGHT_STEP + 1e-6).long().clamp(max=MAX_LEVEL)
 
 
 def push_starts(
@@ -132,3 +144,8 @@ def push_starts(
     chosen = torch.minimum(level, allowed_levels(scene, table_z)[rows, target])
     start[:, 2] = table_z + TIP_ABOVE_TABLE + chosen.to(scene.dtype) * HEIGHT_STEP
     return start, unit
+
+
+def built_levels(starts: Tensor, table_z: float) -> Tensor:
+    """(...) long: the height level of pushes whose tips start at ``starts`` (..., 3)."""
+    return torch.round((starts[..., 2] - table_z - TIP_ABOVE_TABLE) / HEIGHT_STEP).long()

@@ -31,6 +31,7 @@ from sqpd.models.planning.candidates import (
     MAX_LEVEL,
     START_OFFSETS,
     PushChoices,
+    built_levels,
     push_starts,
     uniform_choices,
 )
@@ -73,7 +74,9 @@ class PlannedSequence:
     """One ranked sequence of L pushes.
 
     Attributes:
-        target, direction, level, offset: (L,) long, the choices of each push.
+        target, direction, offset: (L,) long, the choices of each push. level: (L,) long,
+            the height level each push was built at (the drawn level, lowered where
+            :func:`~sqpd.models.planning.candidates.allowed_levels` caps it).
         starts, directions: (L, 3) the pushes (tip start, unit direction), metres.
         positions: (L, N, 3) and quaternions: (L, N, 4) (x, y, z, w), the predicted poses
             after every push. scores: (L,) the task score after every push.
@@ -197,7 +200,7 @@ class Planner:
             rounds.append(rolled)
             predictions += ran
         t = time.perf_counter()
-        sequences = _ranked(rounds, budget.top)
+        sequences = _ranked(rounds, budget.top, table_z)
         clock.add("score", t)
         clock.seconds["total"] = time.perf_counter() - began
         return PlanResult(
@@ -310,7 +313,7 @@ def _refined_choices(
     return PushChoices(*drawn)
 
 
-def _ranked(rounds: list[_Rollouts], top: int) -> list[PlannedSequence]:
+def _ranked(rounds: list[_Rollouts], top: int, table_z: float) -> list[PlannedSequence]:
     """The ``top`` best sequences of all rounds with distinct pushes, best first (ties: the
     earlier first)."""
     values = torch.cat([r.values() for r in rounds])
@@ -333,7 +336,7 @@ def _ranked(rounds: list[_Rollouts], top: int) -> list[PlannedSequence]:
             PlannedSequence(
                 c.target[i, :length],
                 c.direction[i, :length],
-                c.level[i, :length],
+                built_levels(r.starts[i, :length], table_z),
                 c.offset[i, :length],
                 r.starts[i, :length],
                 r.directions[i, :length],

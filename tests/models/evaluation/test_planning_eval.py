@@ -5,6 +5,7 @@ table (one tiny run on the bundled checkpoint, 40 candidates per decision)."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -39,36 +40,50 @@ def test_eval_plan_section_writes_its_table(tmp_path: Path) -> None:
     torch.set_num_threads(1)
     out = tmp_path / "EVALUATION.md"
     args = ["eval", "--sections", "plan", "--out", str(out), "--plan-episodes", "1",
-            "--plan-objects", "2", "--plan-candidates", "40"]  # fmt: skip
+            "--plan-objects", "2", "--plan-candidates", "40", "--threads", "1"]  # fmt: skip
     assert main(args) == 0
-    rows = json.loads(out.with_suffix(".json").read_text())["sections"]["plan"]["json"]["rows"]
+    stored = json.loads(out.with_suffix(".json").read_text())["sections"]["plan"]
+    rows = stored["json"]["rows"]
+    assert stored["json"]["threads"] == 1
+    assert stored["machine"].endswith(", 1 threads")  # as requested, whatever numba left
     policies = {r["policy"] for r in rows}
     assert policies == {"ours, repulsion", "ours, no repulsion", "random pushes"}
     assert {r["task"] for r in rows} == {"singulate", "move"}
     assert "## Closed-loop push planning in MuJoCo" in out.read_text()
 
 
-def test_the_camera_view_recognises_the_objects_and_maps_the_move_target(
+def test_the_camera_view_recognises_the_objects_and_keeps_the_move_target(
     bundled_weights: Path,
 ) -> None:
-    from sqpd.models.checkpoints import load_recognition, load_segmentation
-    from sqpd.models.evaluation.planning import camera_view
+    from sqpd.models.checkpoints import load_recognition
+    from sqpd.models.evaluation.planning import LastStep, camera_view
     from sqpd.models.pipeline import RPipeline
+    from sqpd.models.segmenters import make_segmenter
 
     torch.set_num_threads(1)
-    recogniser = RPipeline(load_segmentation(bundled_weights / "segmentation"),
+    recogniser = RPipeline(make_segmenter("contact", None),
                            load_recognition(bundled_weights / "recognition"), None)  # fmt: skip
     episode = draw_episode("move", 2, 4)
     physics = Physics.build(episode.objects, PhysicsParams())
     physics.set_poses(episode.positions, episode.quaternions)
     truth = perceive(episode.objects, physics)
-    seen = camera_view(recogniser)(physics, truth, episode.task, 0)
+    assert episode.task.move is not None
+    true_xy = truth.positions[0, episode.task.move.target, :2]
+    view = camera_view(recogniser, prior=True)
+    seen = view(physics, truth, episode.task, 0, None)
     assert seen is not None
     scene, task = seen
-    assert 1 <= int(scene.counts[0]) <= 4
+    assert int(scene.counts[0]) == 2
     assert task.move is not None
-    assert episode.task.move is not None
-    target = task.move.target
-    true_xy = truth.positions[0, episode.task.move.target, :2]
     # the recognised target lies near the true one (within its size)
-    assert float((scene.positions[0, target, :2] - true_xy).norm()) < 0.05
+    assert float((scene.positions[0, task.move.target, :2] - true_xy).norm()) < 0.05
+    # the next look, against the last prediction (here: the scene as seen, its slots
+    # reversed), follows the target by its identity, not by the true position
+    flipped = scene.permute_objects(torch.tensor([1, 0]))
+    moved = replace(task, move=replace(task.move, target=1 - task.move.target))
+    again = view(physics, truth, episode.task, 1, LastStep(moved, flipped))
+    assert again is not None
+    assert again[1].move is not None
+    followed = again[0].positions[0, again[1].move.target, :2]
+    assert float((followed - true_xy).norm()) < 0.05
+    assert again[1].move.target == 1 - task.move.target  # slots in the prior's order

@@ -14,6 +14,7 @@ from sqpd.models.planning.candidates import (
     START_OFFSETS,
     TIP_ABOVE_TABLE,
     allowed_levels,
+    built_levels,
     push_starts,
     uniform_choices,
 )
@@ -37,7 +38,7 @@ def _scene(*objects: tuple[tuple[float, float, float], tuple[float, float], floa
 
 
 def test_push_starts_follow_the_official_sampler() -> None:
-    scene = _scene(((0.025, 0.04, 0.05), (0.4, 0.1), 0.0), ((0.02, 0.02, 0.012), (0.5, 0.0), 0.0))
+    scene = _scene(((0.03, 0.04, 0.05), (0.4, 0.1), 0.0), ((0.02, 0.02, 0.012), (0.5, 0.0), 0.0))
     state = scene.select(torch.zeros(4, dtype=torch.long))
     target = torch.tensor([0, 0, 0, 1])
     direction = torch.tensor([0, 2, 5, 4])
@@ -58,6 +59,7 @@ def test_push_starts_follow_the_official_sampler() -> None:
     assert allowed_levels(scene, TABLE)[0].tolist() == [1, 0]
     assert float(start[1, 2]) == pytest.approx(TABLE + TIP_ABOVE_TABLE + HEIGHT_STEP)
     assert float(start[3, 2]) == pytest.approx(TABLE + TIP_ABOVE_TABLE)
+    assert built_levels(start, TABLE).tolist() == [0, 1, 1, 0]
 
 
 def test_uniform_choices_are_seeded_and_cover_every_choice() -> None:
