@@ -14,8 +14,10 @@ simulated objects' true shapes and poses: the GT path), the task is checked on t
 state (success ends the episode), a policy chooses one push, and MuJoCo executes it. Policies:
 the planner (:class:`~sqpd.models.planning.Planner`, random shooting, one step) on our network
 with and without repulsion, on the imported official network when given, and uniformly random
-collision-free pushes. Every policy sees the same scenes and tasks (the episode seed). Units:
-metres, radians, world frame.
+collision-free pushes. The R-path rows see the scene as a robot does (:func:`camera_view`):
+the camera's cloud, segmented and recognised, from the second push on against the last push's
+prediction (the prior of a closed loop, identities kept). Every policy sees the same scenes and
+tasks (the episode seed). Units: metres, radians, world frame.
 """
 
 from __future__ import annotations
