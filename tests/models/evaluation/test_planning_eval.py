@@ -52,6 +52,23 @@ def test_eval_plan_section_writes_its_table(tmp_path: Path) -> None:
     assert "## Closed-loop push planning in MuJoCo" in out.read_text()
 
 
+def test_eval_plan_section_r_path_rows(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    out = tmp_path / "EVALUATION.md"
+    args = ["eval", "--sections", "plan", "--out", str(out), "--plan-episodes", "1",
+            "--plan-objects", "2", "--plan-tasks", "singulate", "--plan-candidates", "40",
+            "--plan-r-path", "--plan-prior", "both", "--threads", "1"]  # fmt: skip
+    assert main(args) == 0
+    stored = json.loads(out.with_suffix(".json").read_text())["sections"]["plan"]
+    r_rows = {r["policy"] for r in stored["json"]["rows"] if "R path" in r["policy"]}
+    assert r_rows == {
+        f"ours, {name}, R path (camera{prior})"
+        for name in ("repulsion", "no repulsion")
+        for prior in ("", ", prior")
+    }
+    assert "segmenter `contact`" in stored["notes"]
+
+
 def test_the_camera_view_recognises_the_objects_and_keeps_the_move_target(
     bundled_weights: Path,
 ) -> None:
