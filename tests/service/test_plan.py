@@ -86,6 +86,9 @@ def _check_answer(answer: PlanResponse, count: int) -> None:
     for candidate in answer.candidates:
         assert all(len(step.poses) == count for step in candidate.steps)
         assert candidate.steps[-1].score == candidate.score
+        for step in candidate.steps:  # the level the push was built at, as documented
+            tip = step.push.push.start[2]
+            assert tip == pytest.approx(TABLE + 0.008 + 0.048 * step.push.level, abs=1e-5)
     assert answer.sampled >= answer.collided
     assert answer.predictions >= 1
     assert {"sample", "collision", "predict", "score", "total"} <= set(answer.planning_ms)
