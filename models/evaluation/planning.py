@@ -382,7 +382,8 @@ def run_plan_section(
     notes = (
         f"{args.plan_episodes} episodes per task and object count, the same scenes for every "
         f"row; at most {MAX_PUSHES} pushes; the planner: {args.plan_candidates} candidates of "
-        "horizon 1 per decision (random shooting, as the official planner), re-planned after "
+        "horizon 1 per decision (random shooting, as the official planner; push heights "
+        "capped so as not to tip narrow objects over), re-planned after "
         "every push on the simulated objects' true shapes and poses (the GT path)"
         + (
             "; in the R-path rows on the objects recognised from the official camera's "
