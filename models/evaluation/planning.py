@@ -55,6 +55,10 @@ MAX_PUSHES = 10
 SINGULATE_DISTANCE = 0.10
 MOVE_DISTANCE = (0.06, 0.12)
 MOVE_TOLERANCE = 0.03
+#: How much stricter the R path plans than the task it is scored on, metres (:func:`stricter`).
+#: The camera's recognised centres err by up to ~1.5 cm: planned on the task itself, the R path
+#: saw a singulation hold that was 0.4 mm short and pushed aimlessly until out of pushes.
+PERCEPTION_MARGIN = 0.01
 #: How far inside the workspace's edges the goals and the bounds lie, metres.
 BOUNDS_MARGIN = 0.03
 PUSH_SPEED = 0.075
@@ -220,9 +224,22 @@ def planner_policy(planner: Planner, budget: PlanBudget) -> Policy:
     return choose
 
 
-def camera_view(recogniser: RPipeline, prior: bool = True) -> View:
+def stricter(task: PlanTask, margin: float) -> PlanTask:
+    """``task`` made stricter by ``margin`` metres: singulation τ + margin, a move's tolerance
+    less ``margin`` (at least half the tolerance)."""
+    move = task.move
+    if move is not None:
+        move = replace(move, tolerance=max(move.tolerance - margin, move.tolerance / 2))
+    singulate = None if task.singulate is None else task.singulate + margin
+    return replace(task, move=move, singulate=singulate)
+
+
+def camera_view(
+    recogniser: RPipeline, prior: bool = True, margin: float = PERCEPTION_MARGIN
+) -> View:
     """The R path: the official camera's cloud of the simulated scene (2048 points, the
-    dataset's noise and table removal), recognised by ``recogniser`` (its segmenter).
+    dataset's noise and table removal), recognised by ``recogniser`` (its segmenter); the
+    task it plans on is the true one made stricter by ``margin`` (:func:`stricter`).
 
     With ``prior``, from the second push on the cloud is recognised against the last push's
     prediction (:meth:`~sqpd.models.pipeline.RPipeline.recognize_with_prior`), as a robot's
@@ -253,7 +270,7 @@ def camera_view(recogniser: RPipeline, prior: bool = True) -> View:
         if not bool(scene.mask.any()):
             return None
         if task.move is None:
-            return scene, task
+            return scene, stricter(task, margin)
         target = None
         if identities is not None and last is not None and last.task.move is not None:
             continuing = (identities[0] == last.task.move.target).nonzero().flatten()
@@ -262,7 +279,7 @@ def camera_view(recogniser: RPipeline, prior: bool = True) -> View:
             true_xy = truth.positions[0, task.move.target, :2]
             gaps = (scene.positions[0, :, :2] - true_xy).norm(dim=-1)
             target = int(gaps.masked_fill(~scene.mask[0], math.inf).argmin())
-        return scene, replace(task, move=replace(task.move, target=target))
+        return scene, stricter(replace(task, move=replace(task.move, target=target)), margin)
 
     return see
 
@@ -388,8 +405,11 @@ def run_plan_section(
         + (
             "; in the R-path rows on the objects recognised from the official camera's "
             f"2048-point cloud (segmenter `{args.plan_segmenter}`), {prior_note}; at the first "
-            "push a move target is the recognised object nearest the true one; the R-path "
-            "decision time includes the recognition"
+            "push a move target is the recognised object nearest the true one; the R path "
+            f"plans on the task made {100 * PERCEPTION_MARGIN:.0f} cm stricter (centres "
+            f"τ + {100 * PERCEPTION_MARGIN:.0f} cm apart, a move's tolerance less "
+            f"{100 * PERCEPTION_MARGIN:.0f} cm: its recognised centres err by up to ~1.5 cm) "
+            "and is scored on the task itself; its decision time includes the recognition"
             if args.plan_r_path
             else "; the R path (camera) is not evaluated (--plan-r-path)"
         )
