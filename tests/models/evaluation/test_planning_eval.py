@@ -9,6 +9,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from sqpd.client.sim.world import Physics, PhysicsParams
@@ -34,6 +35,26 @@ def test_random_pushes_move_the_simulated_objects_reproducibly() -> None:
     assert (first.success, first.pushes) == (second.success, second.pushes)
     assert first.pushes >= 1
     assert len(first.decision_seconds) == first.pushes
+
+
+def test_the_r_path_plans_on_a_stricter_task() -> None:
+    from sqpd.models.evaluation.planning import stricter
+    from sqpd.models.planning import MoveGoal, PlanTask
+
+    task = PlanTask(
+        move=MoveGoal(1, (0.4, 0.0), tolerance=0.03), singulate=0.1, bounds=(0, 0, 1, 1)
+    )
+    strict = stricter(task, 0.01)
+    assert strict.singulate == pytest.approx(0.11)
+    assert strict.move is not None
+    assert strict.move.tolerance == pytest.approx(0.02)
+    assert (strict.move.target, strict.move.position, strict.bounds) == (1, (0.4, 0.0), task.bounds)
+    # a pair 10.5 cm apart holds the task, not the stricter one
+    positions = torch.tensor([[[0.3, 0.0, 0.3], [0.405, 0.0, 0.3]]])
+    quaternions = torch.tensor([[[0.0, 0.0, 0.0, 1.0]] * 2])
+    mask = torch.ones(1, 2, dtype=torch.bool)
+    assert bool(task.holds(positions, quaternions, mask)[0])
+    assert not bool(strict.holds(positions, quaternions, mask)[0])
 
 
 def test_eval_plan_section_writes_its_table(tmp_path: Path) -> None:
