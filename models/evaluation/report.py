@@ -36,7 +36,8 @@ def machine(threads: int | None = None) -> str:
     """The platform, torch version and torch threads (``threads`` as requested; else torch's
     count now, which numba's thread pool can have changed)."""
     count = torch.get_num_threads() if threads is None else threads
-    return f"{platform.platform()}, torch {torch.__version__}, {count} threads"
+    plural = "" if count == 1 else "s"
+    return f"{platform.platform()}, torch {torch.__version__}, {count} torch thread{plural}"
 
 
 def section(

@@ -66,7 +66,7 @@ def test_eval_plan_section_writes_its_table(tmp_path: Path) -> None:
     stored = json.loads(out.with_suffix(".json").read_text())["sections"]["plan"]
     rows = stored["json"]["rows"]
     assert stored["json"]["threads"] == 1
-    assert stored["machine"].endswith(", 1 threads")  # as requested, whatever numba left
+    assert stored["machine"].endswith(", 1 torch thread")  # as requested, whatever numba left
     policies = {r["policy"] for r in rows}
     assert policies == {"ours, repulsion", "ours, no repulsion", "random pushes"}
     assert {r["task"] for r in rows} == {"singulate", "move"}
