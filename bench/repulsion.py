@@ -11,6 +11,10 @@ Run: ``python bench/repulsion.py [--quick]``. Prints Markdown tables:
     bounds, fraction separated, and the deepest penetration left between the superquadrics
     (1 mm voxels) and between the true boxes and cylinders (fcl), for ours (default: surface
     stopping at 1 mm), ours with the thesis's voxel rule, the loop and MuJoCo;
+(e) tilted objects: the 4-object latency scenes with every object tilted by a settled MuJoCo
+    pose's tilt (0.02 mrad), a robot estimate's (0.5 mrad) and beyond the upright snap
+    (10 mrad, the torch path), with the path taken, time / upright time and the depth left on
+    the real (tilted) shapes;
 (d) the targets (p50 ≤ 2 ms for one 4-object scene on one thread; ≥ 2000 scenes/s batched;
     superquadric depth left ≤ 1 mm at p99; Σ motion ≤ 1.3× the fcl matching bound; ≥ 3× faster
     than MuJoCo depenetration), with measured / target.
@@ -53,7 +57,7 @@ from bench.baselines import (
 from sqpd.models.measurement import PenetrationMeasure
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.scene import SceneBatch
-from sqpd.models.scene_builder import SceneSpec, random_scenes
+from sqpd.models.scene_builder import SceneSpec, random_scenes, tilted_scenes
 
 OBJECT_COUNTS = (2, 3, 4, 8)
 VOXEL_SIZES = (0.005, 0.010)
@@ -69,6 +73,9 @@ CHECK_VOXEL = 0.001
 TARGET_DEPTH = 0.001
 #: The planar-motion target: Σ‖Δxy‖ at most this multiple of the fcl matching bound.
 TARGET_MOTION = 1.3
+#: Tilts of table (e), radians: a settled MuJoCo pose (data/push: ≤ 2.2e-5), a robot's estimate,
+#: and one beyond RepulsionConfig.upright_snap for every object (the torch path).
+TILTS = (2e-5, 5e-4, 1e-2)
 
 
 @dataclass(frozen=True)
@@ -188,7 +195,8 @@ class MethodRecord:
 def superquadric_depth(scene_one: SceneBatch) -> float:
     """Deepest penetration between the superquadrics of one scene, metres, on CHECK_VOXEL
     voxels (float64)."""
-    report = PenetrationMeasure(CHECK_VOXEL)(scene_one.to(torch.float64))
+    # upright_snap=0: tilted shapes are measured as they are (torch), not snapped upright.
+    report = PenetrationMeasure(CHECK_VOXEL, upright_snap=0.0)(scene_one.to(torch.float64))
     return float(report.scene_max_depth()[0])
 
 
@@ -401,6 +409,55 @@ def throughput_section(
     return table(header, rows), best_batched, pool, last
 
 
+def tilt_section(sizes: Sizes, upright: MethodRecord) -> str:
+    """Table (e): the 4-object latency scenes (5 mm, 1 thread) with every object tilted by each
+    of TILTS, beside ``upright``, ours on the same scenes upright."""
+    cfg = RepulsionConfig()
+    batch = random_scenes(sizes.scenes, SceneSpec(min_objects=4, max_objects=4), seed_for(4))
+    torch.set_num_threads(1)
+    rows = []
+    upright_p50 = quantile(upright.seconds, 0.5)
+    for tilt in TILTS:
+        tilted = tilted_scenes(batch, tilt, seed=seed_for(4) + 1)
+        scenes = [one_scene(tilted, b) for b in range(sizes.scenes)]
+        snapped = [
+            bool((tilt * s.sizes.norm(dim=-1)[s.mask] <= cfg.upright_snap).all()) for s in scenes
+        ]
+        largest = tilt * float(batch.sizes.norm(dim=-1)[batch.mask].max())
+        repulse(scenes[0], cfg)  # warm-up
+        meter = OtherLoad()
+        ours = run_ours(scenes, cfg, sizes.repeats)
+        p50 = quantile(ours.seconds, 0.5)
+        rows.append(
+            [
+                f"{1e3 * tilt:g}",
+                f"{1e6 * largest:.1f}",
+                f"compiled {sum(snapped)}/{len(snapped)}",
+                ms(p50),
+                f"{p50 / upright_p50:.2f}",
+                f"{statistics.median(ours.steps):.0f}",
+                f"{1e3 * max(ours.sq_depth):.2f}",
+                f"{1e3 * max(upright.sq_depth):.2f}",
+                f"{float(np.mean(ours.translation)) / float(np.mean(upright.translation)):.3f}",
+                f"{meter.cores():.2f}",
+            ]
+        )
+        print(f"  done: tilt {1e3 * tilt:g} mrad", flush=True)
+    header = [
+        "tilt mrad",
+        "largest θ‖a‖ µm",
+        "path (scenes)",
+        "ours p50 ms",
+        "p50 / upright p50",
+        "iters p50",
+        "SQ depth left max mm (tilted shapes)",
+        "upright max mm",
+        "Σ‖Δxy‖ / upright's",
+        "other load (cores)",
+    ]
+    return table(header, rows)
+
+
 def quality_rows(
     name: str, record: MethodRecord, bound: Bound, count: int | None = None
 ) -> list[str]:
@@ -449,6 +506,9 @@ def main() -> None:
     print(f"  load average after latency: {os.getloadavg()}", flush=True)
     print("Running throughput ...", flush=True)
     throughput, best_batched, pool, last = throughput_section(sizes, loop_4.seconds)
+
+    print("Running tilted scenes ...", flush=True)
+    tilted = tilt_section(sizes, ours_records[(4, 0.005, 1)])
 
     print("Running quality ...", flush=True)
     quality: list[list[str]] = []
@@ -553,6 +613,16 @@ def main() -> None:
         "so it stays above the SQ depth. Thesis-rule p50 latency (1 thread): "
         + ", ".join(f"{ms(v)} ms at {n} objects" for n, v in thesis_p50.items())
         + "."
+    )
+    print("\n## (e) Tilted objects, 4-object scenes, voxel 5 mm, 1 thread\n")
+    print(tilted)
+    print(
+        f"\nThe scenes of table (a) at 4 objects, every object tilted by the given angle about a "
+        f"random horizontal axis. An object tilted by θ with θ‖a‖ ≤ upright_snap "
+        f"({1e3 * RepulsionConfig().upright_snap:g} mm) is repulsed upright by the compiled "
+        f"kernels (its surface moved by at most that; the answer keeps its tilt); a scene with "
+        f"one tilted more takes the torch path. 'SQ depth left' is measured on the tilted "
+        f"shapes ({1e3 * CHECK_VOXEL:.0f} mm voxels, torch, no snap)."
     )
     best_label = f"best of batch {', '.join(str(b) for b in sizes.batches if b > 1)}"
     p99_depth = quantile(all_sq_depth, 0.99)

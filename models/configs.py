@@ -16,6 +16,17 @@ Distance = Literal["radial", "normalized"]
 #: depth is missed by at most ~spacing² / (8 · radius), a few µm for 2 cm radii.
 SURFACE_SPACING = 0.002
 
+#: How far, metres, treating a near-upright object as upright may move its surface: an object
+#: whose z-axis is tilted by θ from ±e_z is handed to the compiled (upright) kernels as the nearest
+#: upright pose (the tilt swung away about the horizontal axis z × e_z, its yaw kept) when
+#: θ · ‖a‖ ≤ this; a point of it lies within ‖a‖ of its centre, so none moves by more. 0.1 mm:
+#: a tenth of the repulsion's default tolerance and a twentieth of the measurement's 2 mm voxels.
+#: For the largest object the service accepts (‖a‖ = √3 · 0.3 m = 0.52 m) that is a tilt of
+#: 0.19 mrad, for a training-size object (‖a‖ ≈ 9 cm) 1.1 mrad; MuJoCo's settled poses are
+#: tilted by ~0.01–0.02 mrad. Only the geometry seen by the kernels changes: every answer keeps
+#: the input's tilt (offsets are applied to the input poses). 0 snaps nothing.
+UPRIGHT_SNAP = 1e-4
+
 Stopping = Literal["surface", "voxel"]
 """When a scene counts as separated: on the surface samples (default) or on the voxel centres
 (the thesis)."""
@@ -47,6 +58,8 @@ class RepulsionConfig:
             the voxel loop hands over to the surface stage, metres.
         surface_spacing: distance between surface samples, metres.
         refine_iterations: cap on the surface stage's steps per scene.
+        upright_snap: the surface motion, metres, up to which a near-upright object is treated
+            as upright by the compiled kernels (:data:`UPRIGHT_SNAP`, its default).
     """
 
     voxel_size: float = 0.005
@@ -61,6 +74,7 @@ class RepulsionConfig:
     coarse_tolerance: float = 0.005
     surface_spacing: float = SURFACE_SPACING
     refine_iterations: int = 30
+    upright_snap: float = UPRIGHT_SNAP
 
     def __post_init__(self) -> None:
         if not self.voxel_size > 0:
@@ -69,7 +83,7 @@ class RepulsionConfig:
             raise ValueError(f"step_weight must be positive, got {self.step_weight}")
         if not -1.0 < self.balance < 1.0:
             raise ValueError(f"balance must lie in (-1, 1), got {self.balance}")
-        for name in ("tolerance", "coarse_tolerance"):
+        for name in ("tolerance", "coarse_tolerance", "upright_snap"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
         if not self.surface_spacing > 0:

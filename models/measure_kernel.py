@@ -67,7 +67,7 @@ from numpy.typing import NDArray
 from torch import Tensor
 
 from sqpd.models.columns import _A, _HALF_E1, _LOG_A, _RATIO, _TWO_E2
-from sqpd.models.configs import Distance
+from sqpd.models.configs import UPRIGHT_SNAP, Distance
 from sqpd.models.depth_kernel import (
     F64,
     I64,
@@ -417,17 +417,20 @@ class UprightMeasurement(NamedTuple):
 
 
 def measure_counts(
-    scene: SceneBatch, voxel_size: float, distance: Distance = "normalized"
+    scene: SceneBatch,
+    voxel_size: float,
+    distance: Distance = "normalized",
+    snap: float = UPRIGHT_SNAP,
 ) -> UprightMeasurement | None:
     """The kernel's counts and depths of ``scene`` in float64 (see :func:`measure_upright`);
-    None when an object is tilted."""
+    None when an object is tilted by more than ``snap`` allows."""
     if not voxel_size > 0:
         raise ValueError(f"voxel_size must be positive, got {voxel_size}")
     shape = scene.mask.shape
     if not bool(scene.mask.any()):
         zeros = torch.zeros(shape, dtype=torch.long)
         return UprightMeasurement(zeros, zeros.clone(), torch.zeros(shape, dtype=torch.float64))
-    packed = _pack(scene, float(voxel_size))
+    packed = _pack(scene, float(voxel_size), snap)
     if packed is None:
         return None
     m = packed.scene.shape[0]
@@ -449,7 +452,10 @@ def measure_counts(
 
 
 def measure_upright(
-    scene: SceneBatch, voxel_size: float, distance: Distance = "normalized"
+    scene: SceneBatch,
+    voxel_size: float,
+    distance: Distance = "normalized",
+    snap: float = UPRIGHT_SNAP,
 ) -> PenetrationReport | None:
     """:func:`~sqpd.models.penetration.measure_penetration`, compiled, for upright scenes.
 
@@ -458,14 +464,16 @@ def measure_upright(
             any float dtype: the measurement runs in float64.
         voxel_size: voxel edge ``d``, metres.
         distance: the depth measure of ``max_depth``.
+        snap: metres: an object tilted by θ with θ ‖a‖ ≤ snap is measured upright (its surface
+            moved by at most that; :data:`~sqpd.models.configs.UPRIGHT_SNAP`).
 
     Returns:
         The report of ``measure_penetration`` in the scene's dtype: ``ratio`` (B, N) the same
         counts over the same voxel counts, ``max_depth`` (B, N) the same depths up to float
         rounding (~1e-17 m in float64); or None when an object is tilted (its z-axis is not
-        ±e_z): the caller then takes the torch path.
+        ±e_z) by more than ``snap`` allows: the caller then takes the torch path.
     """
-    counts = measure_counts(scene, voxel_size, distance)
+    counts = measure_counts(scene, voxel_size, distance, snap)
     if counts is None:
         return None
     dtype = scene.dtype

@@ -54,7 +54,7 @@ from numba.typed import List
 from torch import Tensor
 
 from sqpd.models.columns import _A
-from sqpd.models.configs import SURFACE_SPACING, Distance
+from sqpd.models.configs import SURFACE_SPACING, UPRIGHT_SNAP, Distance
 from sqpd.models.depth_kernel import F64, I64, Flags, _jit, planar_logs, planar_terms, point_depth
 from sqpd.models.refinement import MARGIN_SHARE, Separation
 from sqpd.models.repulsion_kernel import _Loop, _new_loop, _Objects, _pack, _pose
@@ -514,6 +514,7 @@ def separate_upright(
     max_translation_step: float | None = 0.005,
     max_rotation_step: float | None = 0.2,
     stop: Flags | None = None,
+    upright_snap: float = UPRIGHT_SNAP,
 ) -> Separation | None:
     """:func:`~sqpd.models.refinement.separate`, compiled, for scenes whose objects are upright.
 
@@ -527,11 +528,14 @@ def separate_upright(
         stop: a (1,) bool stop flag (:func:`sqpd.models.deadline.flag_of`): once another
             thread sets it the loop ends before its next step and the result is partial (the
             caller checks the flag and drops it). None: never stops early.
+        upright_snap: metres: objects tilted by θ with θ ‖a‖ ≤ this are separated upright
+            (``RepulsionConfig.upright_snap``); the answer's offsets are the same for any tilt.
 
     Returns:
         What ``separate`` returns, up to float rounding (in float32 scenes the torch path
         rounds to float32 at every step, this loop does not), or None when an object is tilted
-        (its z-axis is not ±e_z): the caller then takes the torch path. A shape's samples are
+        (its z-axis is not ±e_z) by more than ``upright_snap`` allows: the caller then takes
+        the torch path. A shape's samples are
         made the first time it is seen (:class:`_Library`).
     """
     b = scene.num_scenes
@@ -539,7 +543,7 @@ def separate_upright(
         raise ValueError(f"tolerance must have shape ({b},), got {tuple(tolerance.shape)}")
     if not spacing > 0:
         raise ValueError(f"spacing must be positive, got {spacing}")
-    packed = _pack(scene, _NO_VOXELS)
+    packed = _pack(scene, _NO_VOXELS, upright_snap)
     if packed is None:
         return None
     objects = packed.objects

@@ -70,8 +70,10 @@ def repulse(
             ``balance`` (and in the input poses). Costs second derivatives; for training. Runs
             the voxel loop only (to ``coarse_tolerance`` when ``stopping="surface"``).
             Otherwise ∇V comes in closed form from voxels culled column by column, with the
-            same result up to float rounding: compiled when every object is upright (both
-            stages in one call, :mod:`sqpd.models.upright_kernel`), else in torch
+            same result up to float rounding: compiled when every object is upright or tilted
+            by less than ``config.upright_snap`` allows (both stages in one call,
+            :mod:`sqpd.models.upright_kernel`; the snap moves a surface by ≤ 0.1 mm by
+            default), else in torch
             (:mod:`sqpd.models.columns`, :mod:`sqpd.models.refinement`).
         tolerance: (B,) each scene's tolerance, metres, instead of ``config.tolerance``.
         deadline: the callers' deadline (:mod:`sqpd.models.deadline`; not with
@@ -136,7 +138,8 @@ def _refine(
     }  # fmt: skip
     # Compiled where every object is upright (the tabletop case), else torch's (same result).
     stop = flag_of(deadline)
-    separation = separate_upright(moved, tolerance, stop=stop, **options)  # type: ignore[arg-type]
+    snap = cfg.upright_snap
+    separation = separate_upright(moved, tolerance, stop=stop, upright_snap=snap, **options)  # type: ignore[arg-type]
     if separation is None:
         separation = separate(moved, tolerance, **options)  # type: ignore[arg-type]
     s, k, _ = scene.packed_index()

@@ -68,7 +68,7 @@ from sqpd.models.columns import (
     _TWO_E2,
     ColumnObjects,
 )
-from sqpd.models.configs import Distance
+from sqpd.models.configs import UPRIGHT_SNAP, Distance
 from sqpd.models.depth_kernel import (
     F64,
     I64,
@@ -164,10 +164,12 @@ def _pack_objects(
     shape: F64,
     reach: F64,
     half: I64,
+    snap: float,
 ) -> bool:
     """Fill the per-object constants of :class:`_Objects` from (M, 3) sizes, (M, 2) exponents
     and (M, 4) quaternions (x, y, z, w); True when every object is upright
-    (``columns.upright_objects``: R[0:2, 2] = R[2, 0:2] = 0 exactly)."""
+    (``columns.upright_objects``: R[0:2, 2] = R[2, 0:2] = 0 exactly) once those tilted by θ
+    with θ ‖a‖ ≤ ``snap`` (metres) are swung upright (:func:`_swing_upright`)."""
     upright = True
     for m in range(sizes.shape[0]):
         q = quaternions[m]
@@ -179,9 +181,10 @@ def _pack_objects(
         r[0, 0], r[0, 1], r[0, 2] = 1 - 2 * (yy + zz), 2 * (xy - zw), 2 * (xz + yw)
         r[1, 0], r[1, 1], r[1, 2] = 2 * (xy + zw), 1 - 2 * (xx + zz), 2 * (yz - xw)
         r[2, 0], r[2, 1], r[2, 2] = 2 * (xz - yw), 2 * (yz + xw), 1 - 2 * (xx + yy)
-        upright = upright and r[0, 2] == 0 and r[1, 2] == 0 and r[2, 0] == 0 and r[2, 1] == 0
         a, e1, e2 = sizes[m], exponents[m, 0], exponents[m, 1]
         radius[m] = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        if not (r[0, 2] == 0 and r[1, 2] == 0 and r[2, 0] == 0 and r[2, 1] == 0):
+            upright = upright and _swing_upright(r, radius[m], snap)
         for k in range(3):
             shape[m, _A + k] = a[k]
             shape[m, _LOG_A + k] = math.log(a[k])
@@ -191,6 +194,35 @@ def _pack_objects(
         for k in range(2):
             half[m, k] = max(int(np.ceil(a[k] / voxel_size)), 1)
     return upright
+
+
+@_jit()
+def _swing_upright(r: F64, radius: float, snap: float) -> bool:
+    """Turn the (3, 3) rotation ``r`` in place into the nearest upright one when its tilt θ (the
+    angle of its z-axis from the nearer of ±e_z) moves its surface by at most ``snap`` metres
+    (θ · ``radius`` ≤ snap, ``radius`` = ‖a‖); returns whether it did.
+
+    The swing is the rotation by θ about z × t (t = ±e_z, Rodrigues' formula
+    ``S = I + K + K² / (1 + cos θ)``, K the cross-product matrix of z × t): it keeps the yaw
+    of the object's own x-axis to O(θ²). The rotation's upright entries are then set exactly.
+    """
+    zx, zy, zz = r[0, 2], r[1, 2], r[2, 2]
+    side = 1.0 if zz >= 0 else -1.0
+    tilt = math.atan2(math.sqrt(zx * zx + zy * zy), abs(zz))
+    if not tilt * radius <= snap:
+        return False
+    kx, ky = side * zy, -side * zx  # z × (side e_z); its z-component is 0
+    w = 1 / (1 + abs(zz))
+    # The top rows of S (its bottom row only feeds the entries set exactly below), times r.
+    s00, s01, s02 = 1 - ky * ky * w, kx * ky * w, ky
+    s10, s11, s12 = kx * ky * w, 1 - kx * kx * w, -kx
+    for col in range(2):
+        top, middle = r[0, col], r[1, col]
+        r[0, col] = s00 * top + s01 * middle + s02 * r[2, col]
+        r[1, col] = s10 * top + s11 * middle + s12 * r[2, col]
+    r[0, 2] = r[1, 2] = r[2, 0] = r[2, 1] = 0.0
+    r[2, 2] = side
+    return True
 
 
 @_jit()
@@ -489,8 +521,10 @@ class _Packed(NamedTuple):
     slot: I64
 
 
-def _pack(scene: SceneBatch, voxel_size: float) -> _Packed | None:
-    """The objects of a batch with at least one object, in float64; None when one is tilted."""
+def _pack(scene: SceneBatch, voxel_size: float, snap: float = UPRIGHT_SNAP) -> _Packed | None:
+    """The objects of a batch with at least one object, in float64; None when one is tilted by
+    more than ``snap`` allows (metres, :data:`~sqpd.models.configs.UPRIGHT_SNAP`: those tilted
+    less are packed upright)."""
     mask = scene.mask.numpy()
     scene_of, slot_of = np.nonzero(mask)
     m = scene_of.shape[0]
@@ -505,7 +539,7 @@ def _pack(scene: SceneBatch, voxel_size: float) -> _Packed | None:
     shape, reach, half = np.empty((m, 10)), np.empty((m, 3)), np.empty((m, 2), dtype=np.int64)
     quaternions = packed(scene.quaternions)
     if not _pack_objects(
-        sizes, exponents, quaternions, voxel_size, frame0, radius, shape, reach, half
+        sizes, exponents, quaternions, voxel_size, frame0, radius, shape, reach, half, snap
     ):
         return None
     columns = 4 * half[:, 0] * half[:, 1]
@@ -603,13 +637,15 @@ def repulse_upright(
     Returns:
         What ``_repulse_analytic`` returns, up to float rounding (in float32 scenes the
         torch path rounds to float32 at every step, this loop does not), or None when an
-        object is tilted (its z-axis is not ±e_z): the caller then takes the torch path.
+        object is tilted (its z-axis is not ±e_z) by more than ``config.upright_snap``
+        allows: the caller then takes the torch path. Objects tilted less are repulsed
+        upright (their surfaces moved by at most ``upright_snap``), the answer keeps the tilt.
     """
     if tuple(tolerance.shape) != (scene.num_scenes,):
         raise ValueError(f"tolerance must have shape ({scene.num_scenes},), got {tolerance.shape}")
     if not bool(scene.mask.any()):
         return _nothing_to_do(scene)
-    packed = _pack(scene, config.voxel_size)
+    packed = _pack(scene, config.voxel_size, config.upright_snap)
     if packed is None:
         return None
     settings = voxel_settings(config, beta, tolerance, stop)
@@ -666,15 +702,19 @@ class UprightEvaluation(NamedTuple):
 
 
 def evaluate_upright(
-    scene: SceneBatch, voxel_size: float, distance: Distance = "normalized"
+    scene: SceneBatch,
+    voxel_size: float,
+    distance: Distance = "normalized",
+    snap: float = UPRIGHT_SNAP,
 ) -> UprightEvaluation:
     """The kernel's deepest depth and ∇V at the given poses, without stepping (a test hook,
-    to compare against the torch column path).
+    to compare against the torch column path); objects tilted by θ with θ ‖a‖ ≤ ``snap``
+    (metres) are evaluated upright.
 
     Raises:
         ValueError: an object is tilted, or the batch holds no object.
     """
-    packed = _pack(scene, voxel_size) if bool(scene.mask.any()) else None
+    packed = _pack(scene, voxel_size, snap) if bool(scene.mask.any()) else None
     if packed is None:
         raise ValueError("evaluate_upright needs at least one object, and all of them upright")
     loop = _new_loop(packed.scene.shape[0], scene.num_scenes)

@@ -192,3 +192,24 @@ def random_scenes(
         return torch.as_tensor(x, dtype=dtype)
 
     return SceneBatch(t(sizes), t(exps), t(positions), t(quats), torch.as_tensor(mask))
+
+
+def tilted_scenes(scene: SceneBatch, tilt: float, seed: int) -> SceneBatch:
+    """``scene`` with every object tilted by ``tilt`` radians about a random horizontal axis
+    through its centre (as settled simulator poses and a robot's estimates are, by ~1e-5 to a
+    few 1e-3 rad); positions, shapes and mask unchanged.
+
+    Args:
+        scene: B scenes, quaternions (x, y, z, w). tilt: radians. seed: the axes' seed.
+    """
+    rng = np.random.default_rng(seed)
+    heading = torch.as_tensor(rng.uniform(0, 2 * math.pi, scene.mask.shape), dtype=scene.dtype)
+    s, c = math.sin(tilt / 2), math.cos(tilt / 2)
+    sx, sy = s * torch.cos(heading), s * torch.sin(heading)
+    x, y, z, w = scene.quaternions.unbind(-1)
+    # Hamilton product (sx, sy, 0, c) ⊗ q: the tilt applied after the object's rotation.
+    quaternions = torch.stack(
+        (c * x + sx * w + sy * z, c * y - sx * z + sy * w, c * z + sx * y - sy * x,
+         c * w - sx * x - sy * y), dim=-1,
+    )  # fmt: skip
+    return scene.with_poses(scene.positions, quaternions)

@@ -105,7 +105,10 @@ def repulse_upright_surface(
     Returns:
         The result of both stages (iterations: both stages' steps; converged, max_depth: the
         surface stage's; initial_max_depth: the voxel loop's), or None when an object is tilted
-        (its z-axis is not ±e_z): the caller then takes the torch path.
+        (its z-axis is not ±e_z) by more than ``config.upright_snap`` allows: the caller then
+        takes the torch path. Objects tilted less are repulsed upright (their surfaces moved by
+        at most ``upright_snap``; the depths are those of the upright shapes), and the answer
+        keeps their tilt (the offsets are applied to the input poses).
     """
     b = scene.num_scenes
     for name, values in (("coarse_tolerance", coarse_tolerance), ("tolerance", tolerance)):
@@ -113,7 +116,7 @@ def repulse_upright_surface(
             raise ValueError(f"{name} must have shape ({b},), got {tuple(values.shape)}")
     if not bool(scene.mask.any()):
         return voxel._nothing_to_do(scene)
-    packed = voxel._pack(scene, config.voxel_size)
+    packed = voxel._pack(scene, config.voxel_size, config.upright_snap)
     if packed is None:
         return None
     beta = min(max(float(beta), -0.999), 0.999)
