@@ -120,8 +120,11 @@ def _scatter_rows(base: Tensor, index: Tensor, rows: Tensor) -> Tensor:
 
 
 def _full_result(scene: SceneBatch, index: Tensor, part: RepulsionResult) -> RepulsionResult:
-    """A repulsion result over all B scenes of ``scene`` from one over ``scene.select(index)``."""
+    """A repulsion result over all B scenes of ``scene`` from one over ``scene.select(index)``
+    (``part`` itself where ``index`` holds every scene)."""
     b = scene.num_scenes
+    if len(index) == b:
+        return part
     depth = scene.sizes.new_zeros(b)
     return RepulsionResult(
         positions=_scatter_rows(scene.positions, index, part.positions),
@@ -168,7 +171,8 @@ class GTPipeline:
         moved = ((after.positions != before.positions).any(-1)
                  | (after.quaternions != before.quaternions).any(-1)).any(-1)  # fmt: skip
         index = moved.nonzero().flatten()
-        parts = [before, after.select(index)] + ([] if extra is None else [extra])
+        changed = after if len(index) == after.num_scenes else after.select(index)
+        parts = [before, changed] + ([] if extra is None else [extra])
         every = self.measurement(SceneBatch.cat(parts))
         b, n, m = before.num_scenes, before.max_objects, len(index)
         ratio, depth = every.ratio[:b, :n], every.max_depth[:b, :n]

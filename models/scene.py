@@ -67,6 +67,41 @@ class SceneBatch:
     mask: Tensor
 
     def __post_init__(self) -> None:
+        self._check_shapes()
+        m = self.mask
+        for name in ("sizes", "exponents", "positions", "quaternions"):
+            _finite(name, getattr(self, name)[m])
+        if bool((self.sizes[m] <= 0).any()):
+            raise ValueError("sizes must be positive (half-lengths in metres)")
+        e = self.exponents[m]
+        if bool(((e < EXPONENT_MIN) | (e > EXPONENT_MAX)).any()):
+            raise ValueError(f"exponents must lie in [{EXPONENT_MIN}, {EXPONENT_MAX}]")
+        self._check_poses()
+
+    @staticmethod
+    def _of_checked(
+        sizes: Tensor, exponents: Tensor, positions: Tensor, quaternions: Tensor, mask: Tensor
+    ) -> SceneBatch:
+        """A batch of values taken from batches already checked (a selection, a concatenation,
+        the same shapes at new poses): the shape checks only. The value checks (a dozen small
+        tensor operations, ~0.05 ms) ran when those batches were made."""
+        batch = object.__new__(SceneBatch)
+        for name, value in (("sizes", sizes), ("exponents", exponents), ("positions", positions),
+                            ("quaternions", quaternions), ("mask", mask)):  # fmt: skip
+            object.__setattr__(batch, name, value)
+        batch._check_shapes()
+        return batch
+
+    def _check_poses(self) -> None:
+        """The real objects' poses are finite and their quaternions non-zero."""
+        m = self.mask
+        _finite("positions", self.positions[m])
+        quaternions = self.quaternions[m]
+        _finite("quaternions", quaternions)
+        if bool((quaternions.norm(dim=-1) < 1e-6).any()):
+            raise ValueError("quaternions must be non-zero (x, y, z, w)")
+
+    def _check_shapes(self) -> None:
         if self.sizes.ndim != 3 or self.sizes.shape[-1] != 3:
             raise ValueError(f"sizes must have shape (B, N, 3), got {tuple(self.sizes.shape)}")
         b, n = self.sizes.shape[:2]
@@ -87,16 +122,6 @@ class SceneBatch:
                 f"sizes, exponents, positions, quaternions must share one float "
                 f"dtype, got {sorted(map(str, dtypes))}"
             )
-        m = self.mask
-        for name in ("sizes", "exponents", "positions", "quaternions"):
-            _finite(name, getattr(self, name)[m])
-        if bool((self.sizes[m] <= 0).any()):
-            raise ValueError("sizes must be positive (half-lengths in metres)")
-        e = self.exponents[m]
-        if bool(((e < EXPONENT_MIN) | (e > EXPONENT_MAX)).any()):
-            raise ValueError(f"exponents must lie in [{EXPONENT_MIN}, {EXPONENT_MAX}]")
-        if bool((self.quaternions[m].norm(dim=-1) < 1e-6).any()):
-            raise ValueError("quaternions must be non-zero (x, y, z, w)")
 
     @staticmethod
     def from_padded(
@@ -185,7 +210,7 @@ class SceneBatch:
             return self
         none = SceneObjects(*(self.sizes.new_zeros((0, k)) for k in (3, 2, 3, 4)))
         blank = SceneBatch.from_list([none] * self.num_scenes, extra, self.dtype)
-        return SceneBatch(
+        return SceneBatch._of_checked(
             torch.cat((self.sizes, blank.sizes), dim=1),
             torch.cat((self.exponents, blank.exponents), dim=1),
             torch.cat((self.positions, blank.positions), dim=1),
@@ -220,7 +245,7 @@ class SceneBatch:
         """The scenes of ``parts`` in one batch, in order, padded to the largest slot count."""
         n = max(p.max_objects for p in parts)
         parts = [p.pad_to(n) for p in parts]
-        return SceneBatch(
+        return SceneBatch._of_checked(
             torch.cat([p.sizes for p in parts]),
             torch.cat([p.exponents for p in parts]),
             torch.cat([p.positions for p in parts]),
@@ -229,12 +254,17 @@ class SceneBatch:
         )
 
     def with_poses(self, positions: Tensor, quaternions: Tensor) -> SceneBatch:
-        """The same objects at other poses (shapes as the attributes)."""
-        return SceneBatch(self.sizes, self.exponents, positions, quaternions, self.mask)
+        """The same objects at other poses (shapes as the attributes); the new poses are
+        checked, the shapes were."""
+        batch = SceneBatch._of_checked(
+            self.sizes, self.exponents, positions, quaternions, self.mask
+        )
+        batch._check_poses()
+        return batch
 
     def select(self, index: Tensor | slice) -> SceneBatch:
         """A sub-batch of scenes (``index`` selects along B)."""
-        return SceneBatch(
+        return SceneBatch._of_checked(
             self.sizes[index],
             self.exponents[index],
             self.positions[index],
@@ -244,7 +274,7 @@ class SceneBatch:
 
     def permute_objects(self, permutation: Tensor) -> SceneBatch:
         """Reorder the objects of every scene by ``permutation`` ((N,) long)."""
-        return SceneBatch(
+        return SceneBatch._of_checked(
             self.sizes[:, permutation],
             self.exponents[:, permutation],
             self.positions[:, permutation],

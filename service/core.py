@@ -580,7 +580,7 @@ class ModelCore:
         out: list[Any] = [e or _PENDING for e in errors]
         index = torch.tensor(ok, dtype=torch.long)
         mine = None if deadline is None else deadline.select(index)
-        chosen = scene.select(index)
+        chosen = scene if len(ok) == len(requests) else scene.select(index)
         return chosen, [echo[i] for i in ok], [identities[i] for i in ok], ok, out, tables, mine
 
     def predict(

@@ -178,3 +178,29 @@ def test_scene_batch_rejects_bad_input_naming_the_field() -> None:
         torch.tensor([[True, False]]),
     )
     assert padded.num_scenes == 1
+
+
+def test_derived_batches_check_their_shapes_and_new_poses() -> None:
+    """select, cat, pad_to and permute_objects reuse checked values (shape checks only);
+    with_poses checks the new poses: a NaN position or a zero quaternion is still refused."""
+    good = scene_of(
+        [
+            ((0.05, 0.04, 0.03), BOX, (0.0, 0.0, 0.03), 0.0),
+            ((0.02, 0.02, 0.03), BOX, (0.1, 0.0, 0.03), 0.3),
+        ]
+    )
+    both = SceneBatch.cat([good, good.pad_to(3)])
+    assert both.max_objects == 3
+    assert both.num_scenes == 2
+    assert torch.equal(both.select(slice(1, 2)).positions[:, :2], good.positions)
+    assert torch.equal(good.permute_objects(torch.tensor([1, 0])).sizes[0, 0], good.sizes[0, 1])
+    with pytest.raises(ValueError, match="positions"):
+        good.with_poses(torch.full_like(good.positions, float("nan")), good.quaternions)
+    with pytest.raises(ValueError, match="quaternions"):
+        good.with_poses(good.positions, torch.zeros_like(good.quaternions))
+    with pytest.raises(ValueError, match="positions must have shape"):
+        good.with_poses(good.positions[..., :2], good.quaternions)
+    with pytest.raises(ValueError, match="share one float"):
+        good.with_poses(good.positions.float(), good.quaternions)
+    moved = good.with_poses(good.positions + 0.01, good.quaternions)
+    assert torch.equal(moved.sizes, good.sizes)
