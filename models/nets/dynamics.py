@@ -52,6 +52,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from sqpd.models.nets.contact_kernel import MAX_COMPILED_COLUMNS, compiled_contact_features
 from sqpd.models.nets.dynamics_contact import CONTACT_DIM, CONTACT_LENGTH_ROWS, contact_features
 from sqpd.models.nets.dynamics_encoding import (
     ACTION_DIM,
@@ -271,7 +272,8 @@ class DynamicsNetwork(nn.Module):
             a: (E, 5) push per ego: start point (m) and (cos, sin) of the direction, ego frame.
             contact: (E, M, 7) :func:`~sqpd.models.nets.dynamics_contact.contact_features` of
                 ``(x, a)`` when computed beforehand (training does it once); None computes them
-                when the config asks for them.
+                when the config asks for them (compiled,
+                :mod:`~sqpd.models.nets.contact_kernel`, where autograd is off).
 
         Returns:
             (E, 3) (Δx, Δy, Δθ): metres, metres, radians. Rows whose columns are all masked
@@ -288,7 +290,12 @@ class DynamicsNetwork(nn.Module):
         # The point-wise MLP (Conv1d, kernel 1) is one product on the E·M columns as rows.
         columns = x.transpose(1, 2)  # (E, M, 13)
         if cfg.contact_features:
-            contact = contact_features(x, a) if contact is None else contact
+            if contact is None:
+                # Without autograd (inference) the compiled features, else torch's (the same
+                # up to rounding; training's, and the reference).
+                compiled = (not torch.is_grad_enabled() and x.device.type == "cpu"
+                            and e * m <= MAX_COMPILED_COLUMNS)  # fmt: skip
+                contact = compiled_contact_features(x, a) if compiled else contact_features(x, a)
             columns = torch.cat((columns, contact.to(columns.dtype)), dim=-1)
         columns = columns.contiguous()
         if cfg.length_scale != 1.0:

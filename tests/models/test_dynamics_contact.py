@@ -144,12 +144,15 @@ def test_a_network_with_contact_features_is_se2_equivariant_and_round_trips(tmp_
     with torch.no_grad():
         again = loaded(scene, start, direction, table)
     assert torch.equal(again.delta, base.delta)
-    # The features given beforehand (as training does) are the ones the forward computes.
+    # The features given beforehand (as training does) are the ones the forward computes with
+    # autograd on (torch's); without it (inference) the compiled ones, equal up to rounding.
     inputs = model.encode(scene, start, direction, table)
-    with torch.no_grad():
-        given = model.network(inputs.x, inputs.a, contact_features(inputs.x, inputs.a))
-        computed = model.network(inputs.x, inputs.a)
+    given = model.network(inputs.x, inputs.a, contact_features(inputs.x, inputs.a))
+    computed = model.network(inputs.x, inputs.a)
     assert torch.equal(given, computed)
+    with torch.no_grad():
+        inference = model.network(inputs.x, inputs.a)
+    torch.testing.assert_close(inference, computed.detach(), atol=1e-6, rtol=0.0)  # float32
 
 
 def test_position_noise_moves_only_the_other_real_objects() -> None:
