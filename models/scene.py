@@ -69,12 +69,15 @@ class SceneBatch:
     def __post_init__(self) -> None:
         self._check_shapes()
         m = self.mask
-        for name in ("sizes", "exponents", "positions", "quaternions"):
-            _finite(name, getattr(self, name)[m])
-        if bool((self.sizes[m] <= 0).any()):
-            raise ValueError("sizes must be positive (half-lengths in metres)")
-        e = self.exponents[m]
-        if bool(((e < EXPONENT_MIN) | (e > EXPONENT_MAX)).any()):
+        shapes = torch.cat((self.sizes, self.exponents), -1)[m]  # (M, 5)
+        e = shapes[:, 3:]
+        wrong = ~torch.isfinite(shapes) | (shapes <= 0)
+        wrong[:, 3:] |= (e < EXPONENT_MIN) | (e > EXPONENT_MAX)
+        if bool(wrong.any()):  # one test on the way in; the field and rule only on failure
+            _finite("sizes", shapes[:, :3])
+            _finite("exponents", e)
+            if bool((shapes[:, :3] <= 0).any()):
+                raise ValueError("sizes must be positive (half-lengths in metres)")
             raise ValueError(f"exponents must lie in [{EXPONENT_MIN}, {EXPONENT_MAX}]")
         self._check_poses()
 
@@ -94,11 +97,12 @@ class SceneBatch:
 
     def _check_poses(self) -> None:
         """The real objects' poses are finite and their quaternions non-zero."""
-        m = self.mask
-        _finite("positions", self.positions[m])
-        quaternions = self.quaternions[m]
-        _finite("quaternions", quaternions)
-        if bool((quaternions.norm(dim=-1) < 1e-6).any()):
+        poses = torch.cat((self.positions, self.quaternions), -1)[self.mask]  # (M, 7)
+        quaternions = poses[:, 3:]
+        wrong = ~torch.isfinite(poses).all(-1) | (quaternions.norm(dim=-1) < 1e-6)
+        if bool(wrong.any()):  # the field and rule only on failure
+            _finite("positions", poses[:, :3])
+            _finite("quaternions", quaternions)
             raise ValueError("quaternions must be non-zero (x, y, z, w)")
 
     def _check_shapes(self) -> None:
