@@ -438,8 +438,14 @@ def targets(cells: list[Cell], gt_label: str, r_missing: str | None = None) -> s
 def breakdown(repeats: int = 200) -> str:
     """Where one GT predict request's time goes inside the service, in-process on the bundled
     models (p50 over ``repeats`` runs of each stage, one torch thread): the stages the model
-    core runs in order, and their sum."""
+    core runs in order, and their sum; wall-clock and this thread's CPU time
+    (``time.thread_time``), which other processes on the cores do not inflate."""
     from sqpd.client.schema import PredictRequest
+    from sqpd.models.measurement import PenetrationMeasure
+    from sqpd.models.nets.contact_kernel import compiled_contact_features
+    from sqpd.models.nets.dynamics_contact import contact_features
+    from sqpd.models.nets.dynamics_encoding import encode_push
+    from sqpd.models.scene_builder import tilted_scenes
     from sqpd.service.core import ModelCore, _predicted_objects, wire_scene
 
     core = ModelCore.load(None)
@@ -457,33 +463,44 @@ def breakdown(repeats: int = 200) -> str:
     step = core.gt.predict(scene, start, direction, table0, check_overlap=True)
     predicted = step.predicted
     repulsed = step.final
+    inputs = encode_push(scene, start, direction, table0)  # the network's inputs, float32
+    # MuJoCo's settled poses are tilted by ~0.02 mrad: compiled (snapped upright) or torch.
+    settled = tilted_scenes(scene, 2e-5, seed=0)
+    exact = PenetrationMeasure(core.gt.measurement.voxel_size, upright_snap=0.0)
     stages: list[tuple[str, Callable[[], object]]] = [
         ("decode + validate (msgpack → PredictRequest)",
          lambda: PredictRequest.model_validate(codec.decode(data, codec.MSGPACK))),
         ("wire → SceneBatch", lambda: wire_scene([objects])),
         ("dynamics network", lambda: dynamics.predict(scene, start, direction, table0)),
+        ("· its contact features, compiled (inference)",
+         lambda: compiled_contact_features(inputs.x, inputs.a)),
+        ("· the same, torch (reference; training)", lambda: contact_features(inputs.x, inputs.a)),
         ("repulsion", lambda: repulse(predicted, core.repulsion_config)),
         ("measurement (input, predicted, repulsed: one call)",
          lambda: core.gt.measure_before_after(predicted, repulsed, scene)),
+        ("· measurement of the input tilted 0.02 mrad (compiled, snapped upright)",
+         lambda: core.gt.measurement(settled)),
+        ("· the same, torch (upright_snap 0)", lambda: exact(settled)),
         ("SceneBatch → wire objects",
          lambda: _predicted_objects(step, [objects], [list(range(len(objects)))])),
         ("core.predict (all of the above but decoding)", lambda: core.predict([request])),
     ]  # fmt: skip
     rows = []
-    total = 0.0
+    total, total_cpu = 0.0, 0.0
     for name, run in stages:
         run()
-        times = []
+        times, cpu = [], []
         for _ in range(repeats):
-            begin = time.perf_counter()
+            begin, begin_cpu = time.perf_counter(), time.thread_time()
             run()
+            cpu.append(time.thread_time() - begin_cpu)
             times.append(time.perf_counter() - begin)
-        p50 = 1e3 * statistics.median(times)
-        if not name.startswith("core.predict"):
-            total += p50
-        rows.append(f"| {name} | {fmt(p50, 3)} |")
-    rows.insert(-1, f"| sum of the stages | {fmt(total, 3)} |")
-    return "\n".join(["| stage | p50 ms |", "|---|---|", *rows])
+        p50, p50_cpu = 1e3 * statistics.median(times), 1e3 * statistics.median(cpu)
+        if not name.startswith(("core.predict", "·")):  # '·': a detail, not a stage
+            total, total_cpu = total + p50, total_cpu + p50_cpu
+        rows.append(f"| {name} | {fmt(p50, 3)} | {fmt(p50_cpu, 3)} |")
+    rows.insert(-1, f"| sum of the stages | {fmt(total, 3)} | {fmt(total_cpu, 3)} |")
+    return "\n".join(["| stage | p50 ms | p50 CPU ms |", "|---|---|---|", *rows])
 
 
 def main(argv: list[str] | None = None) -> int:
