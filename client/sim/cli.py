@@ -157,7 +157,8 @@ def add_data_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     gen.add_argument(
         "--ray", default=None, metavar="ADDRESS",
         help="simulate the scenes as Ray tasks (extra 'ray'): local (a cluster in this "
-        "process), auto or HOST:PORT; the same shards as a local run (--workers is unused)",
+        "process), auto or HOST:PORT; the same shards as a local run (--workers is unused; "
+        "default: local processes)",
     )  # fmt: skip
     gen.add_argument("--shard-size", type=int, default=100, help="scenes per shard file")
     gen.add_argument("--points", type=int, default=2048, help="points per cloud")

@@ -301,7 +301,8 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
     ev.add_argument(
         "--ray", default=None, metavar="ADDRESS",
         help="re-simulate the GT sections' pushes as Ray tasks (extra 'ray'): local (a "
-        "cluster in this process), auto or HOST:PORT; the same tables as without",
+        "cluster in this process), auto or HOST:PORT; the same tables as without (default: "
+        "local processes, --resim-workers)",
     )  # fmt: skip
     ev.add_argument(
         "--ablation", default="runs/ablation",
