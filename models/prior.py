@@ -12,6 +12,7 @@ from typing import Protocol
 import numpy as np
 import torch
 from numpy.typing import NDArray
+from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from torch import Tensor
 
@@ -37,21 +38,35 @@ class Recogniser(Protocol):
 #: A point farther than this (m) from every prior object's surface is claimed by none: the
 #: prediction's error is about 1 cm, the objects' size 2–19 cm.
 PRIOR_REACH = 0.02
+#: A segment no prior object claimed continues an unmatched one only when the median distance
+#: of its points to that object's surface is below this (m): a push moves an object up to
+#: ~10 cm, the prediction's error is about 1 cm, and a wrong continuation is worse than a new
+#: object.
+MATCH_GATE = 0.04
 
 
 def surface_distances(points: Tensor, scene: SceneBatch) -> Tensor:
     """(B, P, N) signed distance (m, negative inside; the first-order estimate of
     :func:`~sqpd.models.geometry.normalized_distance`) of each of the (B, P, 3) points to each
-    object of ``scene`` (B scenes of N slots); +inf for padding slots."""
+    object of ``scene`` (B scenes of N slots), measured in the object's column: a point above
+    (or below) an object counts as at its top (bottom) face, so only the horizontal distance
+    to the footprint is left. +inf for padding slots.
+
+    Objects stand upright on the table, so a point over an object's footprint is that
+    object's; and the recognised heights are less sure than the footprints (a tall object
+    recognised 4 cm tall left its top points 8 cm from its surface, unclaimed, and its
+    identity was lost in the closed loop)."""
     rotation = quaternion_to_matrix(scene.quaternions.double())  # (B, N, 3, 3)
     local = inverse_transform_points(
         rotation[:, :, None],
         scene.positions.double()[:, :, None],
         points.double()[:, None, :, None],
     )[..., 0, :]  # (B, N, P, 3)
-    distance = normalized_distance(
-        local, scene.sizes.double()[:, :, None], scene.exponents.double()[:, :, None]
-    )
+    sizes = scene.sizes.double()[:, :, None]  # (B, N, 1, 3)
+    height = sizes[..., 2]
+    column = torch.cat([local[..., :2], torch.minimum(local[..., 2:], height[..., None])
+                        .maximum(-height[..., None])], -1)  # fmt: skip
+    distance = normalized_distance(column, sizes, scene.exponents.double()[:, :, None])
     distance = distance.masked_fill(~scene.mask[:, :, None], float("inf"))
     return distance.transpose(1, 2)
 
@@ -81,31 +96,54 @@ def compact(labels: Tensor, min_points: int) -> tuple[Tensor, list[list[int]]]:
 def _name_segments(
     points: NDArray[np.float32],
     segments: NDArray[np.int64],
-    claims: NDArray[np.int64],
-    n: int,
+    distances: NDArray[np.float64],
+    reach: float,
     min_points: int,
 ) -> NDArray[np.int64]:
-    """One cloud's keys: prior slot j (< ``n``) or a new object (≥ ``n``), −1 none.
+    """One cloud's keys: prior slot j (< N) or a new object (≥ N), −1 none; ``distances``
+    (P, N) from each point to each prior object (:func:`surface_distances`).
 
-    Each prior slot names the segment holding most of its claims (if at least ``min_points``);
-    a segment named by several slots (objects the segmenter merged) is split along their
-    claims, its other points going to the nearest claimed point; a segment named by none is a
-    new object. Unclaimed points of a named segment stay with it: a pushed object often ends
-    a few cm from its prediction, and cutting off its unclaimed part (tried: as a new object
-    where it lies over 4 cm from every prior surface) split objects in the closed loop: wrong
-    count 12.5 % after 5 pushes with the contact segmenter, 2.5 % without the prior)."""
+    Each prior slot names the segment holding most of its claims (:func:`claim`; if at least
+    ``min_points``); a segment named by several slots (objects the segmenter merged) is split
+    along their claims, its other points going to the nearest claimed point. The segments no
+    slot named and the slots that named none are then paired by Hungarian matching on the
+    median distance of the segment's points to the slot's object, up to :data:`MATCH_GATE`
+    (a prediction a few cm off claims too few points of a small object: its identity was lost
+    in the closed loop); a segment still unnamed is a new object. Unclaimed points of a named
+    segment stay with it: a pushed object often ends a few cm from its prediction, and cutting
+    off its unclaimed part (tried: as a new object where it lies over 4 cm from every prior
+    surface) split objects in the closed loop: wrong count 12.5 % after 5 pushes with the
+    contact segmenter, 2.5 % without the prior)."""
+    n = distances.shape[1]
+    claims = claim(torch.from_numpy(distances)[None], torch.ones(1, len(points), dtype=torch.bool),
+                   reach)[0].numpy()  # fmt: skip
     keys = np.full_like(segments, -1)
     real = segments >= 0
     pairs, votes = np.unique(np.stack([claims[real], segments[real]], 1)[claims[real] >= 0],
                              axis=0, return_counts=True)  # fmt: skip
+    ids = np.unique(segments[real])
+    tally = np.zeros((n, len(ids)), dtype=np.int64)  # claims of slot j in segment ids[s]
+    if len(pairs):
+        tally[pairs[:, 0], np.searchsorted(ids, pairs[:, 1])] = votes
     namers: dict[int, list[int]] = {}
-    for slot in np.unique(pairs[:, 0]) if len(pairs) else []:
-        mine = pairs[:, 0] == slot
-        best = int(np.argmax(np.where(mine, votes, -1)))
-        if votes[best] >= min_points:
-            namers.setdefault(int(pairs[best, 1]), []).append(int(slot))
+    for slot, column in zip(*linear_sum_assignment(tally, maximize=True), strict=True):
+        if tally[slot, column] >= min_points:
+            namers[int(ids[column])] = [int(slot)]
+    named = {slots[0] for slots in namers.values()}
+    for slot in range(n):
+        if slot not in named and tally[slot].max(initial=0) >= min_points:
+            namers.setdefault(int(ids[int(np.argmax(tally[slot]))]), []).append(slot)
+    unnamed = [int(s) for s in ids if int(s) not in namers]
+    free = [j for j in range(n) if np.isfinite(distances[0, j])
+            and all(j not in slots for slots in namers.values())]  # fmt: skip
+    if unnamed and free:
+        cost = np.array([[float(np.median(distances[segments == s][:, j])) for j in free]
+                         for s in unnamed])  # fmt: skip
+        for row, col in zip(*linear_sum_assignment(cost), strict=True):
+            if cost[row, col] < MATCH_GATE:
+                namers[unnamed[row]] = [free[col]]
     fresh = n
-    for segment in np.unique(segments[real]).tolist():
+    for segment in ids.tolist():
         inside = np.flatnonzero(segments == segment)
         slots = namers.get(segment, [])
         if not slots:
@@ -148,7 +186,7 @@ class PriorSegmenter:
     def __call__(self, clouds: Tensor, mask: Tensor) -> Tensor:
         mask = mask.cpu()
         cpu_clouds = clouds.detach().to("cpu", torch.float32)
-        claims = claim(surface_distances(cpu_clouds, self.prior), mask, self.reach)
+        distances = surface_distances(cpu_clouds, self.prior)
         segmented = renumber(self.segmenter(clouds, mask).cpu(), self.min_points)
         segmented = segmented.masked_fill(~mask, -1)
         labels = torch.full_like(segmented, -1)
@@ -156,8 +194,7 @@ class PriorSegmenter:
             real = torch.nonzero(mask[k]).squeeze(1)
             keys = _name_segments(
                 cpu_clouds[k][real].numpy(), segmented[k][real].numpy().astype(np.int64),
-                claims[k][real].numpy().astype(np.int64), self.prior.max_objects,
-                self.min_points,
+                distances[k][real].numpy(), self.reach, self.min_points,
             )  # fmt: skip
             labels[k, real] = torch.from_numpy(keys)
         return labels

@@ -10,13 +10,19 @@ import numpy as np
 import pytest
 import torch
 from numpy.typing import NDArray
+from torch import Tensor
 
 from sqpd.client.sim.dataset_format import TABLE_Z
 from sqpd.models.checkpoints import load_recognition
 from sqpd.models.pipeline import RPipeline
-from sqpd.models.prior import claim, compact, surface_distances
+from sqpd.models.prior import PRIOR_REACH, PriorSegmenter, claim, compact, surface_distances
 from sqpd.models.scene import SceneBatch, SceneObjects
-from sqpd.models.segmenters import EuclideanSegmenter, make_segmenter, segment_counts
+from sqpd.models.segmenters import (
+    EuclideanSegmenter,
+    LabelSegmenter,
+    make_segmenter,
+    segment_counts,
+)
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +103,9 @@ def test_claim_and_compact_keep_the_prior_order() -> None:
     points = torch.tensor([[[0.0, 0.0, 0.041], [0.1, 0.021, 0.02], [0.05, 0.0, 0.02],
                             [0.1, 0.0, 0.2]]])  # fmt: skip
     labels = claim(surface_distances(points, prior), torch.ones(1, 4, dtype=torch.bool))
-    assert labels.tolist() == [[0, 1, -1, -1]]  # 3 cm from either, or above: not claimed
+    # 3 cm from either: not claimed; 16 cm above object 1: in its column, so claimed (the
+    # objects stand upright, and their recognised heights are less sure than their footprints).
+    assert labels.tolist() == [[0, 1, -1, 1]]
     compacted, kept = compact(torch.tensor([[5, 5, 2, 2, 2, -1, 7]]), min_points=2)
     assert compacted.tolist() == [[1, 1, 0, 0, 0, -1, -1]]
     assert kept == [[2, 5]]
@@ -119,3 +127,35 @@ def test_a_cloud_beyond_the_segmentation_points_is_named_on_a_subsample(
     for slot in range(n):
         truth = record["positions_before"][order[int(identities[0, slot])], :2]
         assert float(np.linalg.norm(scene.positions[0, slot, :2].numpy() - truth)) < 0.01
+
+
+def test_a_segment_too_far_from_its_prediction_for_claims_is_matched_by_distance() -> None:
+    """Two upright boxes 2 cm apart; the prior has the small one 4 cm off (too far for its
+    2 cm claims) and the two in the other order. The claims name the big one, the gated
+    distance match the small one; a third segment far from every prior object is new."""
+    box = torch.tensor([0.03, 0.03, 0.02], dtype=torch.float64)
+    small = torch.tensor([0.012, 0.012, 0.02], dtype=torch.float64)
+
+    def top(centre: tuple[float, float], half: float, spacing: float) -> Tensor:
+        """Points on the top face (z = 0.04) of an upright box of half-width ``half``."""
+        grid = torch.arange(-half, half + 1e-9, spacing, dtype=torch.float64)
+        x, y = torch.meshgrid(grid + centre[0], grid + centre[1], indexing="ij")
+        return torch.stack([x.flatten(), y.flatten(), torch.full_like(x.flatten(), 0.04)], -1)
+
+    big_points = top((0.0, 0.0), 0.03, 0.004)
+    small_points = top((0.06, 0.0), 0.012, 0.003)
+    far_points = top((0.0, 0.3), 0.012, 0.003)
+    points = torch.cat([big_points, small_points, far_points])[None]
+    segments = torch.cat([torch.full((len(p),), k) for k, p in
+                          enumerate((big_points, small_points, far_points))])[None]  # fmt: skip
+    prior = SceneBatch.from_list([SceneObjects(
+        torch.stack([small, box]), torch.full((2, 2), 0.2, dtype=torch.float64),
+        torch.tensor([[0.1, 0.0, 0.02], [0.0, 0.0, 0.02]], dtype=torch.float64),
+        torch.tensor([[0.0, 0.0, 0.0, 1.0]] * 2, dtype=torch.float64))])  # fmt: skip
+    claims = claim(surface_distances(points, prior), torch.ones(points.shape[:2], dtype=torch.bool))
+    assert int((claims[0][segments[0] == 1] == 0).sum()) < 50  # too few claims to name it
+    named = PriorSegmenter(LabelSegmenter(segments), prior, PRIOR_REACH, 50)
+    keys = named(points.float(), torch.ones(points.shape[:2], dtype=torch.bool))[0]
+    assert set(keys[segments[0] == 0].tolist()) == {1}  # the big box: prior slot 1
+    assert set(keys[segments[0] == 1].tolist()) == {0}  # the small one: slot 0, by distance
+    assert set(keys[segments[0] == 2].tolist()) == {2}  # 30 cm from both: a new object
