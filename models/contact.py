@@ -11,8 +11,9 @@ cluster:
    heights within ``face_dz`` of each other. The reach is wider than the radius graph's, as a
    far object's top is sampled sparsely; touching objects of different heights fall apart here.
 3. **Model-based split** (:mod:`sqpd.models.footprints`): a face that no upright rectangle or
-   disc explains (touching objects of the same height) is cut along the straight line that
-   leaves two explained parts.
+   disc explains (touching objects of the same height) is cut along the straight line whose
+   two parts each cost at most half as much (a relative rule: one object's partly hidden top
+   often costs as much as two touching ones).
 4. **Occlusion merge**: two faces of the scene at the same height (within ``merge_dz``), at
    least 1 cm apart, whose union one footprint explains and whose gap is hidden from
    ``viewpoint`` by nearer points, are one object that a taller one cuts in two.
@@ -27,8 +28,11 @@ where the object count was wrong in (%): Euclidean clustering 28.7 / 86.0 / 12.0
 radius graph at concave creases (LCCP's convexity test on the edges, normals as in step 1)
 27.3 / 81.3 / 6.7; model-based splitting of the Euclidean clusters alone (step 3 on all their
 points) 18.7 / 66.7 / 10.7; top faces (steps 1, 2 and 5) 5.3 / 10.7 / 4.0; with step 4
-2.7 / 8.0 / 2.0; with steps 3 and 4 (this segmenter) 2.7 / 6.7 / 2.7. The test splits' table is
-in ``models/EVALUATION.md``.
+2.7 / 8.0 / 2.0; with steps 3 and 4 2.7 / 6.7 / 2.7. Step 3's rule made relative (parts at
+most ``split_ratio`` × the whole, instead of under 0.2 and 0.08 less than it), on all
+validation clouds of packed placements / fresh sizes after / before the push (263 / 300 / 300):
+6.5 / 5.3 / 5.0 → 5.7 / 5.0 / 3.7 (``split_ratio`` 0.4 or 0.6, ``split_cost`` 0.1: no better on
+packed placements or after the push). The test splits' table is in ``models/EVALUATION.md``.
 """
 
 from __future__ import annotations
@@ -84,8 +88,9 @@ class ContactSegmenter:
         face_reach, face_dz: top points closer than this (m) and within this height (m) are on
             one face.
         min_face: faces with fewer points are none (their points count as sides).
-        split_cost, split_gain: a face whose footprint cost (:func:`footprint_cost`) is at least
-            ``split_cost`` is cut when both parts cost less and ``split_gain`` less than it.
+        split_cost, split_ratio: a face whose footprint cost (:func:`footprint_cost`) is at
+            least ``split_cost`` is cut when both parts cost at most ``split_ratio`` × its cost
+            (:func:`~sqpd.models.footprints.split_footprints`).
         merge_dz, merge_cost: faces this close in height (m) whose union costs less than
             ``merge_cost`` merge when their gap is hidden from ``viewpoint``.
         side_tolerance: a side point may join a face at most this much (m) below it.
@@ -104,7 +109,7 @@ class ContactSegmenter:
         face_dz: float = 0.002,
         min_face: int = 10,
         split_cost: float = 0.2,
-        split_gain: float = 0.08,
+        split_ratio: float = 0.5,
         merge_dz: float = 0.0015,
         merge_cost: float = 0.25,
         side_tolerance: float = 0.004,
@@ -117,7 +122,7 @@ class ContactSegmenter:
         self.radius_factor, self.min_points = radius_factor, min_points
         self.normal_neighbours, self.top_normal = normal_neighbours, top_normal
         self.face_reach, self.face_dz, self.min_face = face_reach, face_dz, min_face
-        self.split_cost, self.split_gain = split_cost, split_gain
+        self.split_cost, self.split_ratio = split_cost, split_ratio
         self.merge_dz, self.merge_cost = merge_dz, merge_cost
         self.side_tolerance = side_tolerance
         self.viewpoint = np.asarray(viewpoint, dtype=np.float64)
@@ -173,7 +178,7 @@ class ContactSegmenter:
         for face in np.unique(faces[faces >= 0]):
             members = np.flatnonzero(faces == face)
             parts = split_footprints(
-                points[members, :2], 2 * self.min_face, self.split_cost, self.split_gain
+                points[members, :2], 2 * self.min_face, self.split_cost, self.split_ratio
             )
             if parts.max() > 0:
                 out[members] = np.where(parts == 0, face, next_face + parts)

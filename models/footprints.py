@@ -91,11 +91,15 @@ def best_cut(xy: NDArray[np.float64], min_points: int) -> tuple[float, NDArray[n
 
 
 def split_footprints(
-    xy: NDArray[np.float64], min_points: int, explained: float, gain: float, depth: int = 4
+    xy: NDArray[np.float64], min_points: int, explained: float, ratio: float, depth: int = 4
 ) -> NDArray[np.int64]:
     """Labels 0 … S−1 of ``xy`` (N, 2): cut in two, recursively (at most ``depth`` times),
-    while the set costs at least ``explained``, the best cut leaves two parts that both cost
-    less than ``explained`` and at least ``gain`` less than the whole."""
+    while the set costs at least ``explained`` and the best cut leaves two parts that both
+    cost at most ``ratio`` × the whole: two footprints explain it much better than one.
+
+    Relative, not absolute: one object's top, partly hidden or sparsely sampled, often costs
+    0.1–0.2 and so does any cut of it, while two touching tops of one height (two discs side
+    by side cost only 0.11) fall to under half their cost when cut between them."""
     labels = np.zeros(len(xy), dtype=np.int64)
     if depth <= 0 or len(xy) < 2 * min_points:
         return labels
@@ -103,11 +107,11 @@ def split_footprints(
     if whole < explained:
         return labels
     cost, side = best_cut(xy, min_points)
-    if side is None or cost >= explained or cost > whole - gain:
+    if side is None or cost > ratio * whole:
         return labels
     first = 0
     for part in (np.flatnonzero(side), np.flatnonzero(~side)):
-        sub = split_footprints(xy[part], min_points, explained, gain, depth - 1)
+        sub = split_footprints(xy[part], min_points, explained, ratio, depth - 1)
         labels[part] = sub + first
         first += int(sub.max()) + 1
     return labels

@@ -92,12 +92,12 @@ def test_footprint_cost_tells_one_footprint_from_two_touching_ones() -> None:
     assert footprint_cost(disc) < 0.1
     assert footprint_cost(touching) > 0.2
     defaults = ContactSegmenter()
-    labels = split_footprints(touching, 20, defaults.split_cost, defaults.split_gain)
+    labels = split_footprints(touching, 20, defaults.split_cost, defaults.split_ratio)
     assert labels.max() == 1
     assert labels[0] != labels[-1]  # the cut follows the contact
     assert (labels[:400] == labels[0]).mean() > 0.95
     assert (labels[400:] == labels[-1]).mean() > 0.95
-    assert split_footprints(square, 20, defaults.split_cost, defaults.split_gain).max() == 0
+    assert split_footprints(square, 20, defaults.split_cost, defaults.split_ratio).max() == 0
 
 
 def test_an_object_cut_in_two_by_a_nearer_one_is_merged_only_when_hidden() -> None:
