@@ -10,6 +10,11 @@ cluster:
 2. **Top faces**: top points of the cluster linked when closer than ``face_reach`` and at
    heights within ``face_dz`` of each other. The reach is wider than the radius graph's, as a
    far object's top is sampled sparsely; touching objects of different heights fall apart here.
+   A face most of whose points have a point of their cluster above them (within 4 mm in xy,
+   5 mm higher) is none: nothing of an upright object lies over its top, while a side seen at
+   a grazing angle can have noisy normals that look vertical (one test cloud of a single box
+   held such a band 7 mm above the table, counted as a second object; on the validation clouds
+   the rule changed no count).
 3. **Model-based split** (:mod:`sqpd.models.footprints`): a face that no upright rectangle or
    disc explains (touching objects of the same height) is cut along the straight line whose
    two parts each cost at most half as much (a relative rule: one object's partly hidden top
@@ -53,6 +58,10 @@ from sqpd.models.point_graph import neighbour_graph, renumber
 #: The official camera's position, world frame, metres (``sqpd.client.sim.camera``, which needs
 #: MuJoCo): where the clouds are seen from, for the occlusion test.
 OFFICIAL_VIEWPOINT = (-0.030, 0.0155, 0.777)
+#: A top point is covered when a point of its cluster lies within this (m) of it in xy and
+#: more than ``COVER_HEIGHT`` (m) above it.
+COVER_REACH = 0.004
+COVER_HEIGHT = 0.005
 
 
 def point_normals(points: NDArray[np.float64], neighbours: int) -> NDArray[np.float64]:
@@ -94,6 +103,8 @@ class ContactSegmenter:
         merge_dz, merge_cost: faces this close in height (m) whose union costs less than
             ``merge_cost`` merge when their gap is hidden from ``viewpoint``.
         side_tolerance: a side point may join a face at most this much (m) below it.
+        covered_face: a face more than this share of whose points are covered (a point of
+            their cluster above them, :meth:`_covered`) is none; 1.0 keeps every face.
         viewpoint: where the camera is, world frame, m.
     """
 
@@ -113,6 +124,7 @@ class ContactSegmenter:
         merge_dz: float = 0.0015,
         merge_cost: float = 0.25,
         side_tolerance: float = 0.004,
+        covered_face: float = 0.5,
         viewpoint: tuple[float, float, float] = OFFICIAL_VIEWPOINT,
     ) -> None:
         if radius_factor <= 0 or min_points < 1 or min_face < 1 or normal_neighbours < 3:
@@ -125,6 +137,7 @@ class ContactSegmenter:
         self.split_cost, self.split_ratio = split_cost, split_ratio
         self.merge_dz, self.merge_cost = merge_dz, merge_cost
         self.side_tolerance = side_tolerance
+        self.covered_face = covered_face
         self.viewpoint = np.asarray(viewpoint, dtype=np.float64)
 
     def __call__(self, clouds: Tensor, mask: Tensor) -> Tensor:
@@ -166,8 +179,30 @@ class ContactSegmenter:
         pieces = _components(len(top), i[same], j[same]).astype(np.int64)
         ids, counts = np.unique(pieces, return_counts=True)
         kept = np.isin(pieces, ids[counts >= self.min_face])
+        if self.covered_face < 1.0:
+            under = self._covered(points, clusters, top)
+            share = np.bincount(pieces, weights=under, minlength=len(ids)) / np.maximum(
+                np.bincount(pieces, minlength=len(ids)), 1
+            )
+            kept &= share[pieces] <= self.covered_face
         faces[top[kept]] = pieces[kept]
         return faces
+
+    def _covered(
+        self, points: NDArray[np.float64], clusters: NDArray[np.int64], top: NDArray[np.int64]
+    ) -> NDArray[np.float64]:
+        """(T,) 1.0 for each top point with a point of its cluster within ``COVER_REACH`` in
+        xy and over ``COVER_HEIGHT`` above it (a top face has nothing of its object above it;
+        a side seen at a grazing angle, whose noisy normals look vertical, has the top)."""
+        near = cKDTree(points[:, :2]).query_ball_point(points[top, :2], COVER_REACH)
+        owner = np.repeat(np.arange(len(top)), [len(n) for n in near])
+        other = np.concatenate([np.asarray(n, dtype=np.int64) for n in near])
+        above = (clusters[other] == clusters[top[owner]]) & (
+            points[other, 2] > points[top[owner], 2] + COVER_HEIGHT
+        )
+        hit = np.bincount(owner[above], minlength=len(top)) > 0
+        covered: NDArray[np.float64] = hit.astype(np.float64)
+        return covered
 
     def _split_faces(
         self, points: NDArray[np.float64], faces: NDArray[np.int64]

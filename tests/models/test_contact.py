@@ -146,3 +146,18 @@ def test_packed_mujoco_scenes_are_counted_right_where_euclidean_merges() -> None
     assert found["euclidean"][0] <= 3
     assert found["contact"][0] >= 6
     assert found["contact"][1] > 0.9
+
+
+def test_a_horizontal_patch_under_an_objects_top_is_no_top_face() -> None:
+    """A side seen at a grazing angle can have noisy normals that look vertical: here a flat
+    band of 64 points 1.2 cm above the table, inside the outline of the box's 4 cm high top.
+    Something of the object lies above it, so it is no top face of its own."""
+    rng = np.random.default_rng(4)
+    box = _box((0.0, 0.0), (0.03, 0.03, 0.02), seed=3)
+    band = _grid(rng, 0.024, 0.006) + np.array([0.0, -0.023])
+    patch = np.column_stack([band, np.full(len(band), 0.012)])
+    cloud, _, _ = _scene(np.concatenate([box, patch]))
+    assert len(patch) >= 50  # enough to be an object of its own
+    counted = ContactSegmenter(covered_face=1.0)  # every horizontal face counts
+    assert int(segment_counts(_segment(counted, cloud))[0]) == 2
+    assert int(segment_counts(_segment(ContactSegmenter(), cloud))[0]) == 1
