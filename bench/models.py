@@ -354,7 +354,7 @@ def dynamics(models: Models, work: Workload, r: int) -> Any:
 SEGMENTATION_ROW = "segmentation net"
 GT_ROW = "GT path (+ repulsion, 2 measures)"
 #: The R path's segmenter (the service's default, ``Settings.segmenter``).
-DEFAULT_SEGMENTER = "euclidean"
+DEFAULT_SEGMENTER = "contact"
 R_ROW = f"R path ({DEFAULT_SEGMENTER} segmenter)"
 #: The candidate default segmenter for touching objects, and the prior of a closed loop.
 CONTACT_ROW = "R path (contact segmenter)"

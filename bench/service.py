@@ -73,7 +73,7 @@ SCENES = 16  # distinct request bodies per operation, cycled
 PUSH = {"start": [-0.25, 0.0, 0.02], "direction": [1.0, 0.0, 0.0]}
 #: R path: segmentation values in order (the first is the service default), client counts,
 #: the batcher delay of the pass that runs it (batching on), points and objects per cloud.
-R_SEGMENTATIONS = ("euclidean", "learned", "refined")
+R_SEGMENTATIONS = ("contact", "euclidean", "learned", "refined")
 R_CONCURRENCY = (1, 8)
 R_DELAY_MS = 2.0
 R_POINTS = 2048

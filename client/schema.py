@@ -403,7 +403,8 @@ Segmentation = Annotated[
         "clustering of the cloud's radius graph; 'learned': the segmentation network's "
         "arg-max; 'refined': the clusters, split by the network where objects touch; "
         "'contact': the clusters, split into upright objects by their top faces. Null: "
-        "the service's default (setting SQPD_SEGMENTER). Ignored for objects.",
+        "the service's default (setting SQPD_SEGMENTER; 'contact' unless set). Ignored for "
+        "objects.",
     ),
 ]
 

@@ -284,7 +284,7 @@ def _add_serve(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     _setting(models, "--torch-threads", "torch_threads", "torch intra-op threads", "1", type=int)
     _setting(
         models, "--segmenter", "segmenter", "R-path segmenter of requests that name none",
-        "euclidean", choices=SEGMENTERS,
+        "contact", choices=SEGMENTERS,
     )  # fmt: skip
     _setting(
         models, "--table-z", "table_z", "table-top height of requests that omit it, m",

@@ -264,7 +264,7 @@ class ModelCore:
         recognition: RecognitionNetwork | None = None,
         infos: Sequence[ModelInfo] = (),
         missing: Mapping[str, str] | None = None,
-        segmenter: str = "euclidean",
+        segmenter: str = "contact",
         max_objects: int = MAX_OBJECTS,
         max_work: float = DEFAULT_MAX_WORK,
     ) -> None:
@@ -291,7 +291,7 @@ class ModelCore:
         *,
         measurement: PenetrationMeasure = MEASUREMENT,
         table_z: float | None = None,
-        segmenter: str = "euclidean",
+        segmenter: str = "contact",
         max_objects: int = MAX_OBJECTS,
         max_work: float = DEFAULT_MAX_WORK,
     ) -> ModelCore:

@@ -138,7 +138,7 @@ class Settings(BaseSettings):
         "the one sqpd eval uses",
     )
     segmenter: SegmenterName = Field(
-        default="euclidean",
+        default="contact",
         description="R-path segmenter for requests that name none (models/EVALUATION.md "
         "compares them)",
     )
