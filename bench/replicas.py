@@ -138,16 +138,16 @@ def measure(count: int, scenes: list[dict[str, Any]], seconds: float) -> Row:
                 time.sleep(0.05)
             shares: dict[str, int] = {}
 
-            def make() -> Callable[[int], tuple[bool, int, int]]:
-                def call(i: int) -> tuple[bool, int, int]:
+            def make() -> Callable[[int], tuple[str | None, int, int]]:
+                def call(i: int) -> tuple[str | None, int, int]:
                     try:
                         answer = client.predict(scenes[i % len(scenes)])
-                    except Exception:
-                        return False, 0, 0
+                    except Exception as e:
+                        return type(e).__name__, 0, 0
                     delivery = delivery_of(answer)
                     name = delivery.replica if delivery is not None else None
                     shares[str(name)] = shares.get(str(name), 0) + 1
-                    return True, answer.batch_size, len(answer.objects)
+                    return None, answer.batch_size, len(answer.objects)
 
                 return call
 
@@ -167,7 +167,7 @@ def measure(count: int, scenes: list[dict[str, Any]], seconds: float) -> Row:
             client_c, router_c, replica_c = (
                 (b - a) / wall for a, b in zip(before, after, strict=True)
             )
-            return Row(count, threads, latencies, errors, wall,
+            return Row(count, threads, latencies, errors.total(), wall,
                        client.metrics.failovers - failovers, dict(shares), client_c, router_c,
                        replica_c, other)  # fmt: skip
     finally:

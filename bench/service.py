@@ -40,6 +40,7 @@ import statistics
 import sys
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -136,7 +137,7 @@ class Cell:
     delay_ms: float
     latencies_ms: list[float]
     batch_sizes: list[int]
-    errors: int
+    errors: Counter[str]  # kind of error -> requests
     seconds: float
     other_load: float
     segmentation: str | None = None  # R path only
@@ -238,7 +239,21 @@ def r_scenes(data: Path, count: int) -> tuple[list[dict[str, Any]], str]:
     )
 
 
-Call = Callable[[int], tuple[bool, int, int]]
+#: A request: (None, batch size, objects) when answered, else (the error's kind, 0, 0).
+Call = Callable[[int], tuple[str | None, int, int]]
+
+
+def error_code(body: bytes, media: str | None) -> str:
+    """The ``code`` of an error answer's body (JSON or msgpack), else ``?``."""
+    decoded: Any = None
+    for kind in (media,) if media else (codec.MSGPACK, codec.JSON):
+        try:
+            decoded = codec.decode(body, kind)
+            break
+        except codec.CodecError:
+            continue
+    error = decoded.get("error", decoded) if isinstance(decoded, dict) else {}
+    return str(error.get("code", "?")) if isinstance(error, dict) else "?"
 
 
 def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Call]:
@@ -246,7 +261,7 @@ def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Cal
     local = threading.local()
 
     def make() -> Call:
-        def call(i: int) -> tuple[bool, int, int]:
+        def call(i: int) -> tuple[str | None, int, int]:
             client = getattr(local, "client", None)
             if client is None:
                 client = httpx.Client(timeout=60.0)
@@ -257,9 +272,9 @@ def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Cal
                 headers={"content-type": media, "accept": media},
             )
             if r.status_code != 200:
-                return False, 0, 0
+                return f"HTTP {r.status_code} {error_code(r.content, media)}", 0, 0
             answer = codec.decode(r.content, r.headers.get("content-type", media))
-            return True, int(answer.get("batch_size") or 1), len(answer.get("objects") or [])
+            return None, int(answer.get("batch_size") or 1), len(answer.get("objects") or [])
 
         return call
 
@@ -268,12 +283,14 @@ def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Cal
 
 def zenoh_caller(session: Any, key: str, payloads: list[bytes]) -> Callable[[], Call]:
     def make() -> Call:
-        def call(i: int) -> tuple[bool, int, int]:
+        def call(i: int) -> tuple[str | None, int, int]:
             replies = list(session.get(key, payload=payloads[i % len(payloads)], timeout=60.0))
-            if len(replies) != 1 or replies[0].ok is None:
-                return False, 0, 0
+            if len(replies) != 1:
+                return f"{len(replies)} replies", 0, 0
+            if replies[0].ok is None:
+                return f"Zenoh {error_code(replies[0].err.payload.to_bytes(), None)}", 0, 0
             answer = codec.decode(replies[0].ok.payload.to_bytes())
-            return True, int(answer.get("batch_size") or 1), len(answer.get("objects") or [])
+            return None, int(answer.get("batch_size") or 1), len(answer.get("objects") or [])
 
         return call
 
@@ -282,35 +299,34 @@ def zenoh_caller(session: Any, key: str, payloads: list[bytes]) -> Callable[[], 
 
 def run_cell(
     make: Callable[[], Call], concurrency: int, seconds: float, warm: int = 2
-) -> tuple[list[float], list[int], list[int], int, float]:
+) -> tuple[list[float], list[int], list[int], Counter[str], float]:
     """Closed loop: ``concurrency`` threads send back-to-back for ``seconds`` (after a warm-up of
     ``warm`` requests per thread). Returns latencies (ms), batch sizes, objects per answer,
-    errors, wall seconds."""
+    errors by kind, wall seconds."""
     latencies: list[float] = []
     batches: list[int] = []
     objects: list[int] = []
-    errors = 0
+    errors: Counter[str] = Counter()
     lock = threading.Lock()
     stop_at = 0.0
     counter = iter(range(10**9))
 
     def worker(warm: int) -> None:
-        nonlocal errors
         call = make()
         for _ in range(warm):
             call(next(counter))
         while time.perf_counter() < stop_at:
             i = next(counter)
             t = time.perf_counter()
-            ok, batch, found = call(i)
+            error, batch, found = call(i)
             ms = 1e3 * (time.perf_counter() - t)
             with lock:
-                if ok:
+                if error is None:
                     latencies.append(ms)
                     batches.append(batch)
                     objects.append(found)
                 else:
-                    errors += 1
+                    errors[error] += 1
 
     with ThreadPoolExecutor(concurrency) as pool:
         # Warm-up: every thread makes its client and sends ``warm`` requests, not timed.
@@ -368,8 +384,16 @@ def table(cells: list[Cell]) -> str:
         lines.append(
             f"| {c.label} | {c.transport} | {c.concurrency} | {c.delay_ms:g} | {fmt(c.p50)} "
             f"| {fmt(c.p99)} | {fmt(c.throughput, 0)} | {fmt(mean_batch, 1)} "
-            f"| {len(c.latencies_ms)} | {c.errors} | {fmt(c.other_load)} |"
+            f"| {len(c.latencies_ms)} | {c.errors.total()} | {fmt(c.other_load)} |"
         )
+    failed = [c for c in cells if c.errors]
+    if failed:
+        lines.append("")
+        lines.append("Errors by kind: " + "; ".join(
+            f"{c.label} {c.transport} c={c.concurrency} delay {c.delay_ms:g}: "
+            + ", ".join(f"{n}× {kind}" for kind, n in c.errors.most_common())
+            for c in failed
+        ) + ".")  # fmt: skip
     return "\n".join(lines)
 
 
@@ -634,7 +658,7 @@ def main(argv: list[str] | None = None) -> int:
                         print(
                             f"<!-- {plan.label} {transport} c={concurrency} delay={delay:g}: "
                             f"p50 {fmt(cell.p50)} ms, {cell.throughput:.0f}/s, "
-                            f"{errors} errors -->",
+                            f"{errors.total()} errors {dict(errors) or ''} -->",
                             flush=True,
                         )
         finally:
