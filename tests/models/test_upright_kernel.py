@@ -10,13 +10,14 @@ import numba
 import pytest
 import torch
 
-from sqpd.models import refinement_kernel, repulsion, upright_kernel
+from sqpd.models import refinement_kernel, upright_kernel
 from sqpd.models.configs import Distance
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.repulsion_kernel import repulse_upright
 from sqpd.models.scene import SceneBatch, SceneObjects
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 from sqpd.models.upright_kernel import repulse_upright_surface
+from tests.models.reference_paths import torch_path
 
 F64 = torch.float64
 
@@ -44,15 +45,6 @@ def both_stages(scene: SceneBatch, config: RepulsionConfig) -> RepulsionResult:
     result = repulse_upright_surface(scene, config, config.balance, coarse, wanted)
     assert result is not None
     return result
-
-
-def torch_path(scene: SceneBatch, config: RepulsionConfig, monkeypatch: pytest.MonkeyPatch
-               ) -> RepulsionResult:  # fmt: skip
-    """repulse with every kernel refused: the torch reference of both stages."""
-    with monkeypatch.context() as patch:
-        for name in ("repulse_upright_surface", "repulse_upright", "separate_upright"):
-            patch.setattr(repulsion, name, lambda *args, **kwargs: None)
-        return repulse(scene, config)
 
 
 def assert_same_result(ours: RepulsionResult, reference: RepulsionResult) -> None:

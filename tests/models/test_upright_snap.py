@@ -8,16 +8,17 @@ import numpy as np
 import pytest
 import torch
 
-from sqpd.models import repulsion, upright_kernel
+from sqpd.models import upright_kernel
 from sqpd.models.configs import UPRIGHT_SNAP
 from sqpd.models.measure_kernel import measure_upright
 from sqpd.models.measurement import PenetrationMeasure
 from sqpd.models.penetration import measure_penetration
 from sqpd.models.poses import quaternion_to_matrix
-from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
+from sqpd.models.repulsion import RepulsionConfig, repulse
 from sqpd.models.repulsion_kernel import _swing_upright, evaluate_upright
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes, tilted_scenes
+from tests.models.reference_paths import torch_path
 
 F64 = torch.float64
 #: A settled MuJoCo pose's tilt (data/push: 1e-5 to 2.2e-5 rad) and a robot estimate's.
@@ -33,14 +34,6 @@ def serial_by_default(monkeypatch: pytest.MonkeyPatch) -> None:
 def scenes(batch: int, objects: int, seed: int) -> SceneBatch:
     spec = SceneSpec(min_objects=objects, max_objects=objects, penetration=(0.002, 0.012))
     return random_scenes(batch, spec, seed, dtype=F64)
-
-
-def torch_path(scene: SceneBatch, config: RepulsionConfig, monkeypatch: pytest.MonkeyPatch
-               ) -> RepulsionResult:  # fmt: skip
-    with monkeypatch.context() as patch:
-        for name in ("repulse_upright_surface", "repulse_upright", "separate_upright"):
-            patch.setattr(repulsion, name, lambda *args, **kwargs: None)
-        return repulse(scene, config)
 
 
 def tilt_of(quaternions: torch.Tensor) -> torch.Tensor:
