@@ -50,7 +50,7 @@ if __package__ in (None, ""):  # run as a script: make ``bench`` importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.repulsion import OtherLoad, machine, ms, quantile, table
-from sqpd.client.schema import SEGMENTERS
+from sqpd.client.schema import DEFAULT_SEGMENTER, SEGMENTERS
 from sqpd.client.sim.dataset_format import MANIFEST, TABLE_Z
 from sqpd.models.data import SCENE_FIELDS, load_split_arrays, scenes_from_arrays
 from sqpd.models.geometry import sample_surface
@@ -354,7 +354,6 @@ def dynamics(models: Models, work: Workload, r: int) -> Any:
 SEGMENTATION_ROW = "segmentation net"
 GT_ROW = "GT path (+ repulsion, 2 measures)"
 #: The R path's segmenter (the service's default, ``Settings.segmenter``).
-DEFAULT_SEGMENTER = "contact"
 R_ROW = f"R path ({DEFAULT_SEGMENTER} segmenter)"
 #: The candidate default segmenter for touching objects, and the prior of a closed loop.
 CONTACT_ROW = "R path (contact segmenter)"

@@ -395,6 +395,8 @@ TableZ = Annotated[
 #: Segmenters of the R path (:mod:`sqpd.models.segmenters` implements them under these names).
 SEGMENTERS = ("euclidean", "learned", "refined", "contact")
 SegmenterName = Literal["euclidean", "learned", "refined", "contact"]
+#: The service's segmenter for requests that name none (models/EVALUATION.md compares them).
+DEFAULT_SEGMENTER: SegmenterName = "contact"
 Segmentation = Annotated[
     SegmenterName | None,
     Field(

@@ -68,8 +68,12 @@ class SceneBatch:
 
     def __post_init__(self) -> None:
         self._check_shapes()
-        m = self.mask
-        shapes = torch.cat((self.sizes, self.exponents), -1)[m]  # (M, 5)
+        self._check_superquadrics()
+        self._check_poses()
+
+    def _check_superquadrics(self) -> None:
+        """The real objects' sizes are finite and positive, their exponents within bounds."""
+        shapes = torch.cat((self.sizes, self.exponents), -1)[self.mask]  # (M, 5)
         e = shapes[:, 3:]
         wrong = ~torch.isfinite(shapes) | (shapes <= 0)
         wrong[:, 3:] |= (e < EXPONENT_MIN) | (e > EXPONENT_MAX)
@@ -79,7 +83,6 @@ class SceneBatch:
             if bool((shapes[:, :3] <= 0).any()):
                 raise ValueError("sizes must be positive (half-lengths in metres)")
             raise ValueError(f"exponents must lie in [{EXPONENT_MIN}, {EXPONENT_MAX}]")
-        self._check_poses()
 
     @staticmethod
     def _of_checked(

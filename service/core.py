@@ -28,6 +28,7 @@ from torch import Tensor
 from sqpd import __version__
 from sqpd.client.schema import (
     COORDINATE_MAX,
+    DEFAULT_SEGMENTER,
     MAX_OBJECTS,
     MIN_NORM,
     SEGMENTERS,
@@ -264,7 +265,7 @@ class ModelCore:
         recognition: RecognitionNetwork | None = None,
         infos: Sequence[ModelInfo] = (),
         missing: Mapping[str, str] | None = None,
-        segmenter: str = "contact",
+        segmenter: str = DEFAULT_SEGMENTER,
         max_objects: int = MAX_OBJECTS,
         max_work: float = DEFAULT_MAX_WORK,
     ) -> None:
@@ -291,7 +292,7 @@ class ModelCore:
         *,
         measurement: PenetrationMeasure = MEASUREMENT,
         table_z: float | None = None,
-        segmenter: str = "contact",
+        segmenter: str = DEFAULT_SEGMENTER,
         max_objects: int = MAX_OBJECTS,
         max_work: float = DEFAULT_MAX_WORK,
     ) -> ModelCore:

@@ -25,6 +25,7 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from sqpd.client.plan_schema import MAX_PLAN_CANDIDATES, MAX_PLAN_HORIZON
 from sqpd.client.schema import (
+    DEFAULT_SEGMENTER,
     MAX_OBJECTS,
     MAX_POINTS,
     MAX_PUSHES,
@@ -138,7 +139,7 @@ class Settings(BaseSettings):
         "the one sqpd eval uses",
     )
     segmenter: SegmenterName = Field(
-        default="contact",
+        default=DEFAULT_SEGMENTER,
         description="R-path segmenter for requests that name none (models/EVALUATION.md "
         "compares them)",
     )

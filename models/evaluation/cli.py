@@ -10,6 +10,7 @@ import contextlib
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from sqpd.client.schema import DEFAULT_SEGMENTER
 from sqpd.models import BUNDLED_WEIGHTS
 
 if TYPE_CHECKING:
@@ -365,8 +366,9 @@ def add_eval_commands(sub: argparse._SubParsersAction[argparse.ArgumentParser]) 
         "--segmenters", default="ground-truth,learned,refined,euclidean",
         help="segmenters of the R-path section",
     )  # fmt: skip
-    ev.add_argument("--default-segmenter", default="contact", help="segmenter of the R path "
-                    "in the multi-step section (the service's default)")  # fmt: skip
+    ev.add_argument("--default-segmenter", default=DEFAULT_SEGMENTER,
+                    help="segmenter of the R path in the multi-step section (the service's "
+                    "default)")  # fmt: skip
     ev.add_argument("--steps", type=int, default=5,
                     help="pushes per sequence (multi-step, loop)")  # fmt: skip
     ev.add_argument(

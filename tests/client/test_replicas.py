@@ -25,6 +25,17 @@ class Clock:
         return self.now
 
 
+def answered_picks(replicas: ReplicaSet, count: int) -> list[str]:
+    """``count`` picks in turn, each settled as answered."""
+    chosen = []
+    for _ in range(count):
+        replica = replicas.pick()
+        assert replica is not None
+        replicas.settle(replica, answered=True)
+        chosen.append(replica)
+    return chosen
+
+
 def test_keys_round_trip() -> None:
     assert token_key("sqpd/v1", "r-1") == "sqpd/v1/replica/r-1"
     assert operation_key("sqpd/v1", "r-1", "predict") == "sqpd/v1/replica/r-1/predict"
@@ -55,12 +66,7 @@ def test_turns_spread_sequential_requests() -> None:
     replicas = ReplicaSet()
     for name in ("a", "b", "c"):
         replicas.alive(name)
-    chosen = []
-    for _ in range(30):
-        replica = replicas.pick()
-        assert replica is not None
-        replicas.settle(replica, answered=True)
-        chosen.append(replica)
+    chosen = answered_picks(replicas, 30)
     assert {name: chosen.count(name) for name in "abc"} == {"a": 10, "b": 10, "c": 10}
 
 
@@ -71,21 +77,9 @@ def test_an_unanswered_replica_is_quarantined_while_another_lives() -> None:
     replicas.alive("b")
     replicas.pick()  # a or b: settle "a" unanswered regardless of which was counted
     replicas.settle("a", answered=False)
-    picks = set()
-    for _ in range(6):
-        replica = replicas.pick()
-        assert replica is not None
-        picks.add(replica)
-        replicas.settle(replica, answered=True)
-    assert picks == {"b"}
+    assert set(answered_picks(replicas, 6)) == {"b"}
     clock.now += 3.1
-    picks = set()
-    for _ in range(6):
-        replica = replicas.pick()
-        assert replica is not None
-        picks.add(replica)
-        replicas.settle(replica, answered=True)
-    assert picks == {"a", "b"}
+    assert set(answered_picks(replicas, 6)) == {"a", "b"}
     assert replicas.metrics().replicas["a"].unanswered == 1
 
 

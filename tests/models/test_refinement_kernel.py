@@ -17,7 +17,7 @@ from sqpd.models.refinement import Separation
 from sqpd.models.refinement import separate as torch_separate
 from sqpd.models.refinement_kernel import separate_upright
 from sqpd.models.scene import SceneBatch, SceneObjects
-from sqpd.models.scene_builder import SceneSpec, random_scenes
+from tests.models.kernel_cases import scenes
 
 F64 = torch.float64
 DISTANCES: tuple[Distance, ...] = ("normalized", "radial")
@@ -30,16 +30,6 @@ def serial_by_default(monkeypatch: pytest.MonkeyPatch) -> None:
     many times over when other processes share the two cores; the last test runs the parallel
     variant and checks that it gives the serial one's results bit for bit."""
     monkeypatch.setattr(refinement_kernel, "PARALLEL_MIN_SCENES", 10**9)
-
-
-def scenes(batch: int, objects: int, seed: int, penetrating: bool = True) -> SceneBatch:
-    """``batch`` float64 scenes of exactly ``objects`` objects (penetrating 2–12 mm as placed)."""
-    spec = SceneSpec(
-        min_objects=objects,
-        max_objects=objects,
-        penetration=(0.002, 0.012) if penetrating else None,
-    )
-    return random_scenes(batch, spec, seed, dtype=F64)
 
 
 def tolerances(batch: int, seed: int) -> torch.Tensor:

@@ -15,9 +15,8 @@ from sqpd.models.configs import Distance
 from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, repulse
 from sqpd.models.repulsion_kernel import repulse_upright
 from sqpd.models.scene import SceneBatch, SceneObjects
-from sqpd.models.scene_builder import SceneSpec, random_scenes
 from sqpd.models.upright_kernel import repulse_upright_surface
-from tests.models.reference_paths import torch_path
+from tests.models.kernel_cases import scenes, torch_path
 
 F64 = torch.float64
 
@@ -27,15 +26,6 @@ def serial_by_default(monkeypatch: pytest.MonkeyPatch) -> None:
     """The serial variant (see tests/models/test_refinement_kernel.py: numba's spinning OpenMP
     workers slow the torch reference on shared cores); the last test runs both."""
     monkeypatch.setattr(upright_kernel, "PARALLEL_MIN_SCENES", 10**9)
-
-
-def scenes(batch: int, objects: int, seed: int, penetrating: bool = True) -> SceneBatch:
-    spec = SceneSpec(
-        min_objects=objects,
-        max_objects=objects,
-        penetration=(0.002, 0.012) if penetrating else None,
-    )
-    return random_scenes(batch, spec, seed, dtype=F64)
 
 
 def both_stages(scene: SceneBatch, config: RepulsionConfig) -> RepulsionResult:

@@ -16,9 +16,8 @@ from sqpd.models.penetration import measure_penetration
 from sqpd.models.poses import quaternion_to_matrix
 from sqpd.models.repulsion import RepulsionConfig, repulse
 from sqpd.models.repulsion_kernel import _swing_upright, evaluate_upright
-from sqpd.models.scene import SceneBatch
-from sqpd.models.scene_builder import SceneSpec, random_scenes, tilted_scenes
-from tests.models.reference_paths import torch_path
+from sqpd.models.scene_builder import tilted_scenes
+from tests.models.kernel_cases import scenes, torch_path
 
 F64 = torch.float64
 #: A settled MuJoCo pose's tilt (data/push: 1e-5 to 2.2e-5 rad) and a robot estimate's.
@@ -29,11 +28,6 @@ ESTIMATED_TILT = 5e-4
 @pytest.fixture(autouse=True)
 def serial_by_default(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(upright_kernel, "PARALLEL_MIN_SCENES", 10**9)
-
-
-def scenes(batch: int, objects: int, seed: int) -> SceneBatch:
-    spec = SceneSpec(min_objects=objects, max_objects=objects, penetration=(0.002, 0.012))
-    return random_scenes(batch, spec, seed, dtype=F64)
 
 
 def tilt_of(quaternions: torch.Tensor) -> torch.Tensor:
