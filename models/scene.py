@@ -15,9 +15,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
+import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor
 
 from sqpd.client.schema import EXPONENT_MAX, EXPONENT_MIN
@@ -41,6 +43,18 @@ class SceneObjects(NamedTuple):
     exponents: Tensor
     positions: Tensor
     quaternions: Tensor
+
+
+def _host(value: Tensor) -> NDArray[Any]:
+    """``value`` as a host numpy array (detached; a float dtype numpy lacks as float64). The
+    checks below test every batch made: on a few objects their handful of reductions take
+    about a third of the time in numpy that they take as torch operations."""
+    t = value.detach()
+    if t.device.type != "cpu":
+        t = t.cpu()
+    if t.dtype not in (torch.bool, torch.float32, torch.float64):
+        t = t.to(torch.float64)
+    return t.numpy()
 
 
 def _finite(name: str, value: Tensor) -> None:
@@ -73,11 +87,13 @@ class SceneBatch:
 
     def _check_superquadrics(self) -> None:
         """The real objects' sizes are finite and positive, their exponents within bounds."""
-        shapes = torch.cat((self.sizes, self.exponents), -1)[self.mask]  # (M, 5)
-        e = shapes[:, 3:]
-        wrong = ~torch.isfinite(shapes) | (shapes <= 0)
-        wrong[:, 3:] |= (e < EXPONENT_MIN) | (e > EXPONENT_MAX)
-        if bool(wrong.any()):  # one test on the way in; the field and rule only on failure
+        sizes, e = _host(self.sizes), _host(self.exponents)
+        with np.errstate(invalid="ignore"):  # NaN compares False: refused as not finite
+            good = (np.isfinite(sizes) & (sizes > 0)).all(-1)
+            good &= (np.isfinite(e) & (e >= EXPONENT_MIN) & (e <= EXPONENT_MAX)).all(-1)
+        if not good[_host(self.mask)].all():  # one test on the way in; the field and rule after
+            shapes = torch.cat((self.sizes, self.exponents), -1)[self.mask]  # (M, 5)
+            e = shapes[:, 3:]
             _finite("sizes", shapes[:, :3])
             _finite("exponents", e)
             if bool((shapes[:, :3] <= 0).any()):
@@ -100,10 +116,13 @@ class SceneBatch:
 
     def _check_poses(self) -> None:
         """The real objects' poses are finite and their quaternions non-zero."""
-        poses = torch.cat((self.positions, self.quaternions), -1)[self.mask]  # (M, 7)
-        quaternions = poses[:, 3:]
-        wrong = ~torch.isfinite(poses).all(-1) | (quaternions.norm(dim=-1) < 1e-6)
-        if bool(wrong.any()):  # the field and rule only on failure
+        positions, q = _host(self.positions), _host(self.quaternions)
+        with np.errstate(all="ignore"):  # NaN and overflow: refused, or not near zero
+            good = np.isfinite(positions).all(-1) & np.isfinite(q).all(-1)
+            good &= np.sqrt(np.square(q, dtype=np.float64).sum(-1)) >= 1e-6
+        if not good[_host(self.mask)].all():  # the field and rule only on failure
+            poses = torch.cat((self.positions, self.quaternions), -1)[self.mask]  # (M, 7)
+            quaternions = poses[:, 3:]
             _finite("positions", poses[:, :3])
             _finite("quaternions", quaternions)
             raise ValueError("quaternions must be non-zero (x, y, z, w)")

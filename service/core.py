@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from numpy.typing import NDArray
 from torch import Tensor
 
 from sqpd import __version__
@@ -110,6 +111,12 @@ def wire_scene(scenes: Sequence[Sequence[SceneObject]]) -> SceneBatch:
     return SceneBatch.from_list([_scene_objects(objects) for objects in scenes], dtype=DTYPE)
 
 
+def _host(value: Tensor) -> NDArray[np.float64]:
+    """A small tensor as a float64 numpy array: the answers' few values are converted and
+    checked in numpy, where each operation costs a fraction of a torch operation's overhead."""
+    return value.detach().to("cpu", torch.float64).numpy()
+
+
 def _wire_poses(positions: Tensor, quaternions: Tensor, counts: Sequence[int]) -> list[list[Pose]]:
     """(B, N, 3) and (B, N, 4) tensors → the first ``counts[b]`` poses of each scene.
 
@@ -117,13 +124,14 @@ def _wire_poses(positions: Tensor, quaternions: Tensor, counts: Sequence[int]) -
     replaced so that conversion never fails; :func:`_out_of_range` finds the scenes holding
     them, whose answers are refused instead."""
     bound = COORDINATE_MAX
-    p = positions.detach().nan_to_num(0.0, bound, -bound).clamp(-bound, bound).tolist()
-    quat = quaternions.detach().nan_to_num(0.0, 0.0, 0.0)
-    unit = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=quat.dtype)
-    quat = torch.where(quat.norm(dim=-1, keepdim=True) < MIN_NORM, unit, quat)
-    q = torch.nn.functional.normalize(quat, dim=-1).tolist()
+    p = np.nan_to_num(_host(positions), nan=0.0, posinf=bound, neginf=-bound).clip(-bound, bound)
+    quat = np.nan_to_num(_host(quaternions), nan=0.0, posinf=0.0, neginf=0.0)
+    norm = np.sqrt(np.square(quat).sum(-1, keepdims=True))
+    quat = np.where(norm < MIN_NORM, np.array([0.0, 0.0, 0.0, 1.0]), quat)
+    q = (quat / np.maximum(np.where(norm < MIN_NORM, 1.0, norm), 1e-12)).tolist()
+    pl = p.tolist()
     return [
-        [Pose(position=tuple(p[s][i]), orientation=tuple(q[s][i])) for i in range(c)]
+        [Pose(position=tuple(pl[s][i]), orientation=tuple(q[s][i])) for i in range(c)]
         for s, c in enumerate(counts)
     ]
 
@@ -159,20 +167,21 @@ def _wire_stats(report: PenetrationReport, counts: Sequence[int]) -> list[list[P
     ]
 
 
-def _out_of_range(*scenes: SceneBatch | None) -> Tensor:
-    """(B,) bool: a real object of the scene has a pose in one of ``scenes`` that no answer may
-    hold (non-finite, beyond ±COORDINATE_MAX, a zero quaternion)."""
-    bad: Tensor | None = None
+def _out_of_range(*scenes: SceneBatch | None) -> list[bool]:
+    """Per scene: a real object of the scene has a pose in one of ``scenes`` that no answer
+    may hold (non-finite, beyond ±COORDINATE_MAX, a zero quaternion)."""
+    bad: NDArray[np.bool_] | None = None
     for scene in scenes:
         if scene is None:
             continue
-        pos, quat = scene.positions.detach(), scene.quaternions.detach()
-        wrong = (~torch.isfinite(pos) | (pos.abs() > COORDINATE_MAX)).any(-1)
-        wrong |= ~torch.isfinite(quat).all(-1) | (quat.norm(dim=-1) < MIN_NORM)
-        per_scene = (wrong & scene.mask).any(-1)
+        pos, quat = _host(scene.positions), _host(scene.quaternions)
+        with np.errstate(invalid="ignore", over="ignore"):
+            wrong = (~np.isfinite(pos) | (np.abs(pos) > COORDINATE_MAX)).any(-1)
+            wrong |= ~np.isfinite(quat).all(-1) | (np.sqrt(np.square(quat).sum(-1)) < MIN_NORM)
+        per_scene = (wrong & scene.mask.numpy()).any(-1)
         bad = per_scene if bad is None else bad | per_scene
     assert bad is not None
-    return bad
+    return [bool(v) for v in bad]
 
 
 def _prediction_out_of_range(field: str) -> RequestError:
@@ -608,7 +617,7 @@ class ModelCore:
         answers, infos = _predicted_objects(step, echo, identities)
         assert step.overlapping_before is not None
         overlapping = step.overlapping_before.tolist()
-        bad = _out_of_range(step.predicted, step.repulsed).tolist()
+        bad = _out_of_range(step.predicted, step.repulsed)
         versions = self.versions
         for k, i in enumerate(ok):
             if bad[k]:
@@ -655,7 +664,7 @@ class ModelCore:
         bad: set[int] = set()
         for k, step in enumerate(steps):
             active = [ok[j] for j in step.scenes.tolist()]
-            wrong = _out_of_range(step.predicted, step.repulsed).tolist()
+            wrong = _out_of_range(step.predicted, step.repulsed)
             bad.update(i for i, w in zip(active, wrong, strict=True) if w)
             objects, infos = _predicted_objects(
                 step, [current[i] for i in active], [identity[i] for i in active]
