@@ -142,6 +142,8 @@ class Cell:
     other_load: float
     segmentation: str | None = None  # R path only
     objects: list[int] = field(default_factory=list)  # objects per answer
+    #: per answer: (client-side ms, the answer's timing_ms queue, compute), see :data:`Timings`
+    timings: list[tuple[float, float, float]] = field(default_factory=list)
 
     @property
     def p50(self) -> float:
@@ -241,6 +243,16 @@ def r_scenes(data: Path, count: int) -> tuple[list[dict[str, Any]], str]:
 
 #: A request: (None, batch size, objects) when answered, else (the error's kind, 0, 0).
 Call = Callable[[int], tuple[str | None, int, int]]
+#: Where the callers put each answer's (client-side ms from sending to the decoded answer, the
+#: service's ``timing_ms.queue``, ``timing_ms.compute``); None: not recorded.
+Timings = list[tuple[float, float, float]] | None
+
+
+def _timed(timings: Timings, begin: float, answer: dict[str, Any]) -> None:
+    if timings is not None:
+        spent = answer.get("timing_ms") or {}
+        ms = 1e3 * (time.perf_counter() - begin)
+        timings.append((ms, float(spent.get("queue", 0.0)), float(spent.get("compute", 0.0))))
 
 
 def error_code(body: bytes, media: str | None) -> str:
@@ -256,7 +268,9 @@ def error_code(body: bytes, media: str | None) -> str:
     return str(error.get("code", "?")) if isinstance(error, dict) else "?"
 
 
-def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Call]:
+def http_caller(
+    url: str, payloads: list[bytes], media: str, timings: Timings = None
+) -> Callable[[], Call]:
     """A factory of per-thread callers (one httpx.Client per thread)."""
     local = threading.local()
 
@@ -266,6 +280,7 @@ def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Cal
             if client is None:
                 client = httpx.Client(timeout=60.0)
                 local.client = client
+            begin = time.perf_counter()
             r = client.post(
                 url,
                 content=payloads[i % len(payloads)],
@@ -274,6 +289,7 @@ def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Cal
             if r.status_code != 200:
                 return f"HTTP {r.status_code} {error_code(r.content, media)}", 0, 0
             answer = codec.decode(r.content, r.headers.get("content-type", media))
+            _timed(timings, begin, answer)
             return None, int(answer.get("batch_size") or 1), len(answer.get("objects") or [])
 
         return call
@@ -281,15 +297,19 @@ def http_caller(url: str, payloads: list[bytes], media: str) -> Callable[[], Cal
     return make
 
 
-def zenoh_caller(session: Any, key: str, payloads: list[bytes]) -> Callable[[], Call]:
+def zenoh_caller(
+    session: Any, key: str, payloads: list[bytes], timings: Timings = None
+) -> Callable[[], Call]:
     def make() -> Call:
         def call(i: int) -> tuple[str | None, int, int]:
+            begin = time.perf_counter()
             replies = list(session.get(key, payload=payloads[i % len(payloads)], timeout=60.0))
             if len(replies) != 1:
                 return f"{len(replies)} replies", 0, 0
             if replies[0].ok is None:
                 return f"Zenoh {error_code(replies[0].err.payload.to_bytes(), None)}", 0, 0
             answer = codec.decode(replies[0].ok.payload.to_bytes())
+            _timed(timings, begin, answer)
             return None, int(answer.get("batch_size") or 1), len(answer.get("objects") or [])
 
         return call
@@ -397,6 +417,52 @@ def table(cells: list[Cell]) -> str:
     return "\n".join(lines)
 
 
+def floors(url: str, session: Any, repeats: int = 200) -> dict[str, float]:
+    """p50 ms of a request that does no work, over the stacks the benchmark drives: HTTP
+    ``GET /livez`` (httpx, uvicorn, FastAPI; no body, no batcher) and the Zenoh ``models``
+    query (session, intake worker, reply; no batcher)."""
+    out = {}
+    with httpx.Client(timeout=60.0) as client:
+        calls: dict[str, Callable[[], object]] = {
+            "http": lambda: client.get(f"{url}/livez"),
+            "zenoh": lambda: list(session.get("sqpd/v1/models", timeout=60.0)),
+        }
+        for name, call in calls.items():
+            for _ in range(20):
+                call()
+            times = []
+            for _ in range(repeats):
+                begin = time.perf_counter()
+                call()
+                times.append(1e3 * (time.perf_counter() - begin))
+            out[name] = statistics.median(times)
+    return out
+
+
+def transport_table(cells: list[Cell], floor_ms: dict[str, float]) -> str:
+    """Where the end-to-end time of a GT predict goes at concurrency 1 (batching off): the
+    service's own account of each answer (``timing_ms``: the model call, the batcher queue)
+    and the rest, per request, against the p50 of a request that does no work."""
+    rows = [
+        "| transport | end to end p50 ms | model call (`timing_ms.compute`) | batcher queue "
+        "(`timing_ms.queue`) | the rest | a request doing no work (same stack) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for c in cells:
+        if not (c.operation == "predict" and c.concurrency == 1 and c.delay_ms == 0.0):
+            continue
+        if not c.timings:
+            continue
+        total, queue, compute = (statistics.median(t[k] for t in c.timings) for k in range(3))
+        rest = statistics.median(t[0] - t[1] - t[2] for t in c.timings)
+        floor = floor_ms.get("zenoh" if c.transport == "zenoh" else "http", float("nan"))
+        rows.append(
+            f"| {c.transport} | {fmt(total, 3)} | {fmt(compute, 3)} | {fmt(queue, 3)} "
+            f"| {fmt(rest, 3)} | {fmt(floor, 3)} |"
+        )
+    return "\n".join(rows)
+
+
 def targets(cells: list[Cell], gt_label: str, r_missing: str | None = None) -> str:
     def pick(transport: str | None, concurrency: int) -> list[Cell]:
         return [
@@ -491,6 +557,8 @@ def breakdown(repeats: int = 200) -> str:
     # MuJoCo's settled poses are tilted by ~0.02 mrad: compiled (snapped upright) or torch.
     settled = tilted_scenes(scene, 2e-5, seed=0)
     exact = PenetrationMeasure(core.gt.measurement.voxel_size, upright_snap=0.0)
+    answer = core.predict([request])[0]
+    encoded = codec.encode(answer, codec.MSGPACK)
     stages: list[tuple[str, Callable[[], object]]] = [
         ("decode + validate (msgpack → PredictRequest)",
          lambda: PredictRequest.model_validate(codec.decode(data, codec.MSGPACK))),
@@ -507,7 +575,11 @@ def breakdown(repeats: int = 200) -> str:
         ("· the same, torch (upright_snap 0)", lambda: exact(settled)),
         ("SceneBatch → wire objects",
          lambda: _predicted_objects(step, [objects], [list(range(len(objects)))])),
-        ("core.predict (all of the above but decoding)", lambda: core.predict([request])),
+        ("encode the answer (PredictResponse → msgpack)",
+         lambda: codec.encode(answer, codec.MSGPACK)),
+        ("the client's decode (msgpack → dict)", lambda: codec.decode(encoded, codec.MSGPACK)),
+        ("core.predict (wire → SceneBatch to SceneBatch → wire)",
+         lambda: core.predict([request])),
     ]  # fmt: skip
     rows = []
     total, total_cpu = 0.0, 0.0
@@ -620,6 +692,7 @@ def main(argv: list[str] | None = None) -> int:
         for plan in plans
     ]
     cells: list[Cell] = []
+    floor_ms: dict[str, float] = {}
     for delay in DELAYS_MS:
         zenoh_endpoint = f"tcp/127.0.0.1:{free_port()}"
         settings = Settings(
@@ -633,6 +706,8 @@ def main(argv: list[str] | None = None) -> int:
         session = zenoh_session("peer", [zenoh_endpoint])
         try:
             time.sleep(0.5)  # let the Zenoh peers finish declaring
+            if delay == 0.0:
+                floor_ms = floors(service.url, session)
             pid = service.process.pid
             meter = LoadMeter([os.getpid(), *([pid] if pid is not None else [])])
             for plan, payloads in zip(plans, encoded, strict=True):
@@ -640,12 +715,15 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 for transport in TRANSPORTS:
                     path = plan.endpoint
-                    if transport == "zenoh":
-                        make = zenoh_caller(session, f"sqpd/v1/{path}", payloads[codec.MSGPACK])
-                    else:
-                        media = codec.JSON if transport == "http-json" else codec.MSGPACK
-                        make = http_caller(f"{service.url}/v1/{path}", payloads[media], media)
                     for concurrency in plan.concurrency:
+                        timings: list[tuple[float, float, float]] = []
+                        if transport == "zenoh":
+                            make = zenoh_caller(session, f"sqpd/v1/{path}",
+                                                payloads[codec.MSGPACK], timings)  # fmt: skip
+                        else:
+                            media = codec.JSON if transport == "http-json" else codec.MSGPACK
+                            make = http_caller(f"{service.url}/v1/{path}", payloads[media], media,
+                                               timings)  # fmt: skip
                         meter.start()
                         lat, batches, found, errors, wall = run_cell(
                             make, concurrency, plan.seconds, plan.warm
@@ -653,7 +731,7 @@ def main(argv: list[str] | None = None) -> int:
                         load = meter.stop()
                         cell = Cell(plan.operation, plan.label, transport, concurrency, delay,
                                     lat, batches, errors, wall, load, plan.segmentation,
-                                    found)  # fmt: skip
+                                    found, timings[len(timings) - len(lat) :])  # fmt: skip
                         cells.append(cell)
                         print(
                             f"<!-- {plan.label} {transport} c={concurrency} delay={delay:g}: "
@@ -685,10 +763,24 @@ def main(argv: list[str] | None = None) -> int:
         print("\n## Where a GT predict request's time goes (in-process, 1 thread)\n")
         print(breakdown(50 if args.quick else 200))
         print(
-            "\nThe rest of the end-to-end latency above is the transport (HTTP: uvicorn, "
-            "FastAPI, the body read; Zenoh: the session and its worker hand-off), the "
+            "\nThe rest of the end-to-end latency is the transport (below; HTTP: uvicorn, "
+            "FastAPI, the body read; Zenoh: the session and its worker hand-offs), the "
             "micro-batcher's queue and the client."
         )
+    print("\n## Where the end-to-end time goes (GT predict, concurrency 1, max_delay_ms 0)\n")
+    print(transport_table(cells, floor_ms))
+    print(
+        "\nPer request (p50 of each column; 'the rest' is the p50 of end to end − queue − "
+        "model call): the client's wall time from sending the pre-encoded body to the decoded "
+        "answer; the model call and the queue are the service's own `timing_ms`. The rest is "
+        "the client (httpx / the Zenoh session), the loopback, the server's framework (uvicorn "
+        "+ FastAPI / the Zenoh callback and intake workers), decode + validate, the engine's "
+        "futures and thread hand-offs, the answer's encoding and the client's decode; the last "
+        "column is a request doing no work over the same stack (HTTP `GET /livez`; Zenoh "
+        "`sqpd/v1/models`, which goes through the intake but not the batcher). The model call "
+        "in the service is longer than in-process `core.predict` above when the service's "
+        "other threads (event loop, Zenoh) and the clients share the 2 cores."
+    )
     finished = datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")
     print(f"\n(finished {finished}, {time.perf_counter() - began:.0f} s)")
     return 0
