@@ -87,10 +87,12 @@ class SceneBatch:
 
     def _check_superquadrics(self) -> None:
         """The real objects' sizes are finite and positive, their exponents within bounds."""
-        sizes, e = _host(self.sizes), _host(self.exponents)
+        sizes, exponents = _host(self.sizes), _host(self.exponents)
         with np.errstate(invalid="ignore"):  # NaN compares False: refused as not finite
             good = (np.isfinite(sizes) & (sizes > 0)).all(-1)
-            good &= (np.isfinite(e) & (e >= EXPONENT_MIN) & (e <= EXPONENT_MAX)).all(-1)
+            good &= (
+                np.isfinite(exponents) & (exponents >= EXPONENT_MIN) & (exponents <= EXPONENT_MAX)
+            ).all(-1)
         if not good[_host(self.mask)].all():  # one test on the way in; the field and rule after
             shapes = torch.cat((self.sizes, self.exponents), -1)[self.mask]  # (M, 5)
             e = shapes[:, 3:]
