@@ -58,6 +58,7 @@ from sqpd.models.nets.dynamics import DynamicsModel
 from sqpd.models.nets.dynamics_encoding import apply_prediction
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
+from sqpd.models.threads import set_torch_threads
 
 WEIGHTS = Path(__file__).resolve().parent.parent / "models" / "weights" / "dynamics"
 #: (B scenes, N objects) of the latency rows.
@@ -229,7 +230,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     sizes = QUICK if args.quick else FULL
     before: dict[str, Any] = json.loads(args.compare.read_text()) if args.compare else {}
-    torch.set_num_threads(1)
+    set_torch_threads(1)
     started = time.perf_counter()
     now = datetime.datetime.now().astimezone().isoformat(timespec="seconds")
     command = " ".join(["python bench/dynamics.py", *(argv if argv is not None else sys.argv[1:])])

@@ -67,6 +67,7 @@ from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 from sqpd.models.segmenters import make_segmenter, matched_iou
+from sqpd.models.threads import set_torch_threads
 from sqpd.models.training.dynamics import DynamicsTrainConfig, training_loss
 from sqpd.models.training.recognition import RecognitionTrainConfig
 from sqpd.models.training.segmentation import SegmentationTrainConfig
@@ -412,7 +413,7 @@ def latency_section(
     done: dict[Key, tuple[str, Timed]] = {}
     pool = cloud_pool(works, sizes.scenes)
     for t in threads:
-        torch.set_num_threads(t)
+        set_torch_threads(t)
         segment = [partial(inference, models.segmentation, cloud) for cloud, _, _ in pool]
         shape = f"(1, {sizes.points}, 3)"
         done[(SEGMENTATION_ROW, "1–4", t)] = (shape, time_calls(segment, sizes.repeats))
@@ -464,7 +465,7 @@ def segmenter_section(
     pool = cloud_pool(works, sizes.scenes)
     rows = []
     for t in threads:
-        torch.set_num_threads(t)
+        set_torch_threads(t)
         baseline = float("nan")
         for name, segment in segmenters(models).items():
             calls = [
@@ -593,7 +594,7 @@ def training_section(
     """Table (c)."""
     rows = []
     for t in threads:
-        torch.set_num_threads(t)
+        set_torch_threads(t)
         for trainer in (
             dynamics_trainer(models, sizes.train_batch),
             segmentation_trainer(models, works, sizes.train_batch),
@@ -664,7 +665,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     segmenting = segmenter_section(models, works, args.threads, sizes)
     print("Running training ...", flush=True)
     training = training_section(models, works, args.threads, sizes)
-    torch.set_num_threads(threads_before)
+    set_torch_threads(threads_before)
     print("\n## (a) Inference latency, one scene per call\n")
     print(latency)
     print(

@@ -32,7 +32,6 @@ from typing import Any
 if __package__ in (None, ""):  # run as a script: make ``bench`` and ``tests`` importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import torch
 
 from bench.repulsion import OtherLoad, machine, quantile, table
 from sqpd.client.http import SqpdClient
@@ -42,6 +41,7 @@ from sqpd.models.evaluation.planning import draw_episode, perceive
 from sqpd.models.pipeline import GTPipeline
 from sqpd.models.planning import PlanBudget, Planner, PlanTask
 from sqpd.models.scene import SceneBatch
+from sqpd.models.threads import set_torch_threads
 from sqpd.service.core import _wire_objects as wire_objects
 from sqpd.service.loading import BUNDLED
 from sqpd.service.planning import wire_task
@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     count = args.scenes or (2 if args.quick else 10)
     loop_share = 10 if args.quick else 1  # the loop runs candidates / loop_share calls
-    torch.set_num_threads(1)
+    set_torch_threads(1)
     print("# Planning benchmark\n")
     print(f"- machine: {machine()}")
     print(

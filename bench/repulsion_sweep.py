@@ -17,6 +17,7 @@ import torch
 from sqpd.models.penetration import measure_penetration
 from sqpd.models.repulsion import RepulsionConfig, repulse
 from sqpd.models.scene_builder import SceneSpec, random_scenes
+from sqpd.models.threads import set_torch_threads
 
 
 def main() -> None:
@@ -24,7 +25,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
-    torch.set_num_threads(args.threads)
+    set_torch_threads(args.threads)
     count = 30 if args.quick else 100
     print(f"{time.strftime('%Y-%m-%d %H:%M')}, {count} scenes per object count, "
           f"{args.threads} thread(s), torch {torch.__version__}")  # fmt: skip

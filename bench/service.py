@@ -59,6 +59,7 @@ from sqpd.client import codec
 from sqpd.client.sim.dataset_format import MANIFEST, TABLE_Z
 from sqpd.models.data import load_split_arrays
 from sqpd.models.repulsion import repulse
+from sqpd.models.threads import set_torch_threads
 from sqpd.service.loading import BUNDLED
 from sqpd.service.settings import Settings
 from tests.service.helpers import ServiceProcess, free_port, scene_objects, zenoh_session
@@ -621,7 +622,7 @@ def main(argv: list[str] | None = None) -> int:
         return run([int(n) for n in args.replicas.split(",")], per_row, args.data)
     seconds = args.seconds if args.seconds is not None else (0.3 if args.quick else 2.0)
     r_seconds = args.r_seconds if args.r_seconds is not None else (3.0 if args.quick else 10.0)
-    torch.set_num_threads(1)
+    set_torch_threads(1)
 
     has_model = (BUNDLED / "dynamics.json").exists()
     has_recognition = all((BUNDLED / f"{n}.json").exists() for n in ("segmentation", "recognition"))

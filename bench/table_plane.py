@@ -22,7 +22,6 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
-import torch
 
 if __package__ in (None, ""):  # run as a script: make ``bench`` importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -31,6 +30,7 @@ from bench.repulsion import machine, ms, quantile, table
 from sqpd.client.schema import RecognizeRequest
 from sqpd.client.sim.camera import CloudConfig
 from sqpd.client.sim.episode import SceneConfig, simulate_scene
+from sqpd.models.threads import set_torch_threads
 from sqpd.service.core import ModelCore
 from sqpd.service.table_height import for_cloud
 
@@ -62,7 +62,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer scenes and repeats")
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    set_torch_threads(1)
     scenes, repeats = (3, 5) if args.quick else (10, 20)
     core = ModelCore.load(None)
     core.warm_up()

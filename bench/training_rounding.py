@@ -28,6 +28,7 @@ if __package__ in (None, ""):  # run as a script: make ``bench`` importable
     sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from sqpd.models.nets.dynamics import DynamicsConfig, DynamicsNetwork
+from sqpd.models.threads import set_torch_threads
 from sqpd.models.training.common import cosine_lr
 from sqpd.models.training.dynamics import (
     DynamicsTrainConfig,
@@ -90,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-train", type=int, default=None, help="training scenes (3000)")
     parser.add_argument("--epochs", type=int, default=None, help="epochs (12)")
     args = parser.parse_args(argv)
-    torch.set_num_threads(1)
+    set_torch_threads(1)
     scenes = args.max_train or (500 if args.quick else 3000)
     epochs = args.epochs or (2 if args.quick else 12)
     config = DynamicsTrainConfig(data=args.data, out="-", epochs=epochs, max_train=scenes)

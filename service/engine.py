@@ -40,6 +40,7 @@ from sqpd.client.schema import (
     error_details,
 )
 from sqpd.models.deadline import Cancelled, Deadline
+from sqpd.models.threads import set_torch_threads
 from sqpd.service import budget
 from sqpd.service.batcher import (
     BatcherClosed,
@@ -180,24 +181,6 @@ def default_core(settings: Settings) -> ModelCore:
     )
 
 
-def worker_threads(torch_threads: int) -> None:
-    """Hold the calling thread (the model worker) at ``torch_threads`` torch threads.
-
-    numba's first thread-pool launch (its first ``numba.get_num_threads()``, which the compiled
-    kernels ask from 4 scenes on) sets the OpenMP thread count of the thread it runs in to
-    ``NUMBA_NUM_THREADS``, and torch's intra-op count with it: the worker would run torch on
-    every core from its first such batch (measured: ``torch_threads`` 1 read 2 afterwards on
-    the 2-core machine, and batches of 32 then took up to 15× longer under other load). So the
-    pool is launched here first, then torch's count set; :meth:`Engine._handle` calls this
-    again after each model call in case another library changed it."""
-    import numba
-    import torch
-
-    numba.get_num_threads()  # launches numba's pool now (no-op once launched)
-    if torch.get_num_threads() != torch_threads:
-        torch.set_num_threads(torch_threads)
-
-
 def _settle(future: Future[WireModel], outcome: WireModel | BaseException) -> None:
     """Answer ``future`` unless it is answered or cancelled already (the deadline timer, the
     batcher and a caller's cancel race to settle it; the first one wins)."""
@@ -232,7 +215,7 @@ class Engine:
             max_delay_s=settings.max_delay_ms / 1000.0,
             queue_size=settings.queue_size,
             observer=self.metrics,
-            on_start=lambda: worker_threads(settings.torch_threads),
+            on_start=lambda: set_torch_threads(settings.torch_threads),
         )
         self._deadlines = DeadlineTimer()
         self._context = {
@@ -252,9 +235,7 @@ class Engine:
 
     def start(self) -> None:
         """Set torch threads, start the batcher, load and warm the core in the background."""
-        import torch
-
-        torch.set_num_threads(self.settings.torch_threads)
+        set_torch_threads(self.settings.torch_threads)
         self.batcher.start()
         self._loader = threading.Thread(target=self._load, name="sqpd-loader", daemon=True)
         self._loader.start()
@@ -304,7 +285,8 @@ class Engine:
         finally:
             if timer is not None:
                 timer.cancel()
-            worker_threads(self.settings.torch_threads)
+            # Another library may have changed it during the call (numba's pool launch does).
+            set_torch_threads(self.settings.torch_threads)
 
     def stuck(self) -> str | None:
         """Why the worker counts as stuck (still in a model call ``watchdog_grace_s`` after its

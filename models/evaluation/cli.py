@@ -47,9 +47,9 @@ def _run_eval(args: argparse.Namespace) -> int:
     if unknown or not sections:
         raise ValueError(f"--sections: unknown {unknown}; choose from {', '.join(EVAL_SECTIONS)}")
     if args.threads is not None:
-        import torch
+        from sqpd.models.threads import set_torch_threads
 
-        torch.set_num_threads(args.threads)
+        set_torch_threads(args.threads)
     models = Path(args.models)
     dynamics = args.dynamics or str(models / "dynamics")
     repulsion_path = args.repulsion or (

@@ -13,9 +13,9 @@ def _run_train(args: argparse.Namespace) -> int:
 
     command = shlex.join(["sqpd", *args.argv])
     if args.threads is not None:
-        import torch
+        from sqpd.models.threads import set_torch_threads
 
-        torch.set_num_threads(args.threads)
+        set_torch_threads(args.threads)
     if args.network in ("segmentation", "recognition"):
         return _run_train_point_network(args, command)
     epochs = 60 if args.epochs is None else args.epochs

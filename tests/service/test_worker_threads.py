@@ -38,5 +38,6 @@ def test_numba_launch_keeps_the_workers_torch_threads() -> None:
     )
     assert out.returncode == 0, out.stderr
     layer, *counts = out.stdout.split()
-    # Without the engine's worker_threads the pool's launch in the first call leaves 2 (omp).
+    # Without set_torch_threads (sqpd.models.threads) the pool's launch in the first call
+    # leaves 2 (omp).
     assert counts == ["1", "1"], (layer, counts)
