@@ -493,7 +493,7 @@ def surface_settings(
     """The separation's settings (arguments as for :func:`separate_upright`)."""
     return _SurfaceSettings(
         normalized=distance == "normalized",
-        tolerance=np.ascontiguousarray(tolerance.detach().to(torch.float64).numpy()),
+        tolerance=np.ascontiguousarray(tolerance.detach().numpy(), dtype=np.float64),
         weight_xy=1 / (1 + balance),
         weight_yaw=1 / (1 - balance),
         cap_xy=float(max_translation_step or -1.0),

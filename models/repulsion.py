@@ -22,6 +22,8 @@ step, with second derivatives of V), so β can be learned against the pose loss 
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import Tensor, nn
 
@@ -89,16 +91,25 @@ def repulse(
     """
     cfg = config or RepulsionConfig()
     dtype = scene.dtype
-    beta = torch.as_tensor(cfg.balance if balance is None else balance, dtype=dtype)
-    if beta.ndim != 0 or not bool(torch.isfinite(beta)):
-        raise ValueError(f"balance must be a finite scalar, got {beta}")
-    beta = beta.clamp(-0.999, 0.999)
+    if balance is None:  # RepulsionConfig checked it
+        beta = _config_balance(cfg.balance, dtype)
+    else:
+        beta = torch.as_tensor(balance, dtype=dtype)
+        if beta.ndim != 0 or not bool(torch.isfinite(beta)):
+            raise ValueError(f"balance must be a finite scalar, got {beta}")
+        beta = beta.clamp(-0.999, 0.999)
     b = scene.num_scenes
-    wanted = torch.full((b,), cfg.tolerance, dtype=dtype) if tolerance is None else tolerance
-    if wanted.shape != (b,) or not bool((wanted >= 0).all()):
-        raise ValueError(f"tolerance must be ({b},) non-negative values, metres")
-    wanted = wanted.to(dtype)
-    coarse = wanted if cfg.stopping == "voxel" else wanted.clamp_min(cfg.coarse_tolerance)
+    if tolerance is None:  # RepulsionConfig checked it; full() rounds as clamp_min would
+        wanted = torch.full((b,), cfg.tolerance, dtype=dtype)
+        handover = (
+            cfg.tolerance if cfg.stopping == "voxel" else max(cfg.tolerance, cfg.coarse_tolerance)
+        )
+        coarse = torch.full((b,), handover, dtype=dtype)
+    else:
+        if tolerance.shape != (b,) or not bool((tolerance >= 0).all()):
+            raise ValueError(f"tolerance must be ({b},) non-negative values, metres")
+        wanted = tolerance.to(dtype)
+        coarse = wanted if cfg.stopping == "voxel" else wanted.clamp_min(cfg.coarse_tolerance)
     if differentiable:
         return _repulse_autograd(scene, cfg, beta, coarse)
     with torch.no_grad():
@@ -118,6 +129,13 @@ def repulse(
         refined = _refine(scene, voxel_stage, cfg, float(beta), wanted, deadline)
         check(deadline, "the end of the repulsion")
         return refined
+
+
+@functools.lru_cache(maxsize=16)
+def _config_balance(balance: float, dtype: torch.dtype) -> Tensor:
+    """A configuration's β as a 0-dim tensor of ``dtype``, clamped to [−0.999, 0.999] (made
+    once per value and dtype; read, never written)."""
+    return torch.tensor(balance, dtype=dtype).clamp(-0.999, 0.999)
 
 
 def _refine(

@@ -531,8 +531,8 @@ def _pack(scene: SceneBatch, voxel_size: float, snap: float = UPRIGHT_SNAP) -> _
     object_of = np.full(mask.shape, -1, dtype=np.int64)
     object_of[scene_of, slot_of] = np.arange(m)
 
-    def packed(t: Tensor) -> F64:
-        return np.ascontiguousarray(t.detach().to(torch.float64).numpy()[scene_of, slot_of])
+    def packed(t: Tensor) -> F64:  # fancy indexing makes a C-contiguous copy
+        return np.asarray(t.detach().numpy(), dtype=np.float64)[scene_of, slot_of]
 
     sizes, exponents = packed(scene.sizes), packed(scene.exponents)
     frame0, radius = np.empty((m, 3, 3)), np.empty(m)
@@ -564,6 +564,50 @@ def _new_loop(m: int, b: int) -> _Loop:
         depth=np.zeros(b),
         initial_depth=np.zeros(b),
     )
+
+
+@_jit()
+def _apply_offsets(
+    xy: F64,
+    yaw: F64,
+    scene_of: I64,
+    slot_of: I64,
+    positions: F64,
+    quaternions: F64,
+    displacement: F64,
+) -> None:
+    """Write the (M, 2) xy and (M,) yaw offsets (metres, radians) of the packed objects into
+    ``displacement`` (B, N, 3) (zeros) and apply them to ``positions`` (B, N, 3) and
+    ``quaternions`` (B, N, 4) (x, y, z, w) in place, as ``repulsion_loop._displaced`` does
+    (``yaw_quaternion_product``): objects with zero offsets are left as they are."""
+    for m in range(scene_of.shape[0]):
+        s, k = scene_of[m], slot_of[m]
+        dx, dy, turn = xy[m, 0], xy[m, 1], yaw[m]
+        displacement[s, k, 0], displacement[s, k, 1], displacement[s, k, 2] = dx, dy, turn
+        if dx == 0 and dy == 0 and turn == 0:
+            continue
+        positions[s, k, 0] += dx
+        positions[s, k, 1] += dy
+        c, sn = math.cos(0.5 * turn), math.sin(0.5 * turn)
+        q = quaternions[s, k]
+        x, y, z, w = q[0], q[1], q[2], q[3]
+        q[0], q[1], q[2], q[3] = c * x - sn * y, c * y + sn * x, c * z + sn * w, c * w - sn * z
+
+
+def applied(scene: SceneBatch, packed: _Packed, loop: _Loop) -> tuple[F64, F64, F64]:
+    """The loop's offsets applied to the input poses in the scene's dtype: (B, N, 3) positions,
+    (B, N, 4) quaternions and (B, N, 3) displacement (Δx, Δy, Δyaw), numpy arrays of the
+    scene's dtype; objects that did not move keep their input poses bit for bit."""
+    kind = scene.positions.detach().numpy().dtype
+    xy, yaw = loop.xy, loop.yaw
+    if kind != np.float64:  # the offsets as the scene's dtype holds them
+        xy, yaw = xy.astype(kind).astype(np.float64), yaw.astype(kind).astype(np.float64)
+    positions = np.array(scene.positions.detach().numpy(), dtype=np.float64)
+    quaternions = np.array(scene.quaternions.detach().numpy(), dtype=np.float64)
+    displacement = np.zeros(positions.shape)
+    _apply_offsets(xy, yaw, packed.scene, packed.slot, positions, quaternions, displacement)
+    return (positions.astype(kind, copy=False), quaternions.astype(kind, copy=False),
+            displacement.astype(kind, copy=False))  # fmt: skip
 
 
 def _column_objects(packed: _Packed, voxel_size: float) -> ColumnObjects:
@@ -601,7 +645,7 @@ def voxel_settings(
     return _Settings(
         voxel_size=float(config.voxel_size),
         normalized=config.distance == "normalized",
-        tolerance=np.ascontiguousarray(tolerance.detach().to(torch.float64).numpy()),
+        tolerance=np.ascontiguousarray(tolerance.detach().numpy(), dtype=np.float64),
         volume=float(config.voxel_size) ** 3,
         rate_xy=(1 + beta) * config.step_weight,
         rate_yaw=(1 - beta) * config.step_weight,
@@ -643,7 +687,7 @@ def repulse_upright(
     """
     if tuple(tolerance.shape) != (scene.num_scenes,):
         raise ValueError(f"tolerance must have shape ({scene.num_scenes},), got {tolerance.shape}")
-    if not bool(scene.mask.any()):
+    if not scene.mask.numpy().any():
         return _nothing_to_do(scene)
     packed = _pack(scene, config.voxel_size, config.upright_snap)
     if packed is None:

@@ -114,7 +114,7 @@ def repulse_upright_surface(
     for name, values in (("coarse_tolerance", coarse_tolerance), ("tolerance", tolerance)):
         if tuple(values.shape) != (b,):
             raise ValueError(f"{name} must have shape ({b},), got {tuple(values.shape)}")
-    if not bool(scene.mask.any()):
+    if not scene.mask.numpy().any():
         return voxel._nothing_to_do(scene)
     packed = voxel._pack(scene, config.voxel_size, config.upright_snap)
     if packed is None:
@@ -143,20 +143,14 @@ def repulse_upright_surface(
     hessian = np.empty((m, 3, 3))
     run = _parallel if b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1 else _serial
     run(objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
-
-    def out(values: F64) -> Tensor:
-        return torch.from_numpy(values).to(scene.dtype)
-
-    offsets = np.concatenate((voxel_loop.xy, voxel_loop.yaw[:, None]), axis=1)
-    displacement = scene.positions.new_zeros((*scene.mask.shape, 3))
-    displacement[torch.from_numpy(packed.scene), torch.from_numpy(packed.slot)] = out(offsets)
-    positions, quaternions = _repulsion._displaced(scene, displacement)
+    positions, quaternions, displacement = voxel.applied(scene, packed, voxel_loop)
+    kind = displacement.dtype
     return _repulsion.RepulsionResult(
-        positions=positions,
-        quaternions=quaternions,
-        displacement=displacement,
+        positions=torch.from_numpy(positions),
+        quaternions=torch.from_numpy(quaternions),
+        displacement=torch.from_numpy(displacement),
         iterations=torch.from_numpy(voxel_loop.iterations + surface_loop.iterations),
         converged=torch.from_numpy(surface_loop.converged),
-        max_depth=out(surface_loop.depth),
-        initial_max_depth=out(voxel_loop.initial_depth),
+        max_depth=torch.from_numpy(surface_loop.depth.astype(kind, copy=False)),
+        initial_max_depth=torch.from_numpy(voxel_loop.initial_depth.astype(kind, copy=False)),
     )
