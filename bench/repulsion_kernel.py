@@ -506,7 +506,7 @@ def print_surface_sections(sizes: Sizes) -> None:
         f"numba's OpenMP workers spin for seconds after a parallel call, and slow what runs "
         f"next (torch above all) when the cores are shared. The first call on the batch's "
         f"{4 * sizes.batch} new shapes took {first:.1f} s ({1e3 * first / (4 * sizes.batch):.1f} "
-        f"ms per shape: sampling the shapes, sampling_kernel.object_samples)."
+        f"ms per shape: sampling the shapes, sampling_kernel.shape_grid)."
     )
     print("\n## (e) The whole repulsion (default config), both stages compiled\n")
     print(full)

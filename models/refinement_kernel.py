@@ -56,9 +56,9 @@ from torch import Tensor
 from sqpd.models.columns import _A
 from sqpd.models.configs import SURFACE_SPACING, UPRIGHT_SNAP, Distance
 from sqpd.models.depth_kernel import F64, I64, Flags, _jit, planar_logs, planar_terms, point_depth
-from sqpd.models.refinement import MARGIN_SHARE, Separation
+from sqpd.models.refinement import MARGIN_SHARE, PATCH, Separation
 from sqpd.models.repulsion_kernel import _Loop, _new_loop, _Objects, _pack, _pose
-from sqpd.models.sampling_kernel import object_samples
+from sqpd.models.sampling_kernel import sample_point, shape_grid
 from sqpd.models.scene import SceneBatch
 
 #: From this many scenes on (and with more than one numba thread) a batch runs in parallel over
@@ -81,19 +81,22 @@ _PATCH_SLACK = 1e-9
 
 
 class _Samples(NamedTuple):
-    """The surface samples of the M packed objects, by shape (see :class:`_Library`).
+    """The surface samples of the M packed objects, by shape (see :class:`_Library`), in the
+    compact form of :func:`~sqpd.models.sampling_kernel.shape_grid` (the samples themselves are
+    made by :func:`~sqpd.models.sampling_kernel.sample_point` patch by patch).
 
     Attributes:
-        points: per shape, (T_k, 3) samples in the object's frame, metres, grouped by patch.
+        grids: per shape, its grid values and ray scales. faces: per shape, (3, 6) its face
+            table. blocks: per shape, (Q_k, 3) each patch's face, first row and first column.
         patches: per shape, (Q_k, 10) each patch's centre (object frame) and radius, then its
             bounding box's centre and half-sizes (metres).
-        bounds: per shape, (Q_k + 1,) patch q holds the samples bounds[q] … bounds[q + 1] − 1.
         shape_of: (M,) each object's shape.
     """
 
-    points: Sequence[F64]
+    grids: Sequence[F64]
+    faces: Sequence[I64]
+    blocks: Sequence[I64]
     patches: Sequence[F64]
-    bounds: Sequence[I64]
     shape_of: I64
 
 
@@ -213,7 +216,8 @@ def _pair(
     gj0 = gj1 = gj2 = hj00 = hj01 = hj02 = hj11 = hj12 = hj22 = 0.0
     deepest = 0.0
     k = samples.shape_of[i]
-    points, patches, bounds = samples.points[k], samples.patches[k], samples.bounds[k]
+    grid, faces, blocks = samples.grids[k], samples.faces[k], samples.blocks[k]
+    patches, size = samples.patches[k], objects.sizes[i]
     # R_jᵀ R_i (its planar block and zz), which turns a patch's half-sizes into j's frame.
     turn = (
         rj[0, 0] * ri[0, 0] + rj[1, 0] * ri[1, 0],
@@ -225,54 +229,57 @@ def _pair(
     for patch in range(patches.shape[0]):
         if not _patch_near(patches[patch], ri, ti, rj, tj, turn, shape, kx, ky):
             continue
-        for s in range(bounds[patch], bounds[patch + 1]):
-            p = points[s]
-            # R_i p + t_i − t_j as (R_i p + t_i) − t_j, then R_jᵀ of it.
-            w2 = (ri[2, 2] * p[2] + ti[2]) - tj[2]
-            qz = rj[2, 2] * w2
-            if not abs(qz) <= a2:
-                continue
-            w0 = (ri[0, 0] * p[0] + ri[0, 1] * p[1] + ti[0]) - tj[0]
-            w1 = (ri[1, 0] * p[0] + ri[1, 1] * p[1] + ti[1]) - tj[1]
-            qx = rj[0, 0] * w0 + rj[1, 0] * w1
-            if not abs(qx) <= a0:
-                continue
-            qy = rj[0, 1] * w0 + rj[1, 1] * w1
-            if not abs(qy) <= a1 or qx * qx * kx + qy * qy * ky > _ELLIPSE:
-                continue
-            depth, dx, dy, _ = point_depth(
-                planar_terms(qx, qy, planar_logs(qx, qy, shape), shape), qz, shape, normalized
-            )
-            if not depth > 0:
-                continue
-            deepest = max(deepest, depth)
-            # World gradient G = R_j ∂δ/∂q, and the sample in the world, w = R_j q + t_j.
-            big_x = rj[0, 0] * dx + rj[0, 1] * dy
-            big_y = rj[1, 0] * dx + rj[1, 1] * dy
-            world_x = rj[0, 0] * qx + rj[0, 1] * qy + tj[0]
-            world_y = rj[1, 0] * qx + rj[1, 1] * qy + tj[1]
-            turn_i = big_y * (world_x - ti[0]) - big_x * (world_y - ti[1])
-            turn_j = big_y * (world_x - tj[0]) - big_x * (world_y - tj[1])
-            r = depth + margin
-            gi0 += r * big_x
-            gi1 += r * big_y
-            gi2 += r * turn_i
-            hi00 += big_x * big_x
-            hi01 += big_x * big_y
-            hi02 += big_x * turn_i
-            hi11 += big_y * big_y
-            hi12 += big_y * turn_i
-            hi22 += turn_i * turn_i
-            # J_j = −(G_x, G_y, turn_j): its products with itself keep their sign.
-            gj0 -= r * big_x
-            gj1 -= r * big_y
-            gj2 -= r * turn_j
-            hj00 += big_x * big_x
-            hj01 += big_x * big_y
-            hj02 += big_x * turn_j
-            hj11 += big_y * big_y
-            hj12 += big_y * turn_j
-            hj22 += turn_j * turn_j
+        face, first_u, first_v = blocks[patch, 0], blocks[patch, 1], blocks[patch, 2]
+        nu, nv = faces[face // 2, 0], faces[face // 2, 1]
+        for iu in range(first_u, min(first_u + PATCH, nu)):
+            for iv in range(first_v, min(first_v + PATCH, nv)):
+                p0, p1, p2 = sample_point(grid, faces, size, face, iu, iv)
+                # R_i p + t_i − t_j as (R_i p + t_i) − t_j, then R_jᵀ of it.
+                w2 = (ri[2, 2] * p2 + ti[2]) - tj[2]
+                qz = rj[2, 2] * w2
+                if not abs(qz) <= a2:
+                    continue
+                w0 = (ri[0, 0] * p0 + ri[0, 1] * p1 + ti[0]) - tj[0]
+                w1 = (ri[1, 0] * p0 + ri[1, 1] * p1 + ti[1]) - tj[1]
+                qx = rj[0, 0] * w0 + rj[1, 0] * w1
+                if not abs(qx) <= a0:
+                    continue
+                qy = rj[0, 1] * w0 + rj[1, 1] * w1
+                if not abs(qy) <= a1 or qx * qx * kx + qy * qy * ky > _ELLIPSE:
+                    continue
+                depth, dx, dy, _ = point_depth(
+                    planar_terms(qx, qy, planar_logs(qx, qy, shape), shape), qz, shape, normalized
+                )
+                if not depth > 0:
+                    continue
+                deepest = max(deepest, depth)
+                # World gradient G = R_j ∂δ/∂q, and the sample in the world, w = R_j q + t_j.
+                big_x = rj[0, 0] * dx + rj[0, 1] * dy
+                big_y = rj[1, 0] * dx + rj[1, 1] * dy
+                world_x = rj[0, 0] * qx + rj[0, 1] * qy + tj[0]
+                world_y = rj[1, 0] * qx + rj[1, 1] * qy + tj[1]
+                turn_i = big_y * (world_x - ti[0]) - big_x * (world_y - ti[1])
+                turn_j = big_y * (world_x - tj[0]) - big_x * (world_y - tj[1])
+                r = depth + margin
+                gi0 += r * big_x
+                gi1 += r * big_y
+                gi2 += r * turn_i
+                hi00 += big_x * big_x
+                hi01 += big_x * big_y
+                hi02 += big_x * turn_i
+                hi11 += big_y * big_y
+                hi12 += big_y * turn_i
+                hi22 += turn_i * turn_i
+                # J_j = −(G_x, G_y, turn_j): its products with itself keep their sign.
+                gj0 -= r * big_x
+                gj1 -= r * big_y
+                gj2 -= r * turn_j
+                hj00 += big_x * big_x
+                hj01 += big_x * big_y
+                hj02 += big_x * turn_j
+                hj11 += big_y * big_y
+                hj12 += big_y * turn_j
+                hj22 += turn_j * turn_j
     _add(i, gi0, gi1, gi2, hi00, hi01, hi02, hi11, hi12, hi22, loop.gradient, hessian)
     _add(j, gj0, gj1, gj2, hj00, hj01, hj02, hj11, hj12, hj22, loop.gradient, hessian)
     return deepest
@@ -413,26 +420,27 @@ def _separate_parallel(
 
 @_jit()
 def _append_shape(
-    points: Any, patches: Any, bounds: Any, size: F64, exponents: F64, spacing: float
+    grids: Any, faces: Any, blocks: Any, patches: Any, size: F64, exponents: F64, spacing: float
 ) -> None:
     """Sample one shape and append its arrays to the library's lists (appending to a numba
     list from the interpreter costs ~0.06 ms per array, here next to nothing)."""
-    samples, ends, rows = object_samples(size, exponents, spacing)
-    points.append(samples)
+    grid, table, block, rows = shape_grid(size, exponents, spacing)
+    grids.append(grid)
+    faces.append(table)
+    blocks.append(block)
     patches.append(rows)
-    bounds.append(ends)
 
 
 class _Library:
     """The samples of the shapes seen so far, kept for the kernel as numba lists of arrays.
 
     A shape's samples are those of :func:`~sqpd.models.refinement.surface_samples` (the torch
-    reference), made by :func:`~sqpd.models.sampling_kernel.object_samples` (~0.1 ms per shape
-    at 2 mm, appended in compiled code) with a box around each patch's samples for a second
-    cull. Up to :attr:`LIMIT` shapes are kept between calls (~0.4 MB each at 2 mm, so ~0.8 GB
-    at most; the R path brings new sizes with every cloud); past that the library starts
-    afresh, which costs ~0.2 ms per shape to sample again. The limit holds a batch of 512
-    four-object scenes, so a batch seen again is not resampled.
+    reference), kept in the compact form of :func:`~sqpd.models.sampling_kernel.shape_grid`
+    (made in compiled code, with a box around each patch's samples for a second cull; the
+    kernel makes each sample from it when its patch passes the culls). Up to :attr:`LIMIT`
+    shapes are kept between calls (~50 kB each at 2 mm, so ~0.1 GB at most; the R path brings
+    new sizes with every cloud); past that the library starts afresh. The limit holds a batch
+    of 512 four-object scenes, so a batch seen again is not resampled.
     """
 
     LIMIT = 2048
@@ -440,14 +448,15 @@ class _Library:
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self.index: dict[tuple[float, ...], int] = {}
-        self._lists: tuple[Any, Any, Any] | None = None  # made on first use (~0.3 s)
+        self._lists: tuple[Any, Any, Any, Any] | None = None  # made on first use (~0.3 s)
 
     def _reset(self) -> None:
         self.index = {}
         self._lists = (
+            List.empty_list(numba.types.float64[::1]),
+            List.empty_list(numba.types.int64[:, ::1]),
+            List.empty_list(numba.types.int64[:, ::1]),
             List.empty_list(numba.types.float64[:, ::1]),
-            List.empty_list(numba.types.float64[:, ::1]),
-            List.empty_list(numba.types.int64[::1]),
         )
 
     def samples(self, sizes: F64, exponents: F64, spacing: float) -> _Samples:

@@ -3,7 +3,8 @@ compiled scalar code (numba), for the compiled surface stage.
 
 The torch sampling (``refinement._object_samples``, the reference) takes ~2–3 ms per new shape
 in small tensor operations; the service sees new predicted sizes on every request, so the
-compiled surface stage samples its shapes here instead (~0.05 ms per shape). The samples are the
+compiled surface stage samples its shapes here instead (~0.2 ms per shape at 2 mm, most of it
+the ray scales of step 2; kept in the compact form of :func:`shape_grid`). The samples are the
 reference's, in its order, up to float rounding (tests, float64):
 
 1. a grid on every face of the box ``|x_k| ≤ a_k``: per axis ``2 ⌈a_k / spacing⌉ + 1`` values
@@ -63,69 +64,133 @@ def _ray_scale(log_ratio: tuple[float, float, float], exponents: F64) -> float:
 
 
 @_jit()
-def object_samples(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, F64]:
-    """One superquadric's surface samples (see the module docstring).
+def shape_grid(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, I64, F64]:
+    """One superquadric's surface samples (see the module docstring) in compact form: what
+    makes each sample (its grid values and ray scale), not the samples themselves, which
+    :func:`sample_point` makes when they are needed. (A shape's ~15 000 samples at 2 mm take
+    ~0.36 MB, and writing fresh memory costs page faults: ~0.2 ms per shape; this form takes
+    ~1/8 of that.)
 
     Args:
         size: (3,) half-lengths a, metres. exponents: (2,) e1, e2. spacing: metres, > 0.
 
     Returns:
-        points (T, 3) in the object's frame, grouped by patch; bounds (Q + 1,): patch q holds
-        samples bounds[q] … bounds[q + 1] − 1; patches (Q, 10): per patch its centre (3), its
-        radius, its box's centre (3) and half-sizes (3), metres.
+        grid: the axis values of axes 0, 1, 2 (metres), then per face axis k the ray scales of
+        one quadrant of its grid (the same on both sides; a grid value and its mirror image are
+        exact negatives); faces: (3, 6) per face axis k its grid's nu, nv, the offsets in
+        ``grid`` of its u-axis values, v-axis values and quadrant scales, and the quadrant's
+        row length; blocks: (Q, 3) per patch its face (2 k, + 1 on the + side), first row and
+        first column; patches: (Q, 10) per patch its centre (3), its radius, its box's centre
+        (3) and half-sizes (3), metres.
     """
     axes = [_axis_values(size[0], spacing), _axis_values(size[1], spacing),
             _axis_values(size[2], spacing)]  # fmt: skip
+    counts = (axes[0].shape[0], axes[1].shape[0], axes[2].shape[0])
+    faces = np.empty((3, 6), dtype=np.int64)
+    total, patch_total = counts[0] + counts[1] + counts[2], 0
+    for k in range(3):
+        u_axis, v_axis = (1 if k == 0 else 0), (1 if k == 2 else 2)
+        nu, nv = counts[u_axis], counts[v_axis]
+        faces[k, 0], faces[k, 1] = nu, nv
+        faces[k, 2] = 0 if u_axis == 0 else counts[0]
+        faces[k, 3] = counts[0] + (0 if v_axis == 1 else counts[1])
+        faces[k, 4], faces[k, 5] = total, nv // 2 + 1
+        total += (nu // 2 + 1) * (nv // 2 + 1)
+        patch_total += 2 * (-(-nu // PATCH)) * (-(-nv // PATCH))
+    grid = np.empty(total)
+    grid[: counts[0]] = axes[0]
+    grid[counts[0] : counts[0] + counts[1]] = axes[1]
+    grid[counts[0] + counts[1] : counts[0] + counts[1] + counts[2]] = axes[2]
     logs = [_log_ratios(axes[0], size[0]), _log_ratios(axes[1], size[1]),
             _log_ratios(axes[2], size[2])]  # fmt: skip
-    total, patch_total = 0, 0
+    log_ratio = np.empty(3)
     for k in range(3):
-        nu, nv = axes[1 if k == 0 else 0].shape[0], axes[1 if k == 2 else 2].shape[0]
-        total += 2 * nu * nv
-        patch_total += 2 * (-(-nu // PATCH)) * (-(-nv // PATCH))
-    points = np.empty((total, 3))
-    bounds = np.empty(patch_total + 1, dtype=np.int64)
-    patches = np.empty((patch_total, 10))
-    s, q = 0, 0
-    for k in range(3):
-        u_axis = 1 if k == 0 else 0  # the other two axes, in ascending order
-        v_axis = 1 if k == 2 else 2
-        us, vs = axes[u_axis], axes[v_axis]
-        nu, nv = us.shape[0], vs.shape[0]
-        # The scale of grid point (iu, iv), the same on both sides: |x| alone enters it, and
-        # the grid is symmetric (value v and n − 1 − v are exact negatives), so one quadrant is
-        # computed and mirrored.
-        log_ratio = np.empty(3)
+        u_axis, v_axis = (1 if k == 0 else 0), (1 if k == 2 else 2)
         log_ratio[k] = math.log(max(size[k], _COORD_EPS)) - math.log(size[k])  # of |±a_k|
-        scales = np.empty((nu, nv))
-        for iu in range(nu // 2 + 1):
+        at = faces[k, 4]
+        for iu in range(faces[k, 0] // 2 + 1):
             log_ratio[u_axis] = logs[u_axis][iu]
-            for iv in range(nv // 2 + 1):
+            for iv in range(faces[k, 5]):
                 log_ratio[v_axis] = logs[v_axis][iv]
-                scale = _ray_scale((log_ratio[0], log_ratio[1], log_ratio[2]), exponents)
-                scales[iu, iv] = scales[nu - 1 - iu, iv] = scale
-                scales[iu, nv - 1 - iv] = scales[nu - 1 - iu, nv - 1 - iv] = scale
-        for side in (-1.0, 1.0):
-            for pu in range(0, nu, PATCH):
-                for pv in range(0, nv, PATCH):
-                    bounds[q] = s
-                    for iu in range(pu, min(pu + PATCH, nu)):
-                        for iv in range(pv, min(pv + PATCH, nv)):
-                            scale = scales[iu, iv]
-                            point = points[s]
-                            point[k] = side * size[k] * scale
-                            point[u_axis], point[v_axis] = us[iu] * scale, vs[iv] * scale
-                            s += 1
-                    _describe_patch(points[bounds[q] : s], patches[q])
-                    q += 1
-    bounds[q] = s
+                grid[at] = _ray_scale((log_ratio[0], log_ratio[1], log_ratio[2]), exponents)
+                at += 1
+    blocks = np.empty((patch_total, 3), dtype=np.int64)
+    patches = np.empty((patch_total, 10))
+    buffer = np.empty((PATCH * PATCH, 3))
+    q = 0
+    for face in range(6):
+        nu, nv = faces[face // 2, 0], faces[face // 2, 1]
+        for pu in range(0, nu, PATCH):
+            for pv in range(0, nv, PATCH):
+                blocks[q, 0], blocks[q, 1], blocks[q, 2] = face, pu, pv
+                count = 0
+                for iu in range(pu, min(pu + PATCH, nu)):
+                    for iv in range(pv, min(pv + PATCH, nv)):
+                        point = sample_point(grid, faces, size, face, iu, iv)
+                        buffer[count, 0], buffer[count, 1], buffer[count, 2] = point
+                        count += 1
+                _describe_patch(buffer[:count], patches[q])
+                q += 1
+    return grid, faces, blocks, patches
+
+
+@_jit()
+def sample_point(
+    grid: F64, faces: I64, size: F64, face: int, iu: int, iv: int
+) -> tuple[float, float, float]:
+    """The sample at row iu, column iv of a face (2 k, + 1 on the + side) of a shape of (3,)
+    half-lengths ``size`` in the compact form of :func:`shape_grid`: its grid point
+    (``±a_k`` on axis k, the grid values on the other two, in ascending axis order) times the
+    point's ray scale. Metres, the object's frame."""
+    k = face // 2
+    nu, nv = faces[k, 0], faces[k, 1]
+    scale = grid[faces[k, 4] + min(iu, nu - 1 - iu) * faces[k, 5] + min(iv, nv - 1 - iv)]
+    on_axis = (size[k] if face % 2 == 1 else -size[k]) * scale
+    u, v = grid[faces[k, 2] + iu] * scale, grid[faces[k, 3] + iv] * scale
+    if k == 0:
+        return on_axis, u, v
+    if k == 1:
+        return u, on_axis, v
+    return u, v, on_axis
+
+
+@_jit()
+def object_samples(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, F64]:
+    """One superquadric's surface samples written out (see the module docstring; a test hook:
+    the surface stage keeps the compact form of :func:`shape_grid`).
+
+    Returns:
+        points (T, 3) in the object's frame, grouped by patch; bounds (Q + 1,): patch q holds
+        samples bounds[q] … bounds[q + 1] − 1; patches (Q, 10) as :func:`shape_grid` has them.
+    """
+    grid, faces, blocks, patches = shape_grid(size, exponents, spacing)
+    q_total = blocks.shape[0]
+    bounds = np.empty(q_total + 1, dtype=np.int64)
+    s = 0
+    for q in range(q_total):
+        k = blocks[q, 0] // 2
+        bounds[q] = s
+        s += (min(blocks[q, 1] + PATCH, faces[k, 0]) - blocks[q, 1]) * (
+            min(blocks[q, 2] + PATCH, faces[k, 1]) - blocks[q, 2]
+        )
+    bounds[q_total] = s
+    points = np.empty((s, 3))
+    s = 0
+    for q in range(q_total):
+        face, pu, pv = blocks[q, 0], blocks[q, 1], blocks[q, 2]
+        for iu in range(pu, min(pu + PATCH, faces[face // 2, 0])):
+            for iv in range(pv, min(pv + PATCH, faces[face // 2, 1])):
+                points[s, 0], points[s, 1], points[s, 2] = sample_point(
+                    grid, faces, size, face, iu, iv
+                )
+                s += 1
     return points, bounds, patches
 
 
 @_jit()
 def _describe_patch(points: F64, row: F64) -> None:
     """Write the (10,) row of a patch of (K, 3) samples: centre, radius, box centre, box
-    half-sizes (see :func:`object_samples`)."""
+    half-sizes (see :func:`shape_grid`)."""
     count = points.shape[0]
     for k in range(3):
         total, low, high = 0.0, points[0, k], points[0, k]
