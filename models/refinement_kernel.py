@@ -58,7 +58,7 @@ from sqpd.models.configs import SURFACE_SPACING, UPRIGHT_SNAP, Distance
 from sqpd.models.depth_kernel import F64, I64, Flags, _jit, planar_logs, planar_terms, point_depth
 from sqpd.models.refinement import MARGIN_SHARE, PATCH, Separation
 from sqpd.models.repulsion_kernel import _Loop, _new_loop, _Objects, _pack, _pose
-from sqpd.models.sampling_kernel import sample_point, shape_grid
+from sqpd.models.sampling_kernel import face_grid, sample_point, shape_grid
 from sqpd.models.scene import SceneBatch
 
 #: From this many scenes on (and with more than one numba thread) a batch runs in parallel over
@@ -229,11 +229,14 @@ def _pair(
     for patch in range(patches.shape[0]):
         if not _patch_near(patches[patch], ri, ti, rj, tj, turn, shape, kx, ky):
             continue
-        face, first_u, first_v = blocks[patch, 0], blocks[patch, 1], blocks[patch, 2]
-        nu, nv = faces[face // 2, 0], faces[face // 2, 1]
-        for iu in range(first_u, min(first_u + PATCH, nu)):
-            for iv in range(first_v, min(first_v + PATCH, nv)):
-                p0, p1, p2 = sample_point(grid, faces, size, face, iu, iv)
+        at, first_u, first_v = (
+            face_grid(faces, size, blocks[patch, 0]),
+            blocks[patch, 1],
+            blocks[patch, 2],
+        )
+        for iu in range(first_u, min(first_u + PATCH, at.nu)):
+            for iv in range(first_v, min(first_v + PATCH, at.nv)):
+                p0, p1, p2 = sample_point(grid, at, iu, iv)
                 # R_i p + t_i − t_j as (R_i p + t_i) − t_j, then R_jᵀ of it.
                 w2 = (ri[2, 2] * p2 + ti[2]) - tj[2]
                 qz = rj[2, 2] * w2

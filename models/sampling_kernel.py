@@ -23,6 +23,7 @@ Shapes: T samples, Q patches. Metres, the object's frame.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -119,14 +120,15 @@ def shape_grid(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, I64
     buffer = np.empty((PATCH * PATCH, 3))
     q = 0
     for face in range(6):
-        nu, nv = faces[face // 2, 0], faces[face // 2, 1]
+        at = face_grid(faces, size, face)
+        nu, nv = at.nu, at.nv
         for pu in range(0, nu, PATCH):
             for pv in range(0, nv, PATCH):
                 blocks[q, 0], blocks[q, 1], blocks[q, 2] = face, pu, pv
                 count = 0
                 for iu in range(pu, min(pu + PATCH, nu)):
                     for iv in range(pv, min(pv + PATCH, nv)):
-                        point = sample_point(grid, faces, size, face, iu, iv)
+                        point = sample_point(grid, at, iu, iv)
                         buffer[count, 0], buffer[count, 1], buffer[count, 2] = point
                         count += 1
                 _describe_patch(buffer[:count], patches[q])
@@ -134,22 +136,42 @@ def shape_grid(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, I64
     return grid, faces, blocks, patches
 
 
+class FaceGrid(NamedTuple):
+    """What the samples of one face (2 k, + 1 on the + side) share in the compact form of
+    :func:`shape_grid`: its axis k, grid sizes nu × nv, the offsets in ``grid`` of its u- and
+    v-axis values and of its quadrant scales, the quadrant's row length and ±a_k (metres)."""
+
+    axis: int
+    nu: int
+    nv: int
+    u_values: int
+    v_values: int
+    scales: int
+    stride: int
+    side: float
+
+
 @_jit()
-def sample_point(
-    grid: F64, faces: I64, size: F64, face: int, iu: int, iv: int
-) -> tuple[float, float, float]:
-    """The sample at row iu, column iv of a face (2 k, + 1 on the + side) of a shape of (3,)
-    half-lengths ``size`` in the compact form of :func:`shape_grid`: its grid point
-    (``±a_k`` on axis k, the grid values on the other two, in ascending axis order) times the
-    point's ray scale. Metres, the object's frame."""
+def face_grid(faces: I64, size: F64, face: int) -> FaceGrid:
+    """The :class:`FaceGrid` of a face of a shape of (3,) half-lengths ``size``."""
     k = face // 2
-    nu, nv = faces[k, 0], faces[k, 1]
-    scale = grid[faces[k, 4] + min(iu, nu - 1 - iu) * faces[k, 5] + min(iv, nv - 1 - iv)]
-    on_axis = (size[k] if face % 2 == 1 else -size[k]) * scale
-    u, v = grid[faces[k, 2] + iu] * scale, grid[faces[k, 3] + iv] * scale
-    if k == 0:
+    row = faces[k]
+    side = size[k] if face % 2 == 1 else -size[k]
+    return FaceGrid(k, row[0], row[1], row[2], row[3], row[4], row[5], side)
+
+
+@_jit()
+def sample_point(grid: F64, at: FaceGrid, iu: int, iv: int) -> tuple[float, float, float]:
+    """The sample at row iu, column iv of a face (:func:`face_grid`): its grid point (±a_k on
+    axis k, the grid values on the other two, in ascending axis order) times the point's ray
+    scale. Metres, the object's frame."""
+    fu, fv = min(iu, at.nu - 1 - iu), min(iv, at.nv - 1 - iv)
+    scale = grid[at.scales + fu * at.stride + fv]
+    on_axis = at.side * scale
+    u, v = grid[at.u_values + iu] * scale, grid[at.v_values + iv] * scale
+    if at.axis == 0:
         return on_axis, u, v
-    if k == 1:
+    if at.axis == 1:
         return u, on_axis, v
     return u, v, on_axis
 
@@ -177,12 +199,10 @@ def object_samples(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64,
     points = np.empty((s, 3))
     s = 0
     for q in range(q_total):
-        face, pu, pv = blocks[q, 0], blocks[q, 1], blocks[q, 2]
-        for iu in range(pu, min(pu + PATCH, faces[face // 2, 0])):
-            for iv in range(pv, min(pv + PATCH, faces[face // 2, 1])):
-                points[s, 0], points[s, 1], points[s, 2] = sample_point(
-                    grid, faces, size, face, iu, iv
-                )
+        at, pu, pv = face_grid(faces, size, blocks[q, 0]), blocks[q, 1], blocks[q, 2]
+        for iu in range(pu, min(pu + PATCH, at.nu)):
+            for iv in range(pv, min(pv + PATCH, at.nv)):
+                points[s, 0], points[s, 1], points[s, 2] = sample_point(grid, at, iu, iv)
                 s += 1
     return points, bounds, patches
 
