@@ -53,14 +53,23 @@ def _log_ratios(values: F64, half: float) -> F64:
 
 
 @_jit()
-def _ray_scale(log_ratio: tuple[float, float, float], exponents: F64) -> float:
-    """f(x)^(−e1/2) at a point with log(|x_k| / a_k) = log_ratio (``log_implicit_function``'s
-    arithmetic): the point times it lies on the surface."""
+def _xy_term(log_x: float, log_y: float, exponents: F64) -> float:
+    """(e2/e1) log(|x/a1|^(2/e2) + |y/a2|^(2/e2)) from log_x = log(|x|/a1), log_y
+    (``log_implicit_function``'s arithmetic)."""
     e1, e2 = exponents[0], exponents[1]
-    sx, sy = (2.0 / e2) * log_ratio[0], (2.0 / e2) * log_ratio[1]
+    sx, sy = (2.0 / e2) * log_x, (2.0 / e2) * log_y
     top = max(sx, sy)  # logsumexp as torch computes it
     log_xy = math.log(math.exp(sx - top) + math.exp(sy - top)) + top
-    log_f = _logaddexp((e2 / e1) * log_xy, (2.0 / e1) * log_ratio[2])
+    return (e2 / e1) * log_xy
+
+
+@_jit()
+def _ray_scale(term_xy: float, log_z: float, exponents: F64) -> float:
+    """f(x)^(−e1/2) at a point with the (x, y) term ``term_xy`` (:func:`_xy_term`) and
+    log_z = log(|z|/a3) (``log_implicit_function``'s arithmetic): the point times it lies on
+    the surface."""
+    e1 = exponents[0]
+    log_f = _logaddexp(term_xy, (2.0 / e1) * log_z)
     return math.exp(-0.5 * e1 * log_f)
 
 
@@ -111,9 +120,12 @@ def shape_grid(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, I64
         at = faces[k, 4]
         for iu in range(faces[k, 0] // 2 + 1):
             log_ratio[u_axis] = logs[u_axis][iu]
+            # On the faces of axes 0 and 1 the (x, y) term is the row's (v is axis 2).
+            row_xy = _xy_term(log_ratio[0], log_ratio[1], exponents) if k < 2 else 0.0
             for iv in range(faces[k, 5]):
                 log_ratio[v_axis] = logs[v_axis][iv]
-                grid[at] = _ray_scale((log_ratio[0], log_ratio[1], log_ratio[2]), exponents)
+                term_xy = row_xy if k < 2 else _xy_term(log_ratio[0], log_ratio[1], exponents)
+                grid[at] = _ray_scale(term_xy, log_ratio[2], exponents)
                 at += 1
     blocks = np.empty((patch_total, 3), dtype=np.int64)
     patches = np.empty((patch_total, 10))
