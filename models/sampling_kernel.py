@@ -56,7 +56,7 @@ def _log_ratios(values: F64, half: float) -> F64:
 def _xy_term(log_x: float, log_y: float, exponents: F64) -> float:
     """(e2/e1) log(|x/a1|^(2/e2) + |y/a2|^(2/e2)) from log_x = log(|x|/a1), log_y
     (``log_implicit_function``'s arithmetic)."""
-    e1, e2 = exponents[0], exponents[1]
+    e1, e2 = float(exponents[0]), float(exponents[1])
     sx, sy = (2.0 / e2) * log_x, (2.0 / e2) * log_y
     top = max(sx, sy)  # logsumexp as torch computes it
     log_xy = math.log(math.exp(sx - top) + math.exp(sy - top)) + top
