@@ -224,15 +224,22 @@ def _describe_patch(points: F64, row: F64) -> None:
     """Write the (10,) row of a patch of (K, 3) samples: centre, radius, box centre, box
     half-sizes (see :func:`shape_grid`)."""
     count = points.shape[0]
-    for k in range(3):
-        total, low, high = 0.0, points[0, k], points[0, k]
-        for p in range(count):
-            total += points[p, k]
-            low, high = min(low, points[p, k]), max(high, points[p, k])
-        row[k] = total / count
-        row[4 + k], row[7 + k] = (low + high) / 2, (high - low) / 2
-    reach = 0.0
+    # The three axes in one pass (their sums in the samples' order), so that they overlap.
+    x0, y0, z0 = points[0, 0], points[0, 1], points[0, 2]
+    sx = sy = sz = 0.0
+    low_x, low_y, low_z, high_x, high_y, high_z = x0, y0, z0, x0, y0, z0
+    for p in range(count):
+        x, y, z = points[p, 0], points[p, 1], points[p, 2]
+        sx, sy, sz = sx + x, sy + y, sz + z
+        low_x, low_y, low_z = min(low_x, x), min(low_y, y), min(low_z, z)
+        high_x, high_y, high_z = max(high_x, x), max(high_y, y), max(high_z, z)
+    row[0], row[1], row[2] = sx / count, sy / count, sz / count
+    row[4], row[5], row[6] = (low_x + high_x) / 2, (low_y + high_y) / 2, (low_z + high_z) / 2
+    row[7], row[8], row[9] = (high_x - low_x) / 2, (high_y - low_y) / 2, (high_z - low_z) / 2
+    # The largest squared distance, then its root: √ is monotonic and correctly rounded, so
+    # this is the largest distance.
+    farthest = 0.0
     for p in range(count):
         dx, dy, dz = points[p, 0] - row[0], points[p, 1] - row[1], points[p, 2] - row[2]
-        reach = max(reach, math.sqrt(dx * dx + dy * dy + dz * dz))
-    row[3] = reach
+        farthest = max(farthest, dx * dx + dy * dy + dz * dz)
+    row[3] = math.sqrt(farthest)
