@@ -594,6 +594,30 @@ def _apply_offsets(
         q[0], q[1], q[2], q[3] = c * x - sn * y, c * y + sn * x, c * z + sn * w, c * w - sn * z
 
 
+def result_of(
+    scene: SceneBatch,
+    packed: _Packed,
+    loop: _Loop,
+    iterations: I64,
+    converged: Flags,
+    depth: F64,
+    initial_depth: F64,
+) -> RepulsionResult:
+    """The result of a compiled run: ``loop``'s offsets applied to the input poses
+    (:func:`applied`) and the (B,) records given, depths in the scene's dtype."""
+    positions, quaternions, displacement = applied(scene, packed, loop)
+    kind = displacement.dtype
+    return _repulsion.RepulsionResult(
+        positions=torch.from_numpy(positions),
+        quaternions=torch.from_numpy(quaternions),
+        displacement=torch.from_numpy(displacement),
+        iterations=torch.from_numpy(iterations),
+        converged=torch.from_numpy(converged),
+        max_depth=torch.from_numpy(depth.astype(kind, copy=False)),
+        initial_max_depth=torch.from_numpy(initial_depth.astype(kind, copy=False)),
+    )
+
+
 def applied(scene: SceneBatch, packed: _Packed, loop: _Loop) -> tuple[F64, F64, F64]:
     """The loop's offsets applied to the input poses in the scene's dtype: (B, N, 3) positions,
     (B, N, 4) quaternions and (B, N, 3) displacement (Δx, Δy, Δyaw), numpy arrays of the
@@ -700,21 +724,9 @@ def repulse_upright(
     else:
         _repulse_serial(packed.objects, settings, loop)
 
-    def out(values: F64) -> Tensor:
-        return torch.from_numpy(values).to(scene.dtype)
-
-    state = _repulsion._LoopState(
-        xy=out(loop.xy),
-        yaw=out(loop.yaw),
-        active=torch.zeros(b, dtype=torch.bool),
-        iterations=torch.from_numpy(loop.iterations),
-        converged=torch.from_numpy(loop.converged),
-        depth_now=out(loop.depth),
-        initial_depth=out(loop.initial_depth),
-        tolerance=tolerance,
+    return result_of(
+        scene, packed, loop, loop.iterations, loop.converged, loop.depth, loop.initial_depth
     )
-    # The offsets are applied to the input poses in the scene's dtype, as the torch path does.
-    return _repulsion._result(scene, _column_objects(packed, config.voxel_size), state)
 
 
 def _nothing_to_do(scene: SceneBatch) -> RepulsionResult:

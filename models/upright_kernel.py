@@ -16,10 +16,8 @@ from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
-import torch
 from torch import Tensor
 
-import sqpd.models.repulsion_loop as _repulsion
 from sqpd.models import refinement_kernel as surface
 from sqpd.models import repulsion_kernel as voxel
 from sqpd.models.depth_kernel import F64, Flags, _jit
@@ -143,14 +141,12 @@ def repulse_upright_surface(
     hessian = np.empty((m, 3, 3))
     run = _parallel if b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1 else _serial
     run(objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
-    positions, quaternions, displacement = voxel.applied(scene, packed, voxel_loop)
-    kind = displacement.dtype
-    return _repulsion.RepulsionResult(
-        positions=torch.from_numpy(positions),
-        quaternions=torch.from_numpy(quaternions),
-        displacement=torch.from_numpy(displacement),
-        iterations=torch.from_numpy(voxel_loop.iterations + surface_loop.iterations),
-        converged=torch.from_numpy(surface_loop.converged),
-        max_depth=torch.from_numpy(surface_loop.depth.astype(kind, copy=False)),
-        initial_max_depth=torch.from_numpy(voxel_loop.initial_depth.astype(kind, copy=False)),
+    return voxel.result_of(
+        scene,
+        packed,
+        voxel_loop,
+        voxel_loop.iterations + surface_loop.iterations,
+        surface_loop.converged,
+        surface_loop.depth,
+        voxel_loop.initial_depth,
     )
