@@ -229,11 +229,8 @@ def _pair(
     for patch in range(patches.shape[0]):
         if not _patch_near(patches[patch], ri, ti, rj, tj, turn, shape, kx, ky):
             continue
-        at, first_u, first_v = (
-            face_grid(faces, size, blocks[patch, 0]),
-            blocks[patch, 1],
-            blocks[patch, 2],
-        )
+        at = face_grid(faces, size, blocks[patch, 0])
+        first_u, first_v = blocks[patch, 1], blocks[patch, 2]
         for iu in range(first_u, min(first_u + PATCH, at.nu)):
             for iv in range(first_v, min(first_v + PATCH, at.nv)):
                 p0, p1, p2 = sample_point(grid, at, iu, iv)
