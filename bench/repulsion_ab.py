@@ -21,6 +21,7 @@ import os
 import statistics
 import time
 from collections.abc import Callable
+from functools import partial
 
 import torch
 
@@ -42,10 +43,10 @@ def main() -> None:
     repulse(random_scenes(2, spec, 7), cfg)  # compile / load the kernels
     batch = random_scenes(30, spec, 1004)
     scenes = [batch.select(slice(b, b + 1)) for b in range(30)]
-    first = [clock(lambda s=s: repulse(s, cfg)) for s in scenes]
+    first = [clock(partial(repulse, s, cfg)) for s in scenes]
     seen = []
     for s in scenes:
-        runs = [clock(lambda s=s: repulse(s, cfg)) for _ in range(5)]
+        runs = [clock(partial(repulse, s, cfg)) for _ in range(5)]
         seen.append((statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)))
     med = statistics.median
     line = (
