@@ -3,7 +3,8 @@ compiled scalar code (numba), for the compiled surface stage.
 
 The torch sampling (``refinement._object_samples``, the reference) takes ~2–3 ms per new shape
 in small tensor operations; the service sees new predicted sizes on every request, so the
-compiled surface stage samples its shapes here instead (~0.05 ms per shape). The samples are the
+compiled surface stage samples its shapes here instead (~0.2 ms per shape at 2 mm, most of it
+the ray scales of step 2; kept in the compact form of :func:`shape_grid`). The samples are the
 reference's, in its order, up to float rounding (tests, float64):
 
 1. a grid on every face of the box ``|x_k| ≤ a_k``: per axis ``2 ⌈a_k / spacing⌉ + 1`` values
@@ -22,6 +23,7 @@ Shapes: T samples, Q patches. Metres, the object's frame.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -51,91 +53,193 @@ def _log_ratios(values: F64, half: float) -> F64:
 
 
 @_jit()
-def _ray_scale(log_ratio: tuple[float, float, float], exponents: F64) -> float:
-    """f(x)^(−e1/2) at a point with log(|x_k| / a_k) = log_ratio (``log_implicit_function``'s
-    arithmetic): the point times it lies on the surface."""
-    e1, e2 = exponents[0], exponents[1]
-    sx, sy = (2.0 / e2) * log_ratio[0], (2.0 / e2) * log_ratio[1]
+def _xy_term(log_x: float, log_y: float, exponents: F64) -> float:
+    """(e2/e1) log(|x/a1|^(2/e2) + |y/a2|^(2/e2)) from log_x = log(|x|/a1), log_y
+    (``log_implicit_function``'s arithmetic)."""
+    e1, e2 = float(exponents[0]), float(exponents[1])
+    sx, sy = (2.0 / e2) * log_x, (2.0 / e2) * log_y
     top = max(sx, sy)  # logsumexp as torch computes it
     log_xy = math.log(math.exp(sx - top) + math.exp(sy - top)) + top
-    log_f = _logaddexp((e2 / e1) * log_xy, (2.0 / e1) * log_ratio[2])
+    return (e2 / e1) * log_xy
+
+
+@_jit()
+def _ray_scale(term_xy: float, log_z: float, exponents: F64) -> float:
+    """f(x)^(−e1/2) at a point with the (x, y) term ``term_xy`` (:func:`_xy_term`) and
+    log_z = log(|z|/a3) (``log_implicit_function``'s arithmetic): the point times it lies on
+    the surface."""
+    e1 = exponents[0]
+    log_f = _logaddexp(term_xy, (2.0 / e1) * log_z)
     return math.exp(-0.5 * e1 * log_f)
 
 
 @_jit()
-def object_samples(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, F64]:
-    """One superquadric's surface samples (see the module docstring).
+def shape_grid(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, I64, F64]:
+    """One superquadric's surface samples (see the module docstring) in compact form: what
+    makes each sample (its grid values and ray scale), not the samples themselves, which
+    :func:`sample_point` makes when they are needed. (A shape's ~15 000 samples at 2 mm take
+    ~0.36 MB, and writing fresh memory costs page faults: ~0.2 ms per shape; this form takes
+    ~1/8 of that.)
 
     Args:
         size: (3,) half-lengths a, metres. exponents: (2,) e1, e2. spacing: metres, > 0.
 
     Returns:
-        points (T, 3) in the object's frame, grouped by patch; bounds (Q + 1,): patch q holds
-        samples bounds[q] … bounds[q + 1] − 1; patches (Q, 10): per patch its centre (3), its
-        radius, its box's centre (3) and half-sizes (3), metres.
+        grid: the axis values of axes 0, 1, 2 (metres), then per face axis k the ray scales of
+        one quadrant of its grid (the same on both sides; a grid value and its mirror image are
+        exact negatives); faces: (3, 6) per face axis k its grid's nu, nv, the offsets in
+        ``grid`` of its u-axis values, v-axis values and quadrant scales, and the quadrant's
+        row length; blocks: (Q, 3) per patch its face (2 k, + 1 on the + side), first row and
+        first column; patches: (Q, 10) per patch its centre (3), its radius, its box's centre
+        (3) and half-sizes (3), metres.
     """
     axes = [_axis_values(size[0], spacing), _axis_values(size[1], spacing),
             _axis_values(size[2], spacing)]  # fmt: skip
+    counts = (axes[0].shape[0], axes[1].shape[0], axes[2].shape[0])
+    faces = np.empty((3, 6), dtype=np.int64)
+    total, patch_total = counts[0] + counts[1] + counts[2], 0
+    for k in range(3):
+        u_axis, v_axis = (1 if k == 0 else 0), (1 if k == 2 else 2)
+        nu, nv = counts[u_axis], counts[v_axis]
+        faces[k, 0], faces[k, 1] = nu, nv
+        faces[k, 2] = 0 if u_axis == 0 else counts[0]
+        faces[k, 3] = counts[0] + (0 if v_axis == 1 else counts[1])
+        faces[k, 4], faces[k, 5] = total, nv // 2 + 1
+        total += (nu // 2 + 1) * (nv // 2 + 1)
+        patch_total += 2 * (-(-nu // PATCH)) * (-(-nv // PATCH))
+    grid = np.empty(total)
+    grid[: counts[0]] = axes[0]
+    grid[counts[0] : counts[0] + counts[1]] = axes[1]
+    grid[counts[0] + counts[1] : counts[0] + counts[1] + counts[2]] = axes[2]
     logs = [_log_ratios(axes[0], size[0]), _log_ratios(axes[1], size[1]),
             _log_ratios(axes[2], size[2])]  # fmt: skip
-    total, patch_total = 0, 0
+    log_ratio = np.empty(3)
     for k in range(3):
-        nu, nv = axes[1 if k == 0 else 0].shape[0], axes[1 if k == 2 else 2].shape[0]
-        total += 2 * nu * nv
-        patch_total += 2 * (-(-nu // PATCH)) * (-(-nv // PATCH))
-    points = np.empty((total, 3))
-    bounds = np.empty(patch_total + 1, dtype=np.int64)
-    patches = np.empty((patch_total, 10))
-    s, q = 0, 0
-    for k in range(3):
-        u_axis = 1 if k == 0 else 0  # the other two axes, in ascending order
-        v_axis = 1 if k == 2 else 2
-        us, vs = axes[u_axis], axes[v_axis]
-        nu, nv = us.shape[0], vs.shape[0]
-        # The scale of grid point (iu, iv), the same on both sides: |x| alone enters it, and
-        # the grid is symmetric (value v and n − 1 − v are exact negatives), so one quadrant is
-        # computed and mirrored.
-        log_ratio = np.empty(3)
+        u_axis, v_axis = (1 if k == 0 else 0), (1 if k == 2 else 2)
         log_ratio[k] = math.log(max(size[k], _COORD_EPS)) - math.log(size[k])  # of |±a_k|
-        scales = np.empty((nu, nv))
-        for iu in range(nu // 2 + 1):
+        at = faces[k, 4]
+        for iu in range(faces[k, 0] // 2 + 1):
             log_ratio[u_axis] = logs[u_axis][iu]
-            for iv in range(nv // 2 + 1):
+            # On the faces of axes 0 and 1 the (x, y) term is the row's (v is axis 2).
+            row_xy = _xy_term(log_ratio[0], log_ratio[1], exponents) if k < 2 else 0.0
+            for iv in range(faces[k, 5]):
                 log_ratio[v_axis] = logs[v_axis][iv]
-                scale = _ray_scale((log_ratio[0], log_ratio[1], log_ratio[2]), exponents)
-                scales[iu, iv] = scales[nu - 1 - iu, iv] = scale
-                scales[iu, nv - 1 - iv] = scales[nu - 1 - iu, nv - 1 - iv] = scale
-        for side in (-1.0, 1.0):
-            for pu in range(0, nu, PATCH):
-                for pv in range(0, nv, PATCH):
-                    bounds[q] = s
-                    for iu in range(pu, min(pu + PATCH, nu)):
-                        for iv in range(pv, min(pv + PATCH, nv)):
-                            scale = scales[iu, iv]
-                            point = points[s]
-                            point[k] = side * size[k] * scale
-                            point[u_axis], point[v_axis] = us[iu] * scale, vs[iv] * scale
-                            s += 1
-                    _describe_patch(points[bounds[q] : s], patches[q])
-                    q += 1
-    bounds[q] = s
+                term_xy = row_xy if k < 2 else _xy_term(log_ratio[0], log_ratio[1], exponents)
+                grid[at] = _ray_scale(term_xy, log_ratio[2], exponents)
+                at += 1
+    blocks = np.empty((patch_total, 3), dtype=np.int64)
+    patches = np.empty((patch_total, 10))
+    buffer = np.empty((PATCH * PATCH, 3))
+    q = 0
+    for face in range(6):
+        at = face_grid(faces, size, face)
+        nu, nv = at.nu, at.nv
+        for pu in range(0, nu, PATCH):
+            for pv in range(0, nv, PATCH):
+                blocks[q, 0], blocks[q, 1], blocks[q, 2] = face, pu, pv
+                count = 0
+                for iu in range(pu, min(pu + PATCH, nu)):
+                    for iv in range(pv, min(pv + PATCH, nv)):
+                        point = sample_point(grid, at, iu, iv)
+                        buffer[count, 0], buffer[count, 1], buffer[count, 2] = point
+                        count += 1
+                _describe_patch(buffer[:count], patches[q])
+                q += 1
+    return grid, faces, blocks, patches
+
+
+class FaceGrid(NamedTuple):
+    """What the samples of one face (2 k, + 1 on the + side) share in the compact form of
+    :func:`shape_grid`: its axis k, grid sizes nu × nv, the offsets in ``grid`` of its u- and
+    v-axis values and of its quadrant scales, the quadrant's row length and ±a_k (metres)."""
+
+    axis: int
+    nu: int
+    nv: int
+    u_values: int
+    v_values: int
+    scales: int
+    stride: int
+    side: float
+
+
+@_jit()
+def face_grid(faces: I64, size: F64, face: int) -> FaceGrid:
+    """The :class:`FaceGrid` of a face of a shape of (3,) half-lengths ``size``."""
+    k = face // 2
+    row = faces[k]
+    side = size[k] if face % 2 == 1 else -size[k]
+    return FaceGrid(k, row[0], row[1], row[2], row[3], row[4], row[5], side)
+
+
+@_jit()
+def sample_point(grid: F64, at: FaceGrid, iu: int, iv: int) -> tuple[float, float, float]:
+    """The sample at row iu, column iv of a face (:func:`face_grid`): its grid point (±a_k on
+    axis k, the grid values on the other two, in ascending axis order) times the point's ray
+    scale. Metres, the object's frame."""
+    fu, fv = min(iu, at.nu - 1 - iu), min(iv, at.nv - 1 - iv)
+    scale = grid[at.scales + fu * at.stride + fv]
+    on_axis = at.side * scale
+    u, v = grid[at.u_values + iu] * scale, grid[at.v_values + iv] * scale
+    if at.axis == 0:
+        return on_axis, u, v
+    if at.axis == 1:
+        return u, on_axis, v
+    return u, v, on_axis
+
+
+@_jit()
+def object_samples(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, F64]:
+    """One superquadric's surface samples written out (see the module docstring; a test hook:
+    the surface stage keeps the compact form of :func:`shape_grid`).
+
+    Returns:
+        points (T, 3) in the object's frame, grouped by patch; bounds (Q + 1,): patch q holds
+        samples bounds[q] … bounds[q + 1] − 1; patches (Q, 10) as :func:`shape_grid` has them.
+    """
+    grid, faces, blocks, patches = shape_grid(size, exponents, spacing)
+    q_total = blocks.shape[0]
+    bounds = np.empty(q_total + 1, dtype=np.int64)
+    s = 0
+    for q in range(q_total):
+        k = blocks[q, 0] // 2
+        bounds[q] = s
+        s += (min(blocks[q, 1] + PATCH, faces[k, 0]) - blocks[q, 1]) * (
+            min(blocks[q, 2] + PATCH, faces[k, 1]) - blocks[q, 2]
+        )
+    bounds[q_total] = s
+    points = np.empty((s, 3))
+    s = 0
+    for q in range(q_total):
+        at, pu, pv = face_grid(faces, size, blocks[q, 0]), blocks[q, 1], blocks[q, 2]
+        for iu in range(pu, min(pu + PATCH, at.nu)):
+            for iv in range(pv, min(pv + PATCH, at.nv)):
+                points[s, 0], points[s, 1], points[s, 2] = sample_point(grid, at, iu, iv)
+                s += 1
     return points, bounds, patches
 
 
 @_jit()
 def _describe_patch(points: F64, row: F64) -> None:
     """Write the (10,) row of a patch of (K, 3) samples: centre, radius, box centre, box
-    half-sizes (see :func:`object_samples`)."""
+    half-sizes (see :func:`shape_grid`)."""
     count = points.shape[0]
-    for k in range(3):
-        total, low, high = 0.0, points[0, k], points[0, k]
-        for p in range(count):
-            total += points[p, k]
-            low, high = min(low, points[p, k]), max(high, points[p, k])
-        row[k] = total / count
-        row[4 + k], row[7 + k] = (low + high) / 2, (high - low) / 2
-    reach = 0.0
+    # The three axes in one pass (their sums in the samples' order), so that they overlap.
+    x0, y0, z0 = points[0, 0], points[0, 1], points[0, 2]
+    sx = sy = sz = 0.0
+    low_x, low_y, low_z, high_x, high_y, high_z = x0, y0, z0, x0, y0, z0
+    for p in range(count):
+        x, y, z = points[p, 0], points[p, 1], points[p, 2]
+        sx, sy, sz = sx + x, sy + y, sz + z
+        low_x, low_y, low_z = min(low_x, x), min(low_y, y), min(low_z, z)
+        high_x, high_y, high_z = max(high_x, x), max(high_y, y), max(high_z, z)
+    row[0], row[1], row[2] = sx / count, sy / count, sz / count
+    row[4], row[5], row[6] = (low_x + high_x) / 2, (low_y + high_y) / 2, (low_z + high_z) / 2
+    row[7], row[8], row[9] = (high_x - low_x) / 2, (high_y - low_y) / 2, (high_z - low_z) / 2
+    # The largest squared distance, then its root: √ is monotonic and correctly rounded, so
+    # this is the largest distance.
+    farthest = 0.0
     for p in range(count):
         dx, dy, dz = points[p, 0] - row[0], points[p, 1] - row[1], points[p, 2] - row[2]
-        reach = max(reach, math.sqrt(dx * dx + dy * dy + dz * dz))
-    row[3] = reach
+        farthest = max(farthest, dx * dx + dy * dy + dz * dz)
+    row[3] = math.sqrt(farthest)

@@ -16,10 +16,8 @@ from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
-import torch
 from torch import Tensor
 
-import sqpd.models.repulsion_loop as _repulsion
 from sqpd.models import refinement_kernel as surface
 from sqpd.models import repulsion_kernel as voxel
 from sqpd.models.depth_kernel import F64, Flags, _jit
@@ -114,7 +112,7 @@ def repulse_upright_surface(
     for name, values in (("coarse_tolerance", coarse_tolerance), ("tolerance", tolerance)):
         if tuple(values.shape) != (b,):
             raise ValueError(f"{name} must have shape ({b},), got {tuple(values.shape)}")
-    if not bool(scene.mask.any()):
+    if not scene.mask.numpy().any():
         return voxel._nothing_to_do(scene)
     packed = voxel._pack(scene, config.voxel_size, config.upright_snap)
     if packed is None:
@@ -143,20 +141,12 @@ def repulse_upright_surface(
     hessian = np.empty((m, 3, 3))
     run = _parallel if b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1 else _serial
     run(objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
-
-    def out(values: F64) -> Tensor:
-        return torch.from_numpy(values).to(scene.dtype)
-
-    offsets = np.concatenate((voxel_loop.xy, voxel_loop.yaw[:, None]), axis=1)
-    displacement = scene.positions.new_zeros((*scene.mask.shape, 3))
-    displacement[torch.from_numpy(packed.scene), torch.from_numpy(packed.slot)] = out(offsets)
-    positions, quaternions = _repulsion._displaced(scene, displacement)
-    return _repulsion.RepulsionResult(
-        positions=positions,
-        quaternions=quaternions,
-        displacement=displacement,
-        iterations=torch.from_numpy(voxel_loop.iterations + surface_loop.iterations),
-        converged=torch.from_numpy(surface_loop.converged),
-        max_depth=out(surface_loop.depth),
-        initial_max_depth=out(voxel_loop.initial_depth),
+    return voxel.result_of(
+        scene,
+        packed,
+        voxel_loop,
+        voxel_loop.iterations + surface_loop.iterations,
+        surface_loop.converged,
+        surface_loop.depth,
+        voxel_loop.initial_depth,
     )
