@@ -20,11 +20,14 @@ a = (r, r, h/2)) as built by :mod:`sqpd.models.scene_builder`.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
+from scipy.optimize import minimize
+from scipy.spatial import ConvexHull
 from torch import Tensor
 
 from sqpd.models.evaluation.baselines import (
@@ -39,7 +42,7 @@ from sqpd.models.evaluation.baselines import (
     scene_mjcf,
 )
 from sqpd.models.geometry import normalized_distance, radial_distance, voxelize
-from sqpd.models.poses import quaternion_to_matrix, yaw_matrix
+from sqpd.models.poses import quaternion_to_matrix, yaw_from_quaternion, yaw_matrix
 from sqpd.models.repulsion import RepulsionConfig
 from sqpd.models.scene import SceneBatch
 
@@ -222,3 +225,196 @@ def planar_translation(before: Tensor, after: Tensor, mask: Tensor) -> float:
         before, after: (N, 3) positions, metres, world frame. mask: (N,) bool real objects.
     """
     return float(((after - before)[:, :2].norm(dim=-1) * mask).sum())
+
+
+# ---------------------------------------------------------------------------------------------
+# The least total planar translation that separates a scene (a near-optimal reference)
+
+#: Sides of the regular polygon that stands for a cylinder's footprint (circumscribed, so a
+#: configuration separated for it is separated for the circle; its corners stick out by
+#: r (1 / cos(π / 64) − 1) ≈ 0.0012 r).
+CIRCLE_SIDES = 64
+
+#: Boundary points of a superquadric's footprint (:func:`footprints`).
+SUPERELLIPSE_POINTS = 256
+
+
+def footprints(scene_one: SceneBatch, superquadric: bool = False) -> list[F64]:
+    """Each real object's footprint in the table plane relative to its centre, (K, 2) vertices
+    (metres, world axes), turned by its yaw: the true box's rectangle or the cylinder's
+    circumscribed :data:`CIRCLE_SIDES`-gon; with ``superquadric``, the superquadric's widest
+    cross-section instead, |x/a1|^(2/e2) + |y/a2|^(2/e2) ≤ 1 (boxes' corners rounded), as
+    :data:`SUPERELLIPSE_POINTS` boundary points. Upright objects only (roll and pitch are
+    ignored)."""
+    slots = check_one(scene_one)
+    yaws = yaw_from_quaternion(scene_one.quaternions[0, slots].detach().double())
+    result = []
+    for k, p, yaw in zip(slots, primitives(scene_one), yaws.tolist(), strict=True):
+        if superquadric:
+            e2 = float(scene_one.exponents[0, k, 1])
+            angle = np.arange(SUPERELLIPSE_POINTS) * 2 * np.pi / SUPERELLIPSE_POINTS
+            c, s = np.cos(angle), np.sin(angle)
+            unit = np.stack((np.sign(c) * np.abs(c) ** e2, np.sign(s) * np.abs(s) ** e2), -1)
+            local = unit * p.half[:2]
+        elif p.kind == "cylinder":
+            angle = (np.arange(CIRCLE_SIDES) + 0.5) * 2 * np.pi / CIRCLE_SIDES
+            radius = p.half[0] / np.cos(np.pi / CIRCLE_SIDES)
+            local = radius * np.stack((np.cos(angle), np.sin(angle)), -1)
+        else:
+            local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1]]) * p.half[:2]
+        c, s = np.cos(yaw), np.sin(yaw)
+        result.append(local @ np.array([[c, s], [-s, c]]))
+    return result
+
+
+def _pair_facets(a: F64, b: F64) -> F64:
+    """(K, 3) facets (n_x, n_y, h) of D = B ⊕ (−A), the offsets c_i − c_j of two footprints'
+    centres at which footprint i (vertices a) overlaps footprint j (b): x ∈ D ⇔ n · x ≤ h for
+    every facet, and max_k (n_k · x − h_k) is the signed distance of x to D's boundary (its
+    negative is the pair's penetration depth) for x inside."""
+    hull = ConvexHull((b[None, :, :] - a[:, None, :]).reshape(-1, 2))
+    equations: F64 = hull.equations  # n · x + offset ≤ 0 inside, n unit
+    return np.concatenate((equations[:, :2], -equations[:, 2:]), -1)
+
+
+@dataclass(frozen=True)
+class MotionOptimum:
+    """What :func:`minimum_planar_motion` returns.
+
+    Attributes:
+        translations: (n, 2) each real object's translation (slot order), metres.
+        motion: Σ_i ‖t_i‖, metres.
+        depth: the deepest footprint penetration left (≤ 0: apart), metres.
+    """
+
+    translations: F64
+    motion: float
+    depth: float
+
+
+class _Problem:
+    """min Σ_i ‖t_i‖ over (n, 2) translations subject to every pair of footprints being apart,
+    with one separating facet chosen per pair (a linear constraint; the chosen facets make an
+    inner approximation of the separated set, so every answer is separated)."""
+
+    def __init__(self, centres: F64, shapes: list[F64], tolerance: float = 0.0) -> None:
+        self.n = len(shapes)
+        self.pairs = [(i, j) for i in range(self.n) for j in range(i + 1, self.n)]
+        self.offset = np.array([centres[i] - centres[j] for i, j in self.pairs])
+        self.facets = [_pair_facets(shapes[i], shapes[j]) for i, j in self.pairs]
+        self.tolerance = tolerance
+        for f in self.facets:
+            f[:, 2] -= tolerance  # a pair may stay ``tolerance`` deep
+
+    def slack(self, t: F64) -> list[F64]:
+        """Per pair, (K,) n_k · x − h_k at translations t (n, 2): separated where max ≥ 0."""
+        return [
+            f[:, :2] @ (self.offset[p] + t[i] - t[j]) - f[:, 2]
+            for p, ((i, j), f) in enumerate(zip(self.pairs, self.facets, strict=True))
+        ]
+
+    def violation(self, t: F64) -> float:
+        """How far the deepest pair is past the tolerance, metres (≤ 0: within it)."""
+        return -min((float(s.max()) for s in self.slack(t)), default=0.0)
+
+    def solve(self, axes: list[int], start: F64) -> F64:
+        """The least Σ‖t_i‖ with pair p held apart by its facet ``axes[p]``, from ``start``."""
+        rows = np.zeros((len(self.pairs), 2 * self.n))
+        bound = np.zeros(len(self.pairs))
+        for p, ((i, j), f) in enumerate(zip(self.pairs, self.facets, strict=True)):
+            normal, h = f[axes[p], :2], f[axes[p], 2]
+            rows[p, 2 * i : 2 * i + 2], rows[p, 2 * j : 2 * j + 2] = normal, -normal
+            bound[p] = h - normal @ self.offset[p]
+        smooth = 1e-14  # m²: Σ √(‖t‖² + smooth) is differentiable at t = 0
+
+        def objective(flat: F64) -> tuple[float, F64]:
+            t = flat.reshape(-1, 2)
+            norm = np.sqrt((t * t).sum(-1) + smooth)
+            gradient: F64 = (t / norm[:, None]).reshape(-1)
+            return float(norm.sum()), gradient
+
+        result = minimize(
+            objective, start.reshape(-1), jac=True, method="SLSQP",
+            constraints=[{"type": "ineq", "fun": lambda x: rows @ x - bound,
+                          "jac": lambda x: rows}],
+            options={"maxiter": 500, "ftol": 1e-14},
+        )  # fmt: skip
+        solved: F64 = result.x.reshape(-1, 2)
+        # Guard against a solver stopping short: keep the answer only if it is separated.
+        return solved if self.violation(solved) <= 1e-9 else start
+
+    @staticmethod
+    def motion(t: F64) -> float:
+        return float(np.linalg.norm(t, axis=-1).sum())
+
+    def descend(self, start: F64) -> F64:
+        """Facets re-chosen (the most separating one per pair) until they no longer change: each
+        solve starts from a point feasible for the new facets, so Σ‖t_i‖ never grows."""
+        t = start
+        axes = [int(s.argmax()) for s in self.slack(t)]
+        for _ in range(50):
+            t = self.solve(axes, t)
+            new = [int(s.argmax()) for s in self.slack(t)]
+            if new == axes:
+                break
+            axes = new
+        return t
+
+    def improve(self, t: F64, alternatives: int) -> F64:
+        """Local search: for each pair held tight, try its ``alternatives`` next-best facets
+        (each re-descended); keep any that lowers Σ‖t_i‖, until none does."""
+        best = self.motion(t)
+        improved = True
+        while improved:
+            improved = False
+            slack = self.slack(t)
+            axes = [int(s.argmax()) for s in slack]
+            for p, s in enumerate(slack):
+                if s.max() > 1e-7:
+                    continue  # not tight: another facet cannot lower the motion locally
+                for k in np.argsort(-s)[1 : 1 + alternatives]:
+                    trial_axes = list(axes)
+                    trial_axes[p] = int(k)
+                    trial = self.descend(self.solve(trial_axes, t))
+                    if self.violation(trial) <= 1e-9 and self.motion(trial) < best - 1e-9:
+                        t, best, improved = trial, self.motion(trial), True
+                        break
+                if improved:
+                    break
+        return t
+
+
+def minimum_planar_motion(
+    scene_one: SceneBatch,
+    starts: Sequence[F64] = (),
+    alternatives: int = 4,
+    superquadric: bool = False,
+    tolerance: float = 0.0,
+) -> MotionOptimum:
+    """A near-optimal min Σ_i ‖t_i‖ over planar translations t_i (yaw kept) that separate the
+    objects' footprints (true boxes and cylinders, the geometry of
+    :func:`matching_separation_bound`), by local search over which facet of each pair's
+    Minkowski difference holds the pair apart (a convex problem, SLSQP, for each choice).
+
+    Args:
+        scene_one: one scene (B = 1) of upright boxes and cylinders.
+        starts: (n, 2) translations to start from besides zero (e.g. another method's answer).
+        alternatives: facets tried per tight pair in the local search.
+        superquadric: separate the superquadrics' footprints (:func:`footprints`) instead of
+            the true boxes and cylinders.
+        tolerance: the footprint penetration depth a pair may keep, metres.
+
+    Returns:
+        The best translations over the starts: an upper bound on the true optimum (every
+        answer is separated), and a lower bound for no method.
+    """
+    slots = check_one(scene_one)
+    centres = scene_one.positions[0, slots, :2].detach().double().numpy()
+    problem = _Problem(centres, footprints(scene_one, superquadric), tolerance)
+    best: F64 | None = None
+    for start in (np.zeros((problem.n, 2)), *starts):
+        t = problem.improve(problem.descend(np.asarray(start, dtype=np.float64)), alternatives)
+        if best is None or problem.motion(t) < problem.motion(best):
+            best = t
+    assert best is not None
+    return MotionOptimum(best, problem.motion(best), problem.violation(best) + tolerance)
