@@ -14,8 +14,9 @@ threads in a closed loop, each request drawn from a seeded mix (``--seed``) and 
   token (401), an undecodable body (400) and, over HTTP, a body over the cap (413);
 - with ``--fresh F`` (default 0), a share F of GT ``predict`` requests whose 4 objects have
   shapes never sent before (a new seed per request), as a robot's measured sizes are: the
-  surface stage keeps the samples of up to 4096 shapes (``refinement_kernel._Library``,
-  ~0.4 MB each), so such traffic grows resident memory until that cache starts afresh.
+  surface stage keeps the compact samples of up to 2048 shapes (``refinement_kernel._Library``,
+  ~16–50 kB each since session 7, ~0.4 MB before), so such traffic grows resident memory until
+  that cache starts afresh.
 
 Every answer is checked against the status its request must get. Reports the answers by kind
 and status, the 5xx count, the unexpected statuses, latency per kind, ``/readyz`` probe times
