@@ -302,7 +302,6 @@ class _Problem:
         self.pairs = [(i, j) for i in range(self.n) for j in range(i + 1, self.n)]
         self.offset = np.array([centres[i] - centres[j] for i, j in self.pairs])
         self.facets = [_pair_facets(shapes[i], shapes[j]) for i, j in self.pairs]
-        self.tolerance = tolerance
         for f in self.facets:
             f[:, 2] -= tolerance  # a pair may stay ``tolerance`` deep
 

@@ -3,8 +3,8 @@ compiled scalar code (numba), for the compiled surface stage.
 
 The torch sampling (``refinement._object_samples``, the reference) takes ~2–3 ms per new shape
 in small tensor operations; the service sees new predicted sizes on every request, so the
-compiled surface stage samples its shapes here instead (~0.2 ms per shape at 2 mm, most of it
-the ray scales of step 2; kept in the compact form of :func:`shape_grid`). The samples are the
+compiled surface stage samples its shapes here instead (~0.1–0.15 ms per shape at 2 mm, most
+of it the ray scales of step 2; kept in the compact form of :func:`shape_grid`). The samples are the
 reference's, in its order, up to float rounding (tests, float64):
 
 1. a grid on every face of the box ``|x_k| ≤ a_k``: per axis ``2 ⌈a_k / spacing⌉ + 1`` values
@@ -133,16 +133,10 @@ def shape_grid(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, I64
     q = 0
     for face in range(6):
         at = face_grid(faces, size, face)
-        nu, nv = at.nu, at.nv
-        for pu in range(0, nu, PATCH):
-            for pv in range(0, nv, PATCH):
+        for pu in range(0, at.nu, PATCH):
+            for pv in range(0, at.nv, PATCH):
                 blocks[q, 0], blocks[q, 1], blocks[q, 2] = face, pu, pv
-                count = 0
-                for iu in range(pu, min(pu + PATCH, nu)):
-                    for iv in range(pv, min(pv + PATCH, nv)):
-                        point = sample_point(grid, at, iu, iv)
-                        buffer[count, 0], buffer[count, 1], buffer[count, 2] = point
-                        count += 1
+                count = _patch_samples(grid, at, pu, pv, buffer)
                 _describe_patch(buffer[:count], patches[q])
                 q += 1
     return grid, faces, blocks, patches
@@ -189,6 +183,18 @@ def sample_point(grid: F64, at: FaceGrid, iu: int, iv: int) -> tuple[float, floa
 
 
 @_jit()
+def _patch_samples(grid: F64, at: FaceGrid, pu: int, pv: int, out: F64) -> int:
+    """Write the samples of the patch whose first row and column are pu, pv (row by row) into
+    the first rows of ``out`` (room for them, 3); returns how many."""
+    count = 0
+    for iu in range(pu, min(pu + PATCH, at.nu)):
+        for iv in range(pv, min(pv + PATCH, at.nv)):
+            out[count, 0], out[count, 1], out[count, 2] = sample_point(grid, at, iu, iv)
+            count += 1
+    return count
+
+
+@_jit()
 def object_samples(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, F64]:
     """One superquadric's surface samples written out (see the module docstring; a test hook:
     the surface stage keeps the compact form of :func:`shape_grid`).
@@ -199,23 +205,15 @@ def object_samples(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64,
     """
     grid, faces, blocks, patches = shape_grid(size, exponents, spacing)
     q_total = blocks.shape[0]
+    total = 2 * (faces[0, 0] * faces[0, 1] + faces[1, 0] * faces[1, 1] + faces[2, 0] * faces[2, 1])
+    points = np.empty((total, 3))
     bounds = np.empty(q_total + 1, dtype=np.int64)
     s = 0
     for q in range(q_total):
-        k = blocks[q, 0] // 2
         bounds[q] = s
-        s += (min(blocks[q, 1] + PATCH, faces[k, 0]) - blocks[q, 1]) * (
-            min(blocks[q, 2] + PATCH, faces[k, 1]) - blocks[q, 2]
-        )
+        at = face_grid(faces, size, blocks[q, 0])
+        s += _patch_samples(grid, at, blocks[q, 1], blocks[q, 2], points[s:])
     bounds[q_total] = s
-    points = np.empty((s, 3))
-    s = 0
-    for q in range(q_total):
-        at, pu, pv = face_grid(faces, size, blocks[q, 0]), blocks[q, 1], blocks[q, 2]
-        for iu in range(pu, min(pu + PATCH, at.nu)):
-            for iv in range(pv, min(pv + PATCH, at.nv)):
-                points[s, 0], points[s, 1], points[s, 2] = sample_point(grid, at, iu, iv)
-                s += 1
     return points, bounds, patches
 
 

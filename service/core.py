@@ -124,14 +124,15 @@ def _wire_poses(positions: Tensor, quaternions: Tensor, counts: Sequence[int]) -
     replaced so that conversion never fails; :func:`_out_of_range` finds the scenes holding
     them, whose answers are refused instead."""
     bound = COORDINATE_MAX
-    p = np.nan_to_num(_host(positions), nan=0.0, posinf=bound, neginf=-bound).clip(-bound, bound)
+    position = np.nan_to_num(_host(positions), nan=0.0, posinf=bound, neginf=-bound)
+    p = position.clip(-bound, bound).tolist()
     quat = np.nan_to_num(_host(quaternions), nan=0.0, posinf=0.0, neginf=0.0)
     norm = np.sqrt(np.square(quat).sum(-1, keepdims=True))
-    quat = np.where(norm < MIN_NORM, np.array([0.0, 0.0, 0.0, 1.0]), quat)
-    q = (quat / np.maximum(np.where(norm < MIN_NORM, 1.0, norm), 1e-12)).tolist()
-    pl = p.tolist()
+    small = norm < MIN_NORM  # replaced by the identity, whose norm is 1
+    unit = np.array([0.0, 0.0, 0.0, 1.0])
+    q = (np.where(small, unit, quat) / np.where(small, 1.0, norm)).tolist()
     return [
-        [Pose(position=tuple(pl[s][i]), orientation=tuple(q[s][i])) for i in range(c)]
+        [Pose(position=tuple(p[s][i]), orientation=tuple(q[s][i])) for i in range(c)]
         for s, c in enumerate(counts)
     ]
 

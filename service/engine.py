@@ -285,8 +285,6 @@ class Engine:
         finally:
             if timer is not None:
                 timer.cancel()
-            # Another library may have changed it during the call (numba's pool launch does).
-            set_torch_threads(self.settings.torch_threads)
 
     def stuck(self) -> str | None:
         """Why the worker counts as stuck (still in a model call ``watchdog_grace_s`` after its
