@@ -162,10 +162,11 @@ class Load:
         for worker in self._workers:
             worker.join(30)
 
-    def answered_by(self, since: float = 0.0) -> dict[str | None, int]:
+    def answered_by(self, since: float = 0.0, until: float = float("inf")) -> dict[str | None, int]:
+        """Answers per replica, of the requests sent in [since, until)."""
         counts: dict[str | None, int] = {}
         for sent, answer in list(self.answers):
-            if sent >= since:
+            if since <= sent < until:
                 delivery = delivery_of(answer)
                 assert delivery is not None
                 counts[delivery.replica] = counts.get(delivery.replica, 0) + 1
@@ -204,11 +205,13 @@ def test_a_stopped_replica_stops_receiving_within_3_s(mesh: Mesh) -> None:
             time.sleep(2.0)
             sent_at_5s = _sent(mesh, "a")
         finally:
+            t_resume = time.monotonic()
             os.kill(stopped.pid, signal.SIGCONT)
     assert not load.errors, load.errors[:3]
     assert sent_at_5s == sent_at_3s, "the stopped replica still got queries 3 s on"
     assert mesh.client.metrics.failovers >= 1  # queries in flight to it moved on
-    late = load.answered_by(since=t_stop + QUERY_TIMEOUT_S)
+    # Requests sent after SIGCONT may go to "a" again, rightly; the window ends before it.
+    late = load.answered_by(since=t_stop + QUERY_TIMEOUT_S, until=t_resume)
     assert set(late) == {"b"}, late  # only replicas that answered are counted
     _both_live(mesh)
 
