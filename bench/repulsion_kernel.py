@@ -68,7 +68,13 @@ from sqpd.models import repulsion
 from sqpd.models.refinement import Separation, separate
 from sqpd.models.refinement_kernel import PARALLEL_MIN_SCENES as SURFACE_PARALLEL_MIN_SCENES
 from sqpd.models.refinement_kernel import separate_upright
-from sqpd.models.repulsion import RepulsionConfig, RepulsionResult, _repulse_analytic, repulse
+from sqpd.models.repulsion import (
+    RepulsionConfig,
+    RepulsionResult,
+    _repulse_analytic,
+    repulse,
+    surface_options,
+)
 from sqpd.models.repulsion_kernel import PARALLEL_MIN_SCENES, repulse_upright
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
@@ -238,14 +244,7 @@ TORCH_SURFACE_BATCH = 64
 
 def surface_settings(cfg: RepulsionConfig = DEFAULT) -> dict[str, Any]:
     """The settings ``repulsion._refine`` gives the surface stage."""
-    return {
-        "distance": cfg.distance,
-        "spacing": cfg.surface_spacing,
-        "iterations": cfg.refine_iterations,
-        "balance": min(max(cfg.balance, -0.999), 0.999),
-        "max_translation_step": cfg.max_translation_step,
-        "max_rotation_step": cfg.max_rotation_step,
-    }
+    return surface_options(cfg, min(max(cfg.balance, -0.999), 0.999))
 
 
 def surface_tolerance(scene: SceneBatch) -> torch.Tensor:

@@ -16,6 +16,14 @@ Distance = Literal["radial", "normalized"]
 #: depth is missed by at most ~spacing² / (8 · radius), a few µm for 2 cm radii.
 SURFACE_SPACING = 0.002
 
+#: The surface stage's coarse samples: every COARSE_STRIDE-th row and column of each face's
+#: grid, its last row and column included (so every corner), a quarter of the samples
+#: at 2. A scene takes its steps on them until they are within the tolerance, then goes on with
+#: every sample, on which it stops: the same final check on 1/COARSE_STRIDE² of the work per
+#: coarse step (4-object scenes −20 to −25 % in time, the same motion and depth left: session
+#: 8's A/B in bench/RESULTS.md). 1: every sample from the first step.
+COARSE_STRIDE = 2
+
 #: How far, metres, treating a near-upright object as upright may move its surface: an object
 #: whose z-axis is tilted by θ from ±e_z is handed to the compiled (upright) kernels as the nearest
 #: upright pose (the tilt swung away about the horizontal axis z × e_z, its yaw kept) when
@@ -57,6 +65,10 @@ class RepulsionConfig:
         coarse_tolerance: with ``stopping="surface"``, the deepest voxel penetration at which
             the voxel loop hands over to the surface stage, metres.
         surface_spacing: distance between surface samples, metres.
+        coarse_stride: the surface stage's first steps run on every ``coarse_stride``-th
+            sample row and column of each face (corners included) until those are
+            within the tolerance, then on every sample (:data:`COARSE_STRIDE`); 1: every
+            sample throughout.
         refine_iterations: cap on the surface stage's steps per scene.
         upright_snap: the surface motion, metres, up to which a near-upright object is treated
             as upright by the compiled kernels (:data:`UPRIGHT_SNAP`, its default).
@@ -73,6 +85,7 @@ class RepulsionConfig:
     stopping: Stopping = "surface"
     coarse_tolerance: float = 0.005
     surface_spacing: float = SURFACE_SPACING
+    coarse_stride: int = COARSE_STRIDE
     refine_iterations: int = 30
     upright_snap: float = UPRIGHT_SNAP
 
@@ -88,6 +101,9 @@ class RepulsionConfig:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
         if not self.surface_spacing > 0:
             raise ValueError(f"surface_spacing must be positive, got {self.surface_spacing}")
+        stride = self.coarse_stride
+        if isinstance(stride, bool) or not isinstance(stride, int) or stride < 1:
+            raise ValueError(f"coarse_stride must be an int >= 1, got {stride!r}")
         for name in ("max_iterations", "refine_iterations"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")

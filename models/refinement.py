@@ -22,6 +22,11 @@ true boxes). This stage measures the overlap on the objects' surfaces instead an
    scene of 8 objects stuck at 1.03 mm: a held object does not yield to a squeezed neighbour.)
 4. A scene is separated when no sample of any object lies deeper than ``tolerance`` inside
    another; it then stops moving.
+5. Coarse to fine: a scene takes its first steps on the coarse samples (every
+   ``coarse_stride``-th row and column of each face, its last ones and so its corners included:
+   :func:`coarse_samples`). Once those are within the tolerance it is evaluated again, at the
+   same poses, on every sample, and goes on with every sample: it stops on the full check
+   only. The coarse steps cost ~1/stride² of a full one.
 
 Shapes: M packed objects (:meth:`~sqpd.models.scene.SceneBatch.packed_index`), T samples,
 P pairs, E sample-in-object entries. Metres, radians, world frame.
@@ -37,7 +42,7 @@ import torch
 from torch import Tensor
 
 from sqpd.models.columns import _expand, _shape_table, voxel_depth_gradient, voxel_depths
-from sqpd.models.configs import SURFACE_SPACING, Distance
+from sqpd.models.configs import COARSE_STRIDE, SURFACE_SPACING, Distance
 from sqpd.models.geometry import log_implicit_function
 from sqpd.models.poses import clip_norm, quaternion_to_matrix, yaw_matrix
 from sqpd.models.scene import SceneBatch
@@ -63,6 +68,7 @@ class SurfaceSamples:
         centre: (Q, 3) each patch's centre (object frame, metres). radius: (Q,) the distance
             from it to its farthest sample, metres.
         start: (M,) long, index of each object's first patch. count: (M,) long, its patches.
+        coarse: (T,) bool, the coarse samples (:func:`coarse_samples`).
     """
 
     points: Tensor
@@ -72,19 +78,29 @@ class SurfaceSamples:
     radius: Tensor
     start: Tensor
     count: Tensor
+    coarse: Tensor
 
 
-def _face_patches(size: Tensor, spacing: float) -> tuple[Tensor, Tensor]:
+def coarse_samples(iu: Tensor, iv: Tensor, nu: int, nv: int, stride: int) -> Tensor:
+    """Which samples of a face's nu × nv grid (rows iu, columns iv: long, same shape) are
+    coarse (bool): those whose row and column are each every ``stride``-th or the last, so
+    that the coarse samples hold every corner and every ``stride``-th sample of each edge.
+    (Taking whole edges too cost 5–10 % more time per scene, for the same motion.)"""
+    return ((iu % stride == 0) | (iu == nu - 1)) & ((iv % stride == 0) | (iv == nv - 1))
+
+
+def _face_patches(size: Tensor, spacing: float, stride: int) -> tuple[Tensor, Tensor, Tensor]:
     """Points on the six faces of the box |x_k| ≤ a_k, about ``spacing`` apart, with the faces'
     borders (the box's edges and corners) and centre lines included (an odd count per axis),
     so that the faces' extremes are sampled too: (K, 3) points grouped by patch (PATCH ×
-    PATCH neighbours of one face) and (Q,) long, the points of each patch."""
+    PATCH neighbours of one face), (Q,) long, the points of each patch, and (K,) bool, the
+    coarse points (:func:`coarse_samples` at ``stride``)."""
     axes = [
         torch.linspace(-float(a), float(a), 2 * math.ceil(float(a) / spacing) + 1,
                        dtype=size.dtype)
         for a in size
     ]  # fmt: skip
-    points, patch_ids, offset = [], [], 0
+    points, patch_ids, coarse, offset = [], [], [], 0
     for k in range(3):
         others = [i for i in range(3) if i != k]
         nu, nv = len(axes[others[0]]), len(axes[others[1]])
@@ -92,27 +108,31 @@ def _face_patches(size: Tensor, spacing: float) -> tuple[Tensor, Tensor]:
         iu, iv = iu.reshape(-1), iv.reshape(-1)
         per_row = -(-nv // PATCH)
         patch = (iu // PATCH) * per_row + iv // PATCH
+        on_grid = coarse_samples(iu, iv, nu, nv, stride)
         for side in (-1.0, 1.0):
             face = torch.empty(nu * nv, 3, dtype=size.dtype)
             face[:, k] = side * size[k]
             face[:, others[0]], face[:, others[1]] = axes[others[0]][iu], axes[others[1]][iv]
             points.append(face)
+            coarse.append(on_grid)
             patch_ids.append(patch + offset)
             offset += per_row * -(-nu // PATCH)
     ids = torch.cat(patch_ids)
     order = torch.argsort(ids, stable=True)
-    return torch.cat(points)[order], torch.bincount(ids, minlength=offset)
+    counts = torch.bincount(ids, minlength=offset)
+    return torch.cat(points)[order], counts, torch.cat(coarse)[order]
 
 
 @functools.lru_cache(maxsize=512)
 def _object_samples(
-    size: tuple[float, ...], exponents: tuple[float, ...], spacing: float
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """One object's samples (object frame, float64), its patch sizes, centres and radii; cached
-    by shape, since a service sees the same objects again and again."""
+    size: tuple[float, ...], exponents: tuple[float, ...], spacing: float, stride: int
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """One object's samples (object frame, float64), its patch sizes, centres and radii, and
+    which samples are coarse; cached by shape, since a service sees the same objects again and
+    again."""
     a = torch.tensor(size, dtype=torch.float64)
     e = torch.tensor(exponents, dtype=torch.float64)
-    grid, counts = _face_patches(a, spacing)
+    grid, counts, coarse = _face_patches(a, spacing, stride)
     log_f = log_implicit_function(grid, a.expand_as(grid), e.expand(len(grid), 2))
     points = grid * torch.exp(-0.5 * e[0] * log_f)[:, None]
     owner = torch.repeat_interleave(torch.arange(len(counts)), counts)
@@ -120,26 +140,32 @@ def _object_samples(
     centre = centre / counts[:, None]
     reach = (points - centre[owner]).norm(dim=-1)
     radius = points.new_zeros(len(counts)).scatter_reduce(0, owner, reach, reduce="amax")
-    return points, counts, centre, radius
+    return points, counts, centre, radius, coarse
 
 
-def surface_samples(sizes: Tensor, exponents: Tensor, spacing: float) -> SurfaceSamples:
+def surface_samples(
+    sizes: Tensor, exponents: Tensor, spacing: float, coarse_stride: int = COARSE_STRIDE
+) -> SurfaceSamples:
     """Surface samples of M superquadrics (see the module docstring, step 1).
 
     Args:
         sizes: (M, 3) half-lengths, metres. exponents: (M, 2).
         spacing: distance between neighbouring samples on a face, metres.
+        coarse_stride: the coarse samples' stride (:func:`coarse_samples`), ≥ 1.
     """
     if not spacing > 0:
         raise ValueError(f"spacing must be positive, got {spacing}")
+    if coarse_stride < 1:
+        raise ValueError(f"coarse_stride must be >= 1, got {coarse_stride}")
     shapes = zip(sizes.detach().tolist(), exponents.detach().tolist(), strict=True)
-    parts = [_object_samples(tuple(a), tuple(e), spacing) for a, e in shapes]
+    parts = [_object_samples(tuple(a), tuple(e), spacing, coarse_stride) for a, e in shapes]
     dtype = sizes.dtype
     if not parts:
         none = torch.zeros(0, dtype=torch.long)
         return SurfaceSamples(sizes.new_zeros(0, 3), none, none, sizes.new_zeros(0, 3),
-                              sizes.new_zeros(0), none, none)  # fmt: skip
-    points, counts, centres, radii = zip(*parts, strict=True)
+                              sizes.new_zeros(0), none, none,
+                              torch.zeros(0, dtype=torch.bool))  # fmt: skip
+    points, counts, centres, radii, coarse = zip(*parts, strict=True)
     flat = torch.cat(points).to(dtype)
     patch_count = torch.cat(counts)
     patch_start = torch.cumsum(patch_count, 0) - patch_count
@@ -147,7 +173,9 @@ def surface_samples(sizes: Tensor, exponents: Tensor, spacing: float) -> Surface
     radius = torch.cat(radii).to(dtype)
     count = torch.tensor([len(c) for c in counts], dtype=torch.long)
     start = torch.cumsum(count, 0) - count
-    return SurfaceSamples(flat, patch_start, patch_count, centre, radius, start, count)
+    return SurfaceSamples(
+        flat, patch_start, patch_count, centre, radius, start, count, torch.cat(coarse)
+    )
 
 
 def _in_frame(rotations: Tensor, positions: Tensor, i: Tensor, j: Tensor, local: Tensor) -> Tensor:
@@ -180,12 +208,14 @@ def surface_entries(
     rotations: Tensor,
     positions: Tensor,
     distance: Distance,
+    coarse: Tensor | None = None,
 ) -> SurfaceEntries:
     """The samples of i inside j for candidate pairs (P, 2) of packed objects (i, j).
 
     Args:
         shape: (M, 10) shape constants of the objects (``columns._shape_table``).
         rotations: (M, 3, 3) and positions (M, 3): the objects' poses, world frame.
+        coarse: (M,) bool, the objects i whose coarse samples alone are taken; None: none.
     """
     # Patches of i whose bounding sphere reaches j's bounding box, then their samples in it.
     owner, rank = _expand(samples.count[pairs[:, 0]])
@@ -196,7 +226,11 @@ def surface_entries(
     patch, i, j = patch[near], i[near], j[near]
     owner, rank = _expand(samples.patch_count[patch])
     i, j = i[owner], j[owner]
-    local = samples.points[samples.patch_start[patch][owner] + rank]
+    index = samples.patch_start[patch][owner] + rank
+    if coarse is not None:
+        taken = ~coarse[i] | samples.coarse[index]
+        i, j, index = i[taken], j[taken], index[taken]
+    local = samples.points[index]
     in_j = _in_frame(rotations, positions, i, j, local)
     near = (in_j.abs() <= shape[j, :3]).all(-1)
     i, j, in_j = i[near], j[near], in_j[near]
@@ -229,7 +263,9 @@ class Separation:
             its centre, radians.
         iterations: (B,) Gauss–Newton steps taken. separated: (B,) bool, the deepest sample is
             within the tolerance. depth: (B,) the deepest sample penetration at the end, metres.
-        initial_depth: (B,) the deepest sample penetration before, metres.
+        initial_depth: (B,) the deepest sample penetration before, metres: of the coarse
+            samples alone when those were not within the tolerance (step 5 of the module
+            docstring), a lower bound then.
     """
 
     xy: Tensor
@@ -251,6 +287,13 @@ def _planar_jacobians(entries: SurfaceEntries, positions: Tensor) -> tuple[Tenso
             -torch.stack((g[:, 0], g[:, 1], turn_j), -1))  # fmt: skip
 
 
+def _deepest(entries: SurfaceEntries, scene_of: Tensor, b: int) -> Tensor:
+    """(B,) the deepest entry of each scene (0 without any), metres."""
+    return entries.depth.new_zeros(b).scatter_reduce(
+        0, scene_of[entries.penetrator], entries.depth, reduce="amax"
+    )
+
+
 def separate(
     scene: SceneBatch,
     tolerance: Tensor,
@@ -261,6 +304,7 @@ def separate(
     balance: float = 0.0,
     max_translation_step: float | None = 0.005,
     max_rotation_step: float | None = 0.2,
+    coarse_stride: int = COARSE_STRIDE,
 ) -> Separation:
     """Move the objects of every scene apart until no surface sample lies deeper than the
     scene's ``tolerance`` inside another object (see the module docstring).
@@ -274,11 +318,12 @@ def separate(
         balance: β in (−1, 1): the damping of translation scales with 1/(1 + β), of yaw with
             1/(1 − β).
         max_translation_step, max_rotation_step: caps per step (metres, radians) or None.
+        coarse_stride: the first steps' samples (module docstring, step 5); 1: every sample.
     """
     scene_of, slot_of, _ = scene.packed_index()
     b, m = scene.num_scenes, scene_of.shape[0]
     sizes, exponents = scene.sizes[scene_of, slot_of], scene.exponents[scene_of, slot_of]
-    samples = surface_samples(sizes, exponents, spacing)
+    samples = surface_samples(sizes, exponents, spacing, coarse_stride)
     shape = _shape_table(sizes, exponents)
     radius = sizes.norm(dim=-1)
     base_rotation = quaternion_to_matrix(scene.quaternions[scene_of, slot_of])
@@ -286,6 +331,7 @@ def separate(
     dtype = base_position.dtype
     xy, yaw = base_position.new_zeros(m, 2), base_position.new_zeros(m)
     active = torch.ones(b, dtype=torch.bool)
+    coarse = torch.full((b,), coarse_stride > 1)
     steps = torch.zeros(b, dtype=torch.long)
     depth = base_position.new_zeros(b)
     initial = depth
@@ -295,10 +341,15 @@ def separate(
         rotations = yaw_matrix(yaw) @ base_rotation
         positions = base_position + torch.nn.functional.pad(xy, (0, 1))
         pairs = scene_pairs(scene_of, positions, radius, active)
-        entries = surface_entries(samples, shape, pairs, rotations, positions, distance)
-        deepest = base_position.new_zeros(b).scatter_reduce(
-            0, scene_of[entries.penetrator], entries.depth, reduce="amax"
-        )
+        entries = surface_entries(samples, shape, pairs, rotations, positions, distance,
+                                  coarse[scene_of])  # fmt: skip
+        deepest = _deepest(entries, scene_of, b)
+        finer = coarse & (deepest <= tolerance)
+        if bool(finer.any()):  # coarse samples within the tolerance: every sample, same poses
+            coarse &= ~finer
+            entries = surface_entries(samples, shape, pairs, rotations, positions, distance,
+                                      coarse[scene_of])  # fmt: skip
+            deepest = _deepest(entries, scene_of, b)
         depth = torch.where(active, deepest, depth)
         if step == 0:
             initial = depth.clone()
@@ -334,6 +385,6 @@ def surface_depth(
     check :func:`separate` stops on, without moving anything."""
     b = scene.num_scenes
     none = separate(scene, scene.sizes.new_zeros(b), distance=distance, spacing=spacing,
-                    iterations=0)  # fmt: skip
+                    iterations=0, coarse_stride=1)  # fmt: skip
     depth: Tensor = none.depth
     return depth

@@ -54,7 +54,7 @@ from numba.typed import List
 from torch import Tensor
 
 from sqpd.models.columns import _A
-from sqpd.models.configs import SURFACE_SPACING, UPRIGHT_SNAP, Distance
+from sqpd.models.configs import COARSE_STRIDE, SURFACE_SPACING, UPRIGHT_SNAP, Distance
 from sqpd.models.depth_kernel import F64, I64, Flags, _jit, planar_logs, planar_terms, point_depth
 from sqpd.models.refinement import MARGIN_SHARE, PATCH, Separation
 from sqpd.models.repulsion_kernel import _Loop, _new_loop, _Objects, _pack, _pose
@@ -102,9 +102,9 @@ class _Samples(NamedTuple):
 
 class _SurfaceSettings(NamedTuple):
     """The separation's settings: the depth measure, each scene's tolerance (B,) (metres), the
-    damping weights 1/(1 ± β), the translation and yaw caps (≤ 0 for none), the step cap and
-    the stop flag (a (1,) bool array another thread may set: the loop then ends before its next
-    step, :mod:`sqpd.models.deadline`)."""
+    damping weights 1/(1 ± β), the translation and yaw caps (≤ 0 for none), the step cap, the
+    stop flag (a (1,) bool array another thread may set: the loop then ends before its next
+    step, :mod:`sqpd.models.deadline`) and the coarse samples' stride (1: none)."""
 
     normalized: bool
     tolerance: F64
@@ -114,6 +114,7 @@ class _SurfaceSettings(NamedTuple):
     cap_yaw: float
     iterations: int
     stop: Flags
+    coarse_stride: int
 
 
 @_jit()
@@ -196,9 +197,11 @@ def _pair(
     normalized: bool,
     margin: float,
     hessian: F64,
+    stride: int,
 ) -> float:
     """The samples of i inside j: returns their deepest δ (metres) and adds their terms of the
     normal equations to ``loop.gradient`` (M, 3) and ``hessian`` (M, 3, 3), rows i and j.
+    ``stride`` > 1: i's coarse samples alone (``refinement.coarse_samples``).
 
     Upright frames have R[0:2, 2] = R[2, 0:2] = 0: those products are left out (adding ±0
     changes no sum), the rest is ``refinement._in_frame`` and ``surface_entries``' order.
@@ -232,7 +235,11 @@ def _pair(
         at = face_grid(faces, size, blocks[patch, 0])
         first_u, first_v = blocks[patch, 1], blocks[patch, 2]
         for iu in range(first_u, min(first_u + PATCH, at.nu)):
+            if iu % stride != 0 and iu != at.nu - 1:  # refinement.coarse_samples
+                continue
             for iv in range(first_v, min(first_v + PATCH, at.nv)):
+                if iv % stride != 0 and iv != at.nv - 1:
+                    continue
                 p0, p1, p2 = sample_point(grid, at, iu, iv)
                 # R_i p + t_i − t_j as (R_i p + t_i) − t_j, then R_jᵀ of it.
                 w2 = (ri[2, 2] * p2 + ti[2]) - tj[2]
@@ -294,10 +301,11 @@ def _evaluate_scene(
     normalized: bool,
     margin: float,
     hessian: F64,
+    stride: int,
 ) -> float:
     """Scene b at the poses ``loop.frame``, ``loop.origin``: returns its deepest δ (metres) and
     writes its objects' Σ r J into ``loop.gradient`` (M, 3) and Σ J Jᵀ (upper triangle) into
-    ``hessian`` (M, 3, 3)."""
+    ``hessian`` (M, 3, 3); on the coarse samples alone where ``stride`` > 1."""
     slots = objects.object_of[b]
     for m in slots:
         if m >= 0:
@@ -317,7 +325,7 @@ def _evaluate_scene(
             dz = loop.origin[i, 2] - loop.origin[j, 2]
             if not math.sqrt(dx * dx + dy * dy + dz * dz) < objects.radius[i] + objects.radius[j]:
                 continue
-            pair = _pair(i, j, objects, samples, loop, normalized, margin, hessian)
+            pair = _pair(i, j, objects, samples, loop, normalized, margin, hessian, stride)
             deepest = max(deepest, pair)
     return deepest
 
@@ -375,17 +383,22 @@ def _separate_scene(
     loop: _Loop,
     hessian: F64,
 ) -> None:
-    """Scene b's loop (``refinement.separate``'s, for one scene); ``loop.converged``: separated."""
+    """Scene b's loop (``refinement.separate``'s, for one scene, coarse to fine);
+    ``loop.converged``: separated."""
     slots = objects.object_of[b]
     tolerance = settings.tolerance[b]
     margin = MARGIN_SHARE * tolerance
+    stride, normalized = settings.coarse_stride, settings.normalized
     for step in range(settings.iterations + 1):
         if settings.stop[0]:
             return
         for m in slots:
             if m >= 0:
                 _pose(m, objects, loop.xy, loop.yaw, loop.frame, loop.origin)
-        deepest = _evaluate_scene(b, objects, samples, loop, settings.normalized, margin, hessian)
+        deepest = _evaluate_scene(b, objects, samples, loop, normalized, margin, hessian, stride)
+        if stride > 1 and not deepest > tolerance:  # every sample from here, these poses first
+            stride = 1
+            deepest = _evaluate_scene(b, objects, samples, loop, normalized, margin, hessian, 1)
         loop.depth[b] = deepest
         if step == 0:
             loop.initial_depth[b] = deepest
@@ -498,6 +511,7 @@ def surface_settings(
     max_translation_step: float | None,
     max_rotation_step: float | None,
     stop: Flags | None = None,
+    coarse_stride: int = COARSE_STRIDE,
 ) -> _SurfaceSettings:
     """The separation's settings (arguments as for :func:`separate_upright`)."""
     return _SurfaceSettings(
@@ -509,6 +523,7 @@ def surface_settings(
         cap_yaw=float(max_rotation_step or -1.0),
         iterations=int(iterations),
         stop=np.zeros(1, dtype=np.bool_) if stop is None else stop,
+        coarse_stride=int(coarse_stride),
     )
 
 
@@ -524,6 +539,7 @@ def separate_upright(
     max_rotation_step: float | None = 0.2,
     stop: Flags | None = None,
     upright_snap: float = UPRIGHT_SNAP,
+    coarse_stride: int = COARSE_STRIDE,
 ) -> Separation | None:
     """:func:`~sqpd.models.refinement.separate`, compiled, for scenes whose objects are upright.
 
@@ -532,8 +548,8 @@ def separate_upright(
             any float dtype: the loop runs in float64, its results are returned in the scene's
             dtype.
         tolerance: (B,) deepest penetration accepted per scene, metres.
-        distance, spacing, iterations, balance, max_translation_step, max_rotation_step: as
-            for :func:`~sqpd.models.refinement.separate`.
+        distance, spacing, iterations, balance, max_translation_step, max_rotation_step,
+            coarse_stride: as for :func:`~sqpd.models.refinement.separate`.
         stop: a (1,) bool stop flag (:func:`sqpd.models.deadline.flag_of`): once another
             thread sets it the loop ends before its next step and the result is partial (the
             caller checks the flag and drops it). None: never stops early.
@@ -564,6 +580,7 @@ def separate_upright(
         max_translation_step=max_translation_step,
         max_rotation_step=max_rotation_step,
         stop=stop,
+        coarse_stride=coarse_stride,
     )
     samples = _LIBRARY.samples(objects.sizes, objects.exponents, float(spacing))
     m = packed.scene.shape[0]

@@ -23,6 +23,7 @@ step, with second derivatives of V), so β can be learned against the pose loss 
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -138,6 +139,17 @@ def _config_balance(balance: float, dtype: torch.dtype) -> Tensor:
     return torch.tensor(balance, dtype=dtype).clamp(-0.999, 0.999)
 
 
+def surface_options(cfg: RepulsionConfig, beta: float) -> dict[str, Any]:
+    """The keyword arguments that the surface stage (``refinement.separate`` and its compiled
+    ``separate_upright``) gets from ``cfg`` and β."""
+    return {
+        "distance": cfg.distance, "spacing": cfg.surface_spacing,
+        "iterations": cfg.refine_iterations, "balance": beta,
+        "max_translation_step": cfg.max_translation_step,
+        "max_rotation_step": cfg.max_rotation_step, "coarse_stride": cfg.coarse_stride,
+    }  # fmt: skip
+
+
 def _refine(
     scene: SceneBatch,
     coarse: RepulsionResult,
@@ -148,18 +160,13 @@ def _refine(
 ) -> RepulsionResult:
     """The voxel loop's result, then separated on the surfaces to ``tolerance`` (B,)."""
     moved = scene.with_poses(coarse.positions, coarse.quaternions)
-    options = {
-        "distance": cfg.distance, "spacing": cfg.surface_spacing,
-        "iterations": cfg.refine_iterations, "balance": beta,
-        "max_translation_step": cfg.max_translation_step,
-        "max_rotation_step": cfg.max_rotation_step,
-    }  # fmt: skip
+    options = surface_options(cfg, beta)
     # Compiled where every object is upright (the tabletop case), else torch's (same result).
     stop = flag_of(deadline)
     snap = cfg.upright_snap
-    separation = separate_upright(moved, tolerance, stop=stop, upright_snap=snap, **options)  # type: ignore[arg-type]
+    separation = separate_upright(moved, tolerance, stop=stop, upright_snap=snap, **options)
     if separation is None:
-        separation = separate(moved, tolerance, **options)  # type: ignore[arg-type]
+        separation = separate(moved, tolerance, **options)
     s, k, _ = scene.packed_index()
     displacement = coarse.displacement.clone()
     displacement[s, k] += torch.cat((separation.xy, separation.yaw[:, None]), -1)

@@ -127,6 +127,7 @@ def repulse_upright_surface(
         max_translation_step=config.max_translation_step,
         max_rotation_step=config.max_rotation_step,
         stop=coarse.stop,
+        coarse_stride=config.coarse_stride,
     )
     objects = packed.objects
     samples = surface._LIBRARY.samples(objects.sizes, objects.exponents, config.surface_spacing)

@@ -9,7 +9,7 @@ import torch
 from sqpd.models.geometry import log_implicit_function
 from sqpd.models.penetration import measure_penetration
 from sqpd.models.poses import yaw_quaternion_product
-from sqpd.models.refinement import separate, surface_depth, surface_samples
+from sqpd.models.refinement import _face_patches, separate, surface_depth, surface_samples
 from sqpd.models.scene import SceneBatch
 from sqpd.models.scene_builder import SceneSpec, random_scenes
 
@@ -44,14 +44,35 @@ def test_samples_lie_on_the_surface_and_reach_its_extremes() -> None:
     assert torch.equal(samples.patch_start[1:], torch.cumsum(samples.patch_count, 0)[:-1])
 
 
+def test_the_coarse_samples_hold_every_corner() -> None:
+    sizes = torch.tensor([[0.03, 0.02, 0.05]], dtype=F64)
+    exponents = torch.tensor([[0.2, 0.2]], dtype=F64)
+    assert bool(surface_samples(sizes, exponents, 0.002, coarse_stride=1).coarse.all())
+    samples = surface_samples(sizes, exponents, 0.002, coarse_stride=2)
+    share = float(samples.coarse.double().mean())
+    assert 0.25 <= share < 0.3, share  # a quarter, and the last rows and columns
+    # On the box's grid (before the projection onto the surface) every corner (three
+    # coordinates at their extremes) is coarse; the samples are those points, projected.
+    grid, _, coarse = _face_patches(sizes[0], 0.002, 2)
+    assert torch.equal(coarse, samples.coarse)
+    corner = (grid.abs() >= sizes[0] - 1e-12).all(-1)
+    assert int(corner.sum()) == 8 * 3  # each corner on its three faces
+    assert bool(coarse[corner].all())
+    with pytest.raises(ValueError, match="coarse_stride"):
+        surface_samples(sizes, exponents, 0.002, coarse_stride=0)
+
+
+@pytest.mark.parametrize("coarse_stride", [1, 2])
 @pytest.mark.parametrize("objects", [2, 4])
-def test_separate_leaves_no_overlap_deeper_than_the_tolerance(objects: int) -> None:
+def test_separate_leaves_no_overlap_deeper_than_the_tolerance(
+    objects: int, coarse_stride: int
+) -> None:
     scene = random_scenes(6, SceneSpec(min_objects=objects, max_objects=objects,
                                         penetration=(0.002, 0.012)), 3, dtype=F64)  # fmt: skip
     before = measure_penetration(scene, 0.001).scene_max_depth()
     assert bool((before > 0.002).all()), "every scene starts penetrating"
     tolerance = torch.full((6,), 0.001, dtype=F64)
-    result = separate(scene, tolerance, iterations=40)
+    result = separate(scene, tolerance, iterations=40, coarse_stride=coarse_stride)
     assert bool(result.separated.all()), result.depth
     after = _moved(scene, result.xy, result.yaw)
     # Checked independently of the samples: 1 mm voxels, and samples twice as dense.

@@ -80,8 +80,22 @@ def test_separation_matches_the_torch_path(
         {"balance": 0.4},
         {"balance": -0.3, "distance": "radial"},
         {"spacing": 0.003},
+        {"coarse_stride": 1},
+        {"coarse_stride": 3},
+        {"coarse_stride": 3, "iterations": 1},
     ],
-    ids=["no-step", "one-step", "no-caps", "tight-caps", "balance", "balance-radial", "spacing"],
+    ids=[
+        "no-step",
+        "one-step",
+        "no-caps",
+        "tight-caps",
+        "balance",
+        "balance-radial",
+        "spacing",
+        "every-sample",
+        "stride-3",
+        "stride-3-one-step",
+    ],
 )
 def test_every_setting_is_honoured(settings: dict[str, object]) -> None:
     scene = scenes(6, 4, seed=20)

@@ -211,6 +211,8 @@ def test_bad_config_raises_naming_the_setting() -> None:
         ("max_iterations", -1),
         ("max_translation_step", 0.0),
         ("distance", "euclid"),
+        ("coarse_stride", 0),
+        ("coarse_stride", 2.0),
     ]:
         with pytest.raises(ValueError, match=name):
             RepulsionConfig(**{name: value})  # type: ignore[arg-type]

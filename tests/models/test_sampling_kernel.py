@@ -27,7 +27,7 @@ def test_the_compiled_samples_are_the_torch_samples(spacing: float) -> None:
     shapes.append(((0.03, 0.02, 0.05), (0.2, 0.2)))  # a box: edges and corners sampled
     shapes.append(((0.002, 0.05, 0.0005), (1.0, 0.2)))  # thinner than one spacing
     for size, exponents in shapes:
-        points, counts, centre, radius = _object_samples(size, exponents, spacing)
+        points, counts, centre, radius, _ = _object_samples(size, exponents, spacing, 1)
         ours, bounds, patches = object_samples(np.array(size), np.array(exponents), spacing)
         assert ours.shape == tuple(points.shape)
         assert np.array_equal(np.diff(bounds), counts.numpy())
