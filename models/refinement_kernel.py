@@ -44,8 +44,8 @@ from __future__ import annotations
 
 import math
 import threading
-from collections.abc import Sequence
-from typing import Any, NamedTuple
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple, TypeVar
 
 import numba
 import numpy as np
@@ -79,6 +79,13 @@ _ELLIPSE = 1 + 1e-9
 #: in j's frame (~1e-17 m), far below the sample spacing.
 _PATCH_SLACK = 1e-9
 
+#: Only objects whose world bounding box comes within this many metres of another object's at
+#: the input poses are sampled before a call (:func:`_sampled_objects`): on the test split's
+#: predicted scenes 44 % of the objects (5–6 objects: 70 %), where every object was sampled.
+#: Should an object without samples come so close that its box meets another's, the scene
+#: stops and the call runs again with every object sampled (:func:`with_samples`).
+SAMPLE_REACH = 0.01
+
 
 class _Samples(NamedTuple):
     """The surface samples of the M packed objects, by shape (see :class:`_Library`), in the
@@ -90,7 +97,10 @@ class _Samples(NamedTuple):
             table. blocks: per shape, (Q_k, 3) each patch's face, first row and first column.
         patches: per shape, (Q_k, 10) each patch's centre (object frame) and radius, then its
             bounding box's centre and half-sizes (metres).
-        shape_of: (M,) each object's shape.
+        shape_of: (M,) each object's shape, −1 for an object without samples (its box is far
+            from every other object's, :data:`SAMPLE_REACH`).
+        missing: (B,) bool, written by the kernel: the scene stopped where it needed the
+            samples of an object without them.
     """
 
     grids: Sequence[F64]
@@ -98,6 +108,7 @@ class _Samples(NamedTuple):
     blocks: Sequence[I64]
     patches: Sequence[F64]
     shape_of: I64
+    missing: Flags
 
 
 class _SurfaceSettings(NamedTuple):
@@ -115,6 +126,56 @@ class _SurfaceSettings(NamedTuple):
     iterations: int
     stop: Flags
     coarse_stride: int
+
+
+@_jit()
+def _box_gap(fi: F64, ti: F64, ai: F64, fj: F64, tj: F64, aj: F64) -> float:
+    """The largest gap between the boxes |x_k| ≤ a_k of two upright objects (frames f (3, 3),
+    centres t (3,), half-lengths a (3,)) along a separating axis of theirs: world z and the
+    four planar axes of their footprints, metres (≤ 0: the boxes meet, or come within
+    rounding). Every sample of an object, and every point inside it, lies in its box."""
+    gap = abs(ti[2] - tj[2]) - abs(fi[2, 2]) * ai[2] - abs(fj[2, 2]) * aj[2]
+    dx, dy = ti[0] - tj[0], ti[1] - tj[1]
+    for f in (fi, fj):
+        for c in range(2):
+            nx, ny = f[0, c], f[1, c]  # a footprint axis (unit)
+            reach_i = ai[0] * abs(nx * fi[0, 0] + ny * fi[1, 0]) + ai[1] * abs(
+                nx * fi[0, 1] + ny * fi[1, 1]
+            )
+            reach_j = aj[0] * abs(nx * fj[0, 0] + ny * fj[1, 0]) + aj[1] * abs(
+                nx * fj[0, 1] + ny * fj[1, 1]
+            )
+            gap = max(gap, abs(nx * dx + ny * dy) - reach_i - reach_j)
+    return gap
+
+
+@_jit()
+def _sampled_objects(objects: _Objects, reach: float) -> Flags:
+    """(M,) bool: the objects whose box comes within ``reach`` metres of another object's of
+    their scene at the input poses (``frame0``, ``origin0``)."""
+    wanted = np.zeros(objects.sizes.shape[0], dtype=np.bool_)
+    for b in range(objects.object_of.shape[0]):
+        slots = objects.object_of[b]
+        for si in range(slots.shape[0]):
+            i = slots[si]
+            for sj in range(si + 1, slots.shape[0]):
+                j = slots[sj]
+                if i < 0 or j < 0:
+                    continue
+                gap = _box_gap(objects.frame0[i], objects.origin0[i], objects.sizes[i],
+                               objects.frame0[j], objects.origin0[j], objects.sizes[j])  # fmt: skip
+                if gap < reach:
+                    wanted[i] = wanted[j] = True
+    return wanted
+
+
+@_jit()
+def _boxes_meet(i: int, j: int, objects: _Objects, loop: _Loop) -> bool:
+    """Whether the boxes of i and j meet at the current poses: where they do not, no sample of
+    i lies inside j (so i's samples are not needed for the pair)."""
+    gap = _box_gap(loop.frame[i], loop.origin[i], objects.sizes[i],
+                   loop.frame[j], loop.origin[j], objects.sizes[j])  # fmt: skip
+    return gap <= _PATCH_SLACK
 
 
 @_jit()
@@ -325,6 +386,11 @@ def _evaluate_scene(
             dz = loop.origin[i, 2] - loop.origin[j, 2]
             if not math.sqrt(dx * dx + dy * dy + dz * dz) < objects.radius[i] + objects.radius[j]:
                 continue
+            if not _boxes_meet(i, j, objects, loop):
+                continue  # no sample of i lies inside j
+            if samples.shape_of[i] < 0:  # i was not sampled: far from the others at the start
+                samples.missing[b] = True
+                return deepest
             pair = _pair(i, j, objects, samples, loop, normalized, margin, hessian, stride)
             deepest = max(deepest, pair)
     return deepest
@@ -399,6 +465,8 @@ def _separate_scene(
         if stride > 1 and not deepest > tolerance:  # every sample from here, these poses first
             stride = 1
             deepest = _evaluate_scene(b, objects, samples, loop, normalized, margin, hessian, 1)
+        if samples.missing[b]:
+            return  # the caller samples every object and runs the call again
         loop.depth[b] = deepest
         if step == 0:
             loop.initial_depth[b] = deepest
@@ -472,20 +540,23 @@ class _Library:
             List.empty_list(numba.types.float64[:, ::1]),
         )
 
-    def samples(self, sizes: F64, exponents: F64, spacing: float) -> _Samples:
-        """The samples of M objects of (M, 3) sizes and (M, 2) exponents, ``spacing`` apart."""
+    def samples(
+        self, sizes: F64, exponents: F64, spacing: float, scenes: int, wanted: Flags | None = None
+    ) -> _Samples:
+        """The samples of M objects of (M, 3) sizes and (M, 2) exponents, ``spacing`` apart,
+        of the objects ``wanted`` ((M,) bool; None: all) in ``scenes`` scenes."""
         keys = [(*a, *e, spacing) for a, e in zip(sizes.tolist(), exponents.tolist(), strict=True)]
+        chosen = range(len(keys)) if wanted is None else np.flatnonzero(wanted).tolist()
         with self._lock:
-            new = sum(key not in self.index for key in set(keys))
+            new = sum(key not in self.index for key in {keys[m] for m in chosen})
             if self._lists is None or len(self.index) + new > self.LIMIT:
                 self._reset()
-            shape_of = np.array(
-                [self._shape(key, sizes[m], exponents[m]) for m, key in enumerate(keys)],
-                dtype=np.int64,
-            )
+            shape_of = np.full(len(keys), -1, dtype=np.int64)
+            for m in chosen:
+                shape_of[m] = self._shape(keys[m], sizes[m], exponents[m])
             # The lists of this moment: a later reset makes new ones, these stay as they are.
             assert self._lists is not None
-            return _Samples(*self._lists, shape_of)
+            return _Samples(*self._lists, shape_of, np.zeros(scenes, dtype=np.bool_))
 
     def _shape(self, key: tuple[float, ...], size: F64, exponents: F64) -> int:
         """The index of the shape ``key`` = (a1, a2, a3, e1, e2, spacing) of (3,) ``size`` and
@@ -500,6 +571,21 @@ class _Library:
 
 
 _LIBRARY = _Library()
+
+_T = TypeVar("_T")
+
+
+def with_samples(objects: _Objects, spacing: float, run: Callable[[_Samples], _T]) -> _T:
+    """``run(samples)`` on the samples of the objects whose boxes come within
+    :data:`SAMPLE_REACH` of another's at the input poses, and, if a scene stopped for want of
+    another object's samples, again on every object's samples (``run`` makes its own state)."""
+    scenes = objects.object_of.shape[0]
+    wanted = _sampled_objects(objects, SAMPLE_REACH)
+    samples = _LIBRARY.samples(objects.sizes, objects.exponents, spacing, scenes, wanted)
+    result = run(samples)
+    if samples.missing.any():
+        result = run(_LIBRARY.samples(objects.sizes, objects.exponents, spacing, scenes))
+    return result
 
 
 def surface_settings(
@@ -582,13 +668,17 @@ def separate_upright(
         stop=stop,
         coarse_stride=coarse_stride,
     )
-    samples = _LIBRARY.samples(objects.sizes, objects.exponents, float(spacing))
     m = packed.scene.shape[0]
-    loop, hessian = _new_loop(m, b), np.empty((m, 3, 3))
-    if b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1:
-        _separate_parallel(objects, samples, settings, loop, hessian)
-    else:
-        _separate_serial(objects, samples, settings, loop, hessian)
+    parallel = b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1
+
+    def run(samples: _Samples) -> _Loop:
+        loop, hessian = _new_loop(m, b), np.empty((m, 3, 3))
+        (_separate_parallel if parallel else _separate_serial)(
+            objects, samples, settings, loop, hessian
+        )
+        return loop
+
+    loop = with_samples(objects, float(spacing), run)
 
     def out(values: F64) -> Tensor:
         return torch.from_numpy(values).to(scene.dtype)

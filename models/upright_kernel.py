@@ -130,18 +130,21 @@ def repulse_upright_surface(
         coarse_stride=config.coarse_stride,
     )
     objects = packed.objects
-    samples = surface._LIBRARY.samples(objects.sizes, objects.exponents, config.surface_spacing)
     m = packed.scene.shape[0]
-    voxel_loop = voxel._new_loop(m, b)
-    surface_loop = voxel_loop._replace(
-        iterations=np.zeros(b, dtype=np.int64),
-        converged=np.zeros(b, dtype=np.bool_),
-        depth=np.zeros(b),
-        initial_depth=np.zeros(b),
-    )
-    hessian = np.empty((m, 3, 3))
-    run = _parallel if b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1 else _serial
-    run(objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
+    compiled = _parallel if b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1 else _serial
+
+    def run(samples: surface._Samples) -> tuple[_Loop, _Loop]:
+        voxel_loop = voxel._new_loop(m, b)
+        surface_loop = voxel_loop._replace(
+            iterations=np.zeros(b, dtype=np.int64),
+            converged=np.zeros(b, dtype=np.bool_),
+            depth=np.zeros(b),
+            initial_depth=np.zeros(b),
+        )
+        compiled(objects, samples, coarse, fine, voxel_loop, surface_loop, np.empty((m, 3, 3)))
+        return voxel_loop, surface_loop
+
+    voxel_loop, surface_loop = surface.with_samples(objects, config.surface_spacing, run)
     return voxel.result_of(
         scene,
         packed,

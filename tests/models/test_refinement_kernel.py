@@ -182,6 +182,37 @@ def test_a_full_sample_library_starts_afresh(monkeypatch: pytest.MonkeyPatch) ->
             assert torch.equal(getattr(ours, name), getattr(expected, name)), name
 
 
+def test_objects_far_from_the_others_are_not_sampled(monkeypatch: pytest.MonkeyPatch) -> None:
+    scene = scenes(3, 4, seed=30)
+    positions = scene.positions.clone()
+    positions[:, 0, 0] += 1.0  # the first object of every scene a metre away from the rest
+    scene = scene.with_poses(positions, scene.quaternions)
+    tolerance = tolerances(3, seed=30)
+    library = refinement_kernel._Library()
+    monkeypatch.setattr(refinement_kernel, "_LIBRARY", library)
+    ours = kernel(scene, tolerance)
+    sizes, exponents = scene.sizes[:, 0].tolist(), scene.exponents[:, 0].tolist()
+    far = {(*a, *e, 0.002) for a, e in zip(sizes, exponents, strict=True)}
+    assert 0 < len(library.index) <= 3 * 3
+    assert not far & set(library.index)  # the far objects' shapes were never sampled
+    assert_same_separation(ours, torch_separate(scene, tolerance))
+    assert bool((ours.iterations > 0).all())
+
+
+def test_a_scene_that_needs_an_unsampled_object_runs_again_with_every_object_sampled(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    scene = scenes(4, 4, seed=31)
+    tolerance = tolerances(4, seed=31)
+    expected = torch_separate(scene, tolerance)
+    library = refinement_kernel._Library()
+    monkeypatch.setattr(refinement_kernel, "_LIBRARY", library)
+    monkeypatch.setattr(refinement_kernel, "SAMPLE_REACH", -1.0)  # none sampled before the call
+    ours = kernel(scene, tolerance)
+    assert len(library.index) == 4 * 4  # sampled in the second run, all of them
+    assert_same_separation(ours, expected)
+
+
 def test_float32_scenes_run_the_float64_loop_and_keep_their_dtype() -> None:
     scene = scenes(4, 4, seed=29).to(torch.float32)
     tolerance = torch.full((4,), 0.001, dtype=torch.float32)
