@@ -134,19 +134,22 @@ def _box_gap(fi: F64, ti: F64, ai: F64, fj: F64, tj: F64, aj: F64) -> float:
     centres t (3,), half-lengths a (3,)) along a separating axis of theirs: world z and the
     four planar axes of their footprints, metres (≤ 0: the boxes meet, or come within
     rounding). Every sample of an object, and every point inside it, lies in its box."""
-    gap = abs(ti[2] - tj[2]) - abs(fi[2, 2]) * ai[2] - abs(fj[2, 2]) * aj[2]
+    gap: float = abs(ti[2] - tj[2]) - abs(fi[2, 2]) * ai[2] - abs(fj[2, 2]) * aj[2]
     dx, dy = ti[0] - tj[0], ti[1] - tj[1]
     for f in (fi, fj):
         for c in range(2):
             nx, ny = f[0, c], f[1, c]  # a footprint axis (unit)
-            reach_i = ai[0] * abs(nx * fi[0, 0] + ny * fi[1, 0]) + ai[1] * abs(
-                nx * fi[0, 1] + ny * fi[1, 1]
-            )
-            reach_j = aj[0] * abs(nx * fj[0, 0] + ny * fj[1, 0]) + aj[1] * abs(
-                nx * fj[0, 1] + ny * fj[1, 1]
-            )
+            reach_i = _reach(nx, ny, fi, ai)
+            reach_j = _reach(nx, ny, fj, aj)
             gap = max(gap, abs(nx * dx + ny * dy) - reach_i - reach_j)
     return gap
+
+
+@_jit()
+def _reach(nx: float, ny: float, f: F64, a: F64) -> float:
+    """The half-width of an upright box (frame f (3, 3), half-lengths a (3,)) along the planar
+    unit axis (nx, ny), metres."""
+    return float(a[0] * abs(nx * f[0, 0] + ny * f[1, 0]) + a[1] * abs(nx * f[0, 1] + ny * f[1, 1]))
 
 
 @_jit()
