@@ -45,6 +45,7 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any, NamedTuple, TypeVar
 
 import numba
@@ -515,6 +516,65 @@ def _append_shape(
     patches.append(rows)
 
 
+@_jit()
+def _append_shapes(
+    grids: Any, faces: Any, blocks: Any, patches: Any, sizes: F64, exponents: F64, spacing: float
+) -> None:
+    """:func:`_append_shape` of K shapes of (K, 3) sizes and (K, 2) exponents, in order."""
+    for k in range(sizes.shape[0]):
+        _append_shape(grids, faces, blocks, patches, sizes[k], exponents[k], spacing)
+
+
+@_jit()
+def _extend(lists: Any, more: Any) -> None:
+    """Append the arrays of the four lists ``more`` to those of ``lists`` (in nopython code,
+    where an append costs next to nothing)."""
+    for k in range(len(more[0])):
+        lists[0].append(more[0][k])
+        lists[1].append(more[1][k])
+        lists[2].append(more[2][k])
+        lists[3].append(more[3][k])
+
+
+#: From this many new shapes in one call on, they are sampled by several threads (the sampling
+#: is compiled without the GIL; a shape costs ~0.1 ms, a thread hand-off ~0.05 ms).
+PARALLEL_MIN_SHAPES = 8
+
+_SAMPLERS: ThreadPoolExecutor | None = None
+
+
+def _empty_lists() -> tuple[Any, Any, Any, Any]:
+    return (
+        List.empty_list(numba.types.float64[::1]),
+        List.empty_list(numba.types.int64[:, ::1]),
+        List.empty_list(numba.types.int64[:, ::1]),
+        List.empty_list(numba.types.float64[:, ::1]),
+    )
+
+
+def _sample_shapes(
+    lists: tuple[Any, Any, Any, Any], sizes: F64, exponents: F64, spacing: float
+) -> None:
+    """Append the samples of K shapes ((K, 3) sizes, (K, 2) exponents) to ``lists``, in order:
+    in numba's thread count of contiguous chunks at once from :data:`PARALLEL_MIN_SHAPES` on."""
+    global _SAMPLERS
+    threads = numba.get_num_threads()
+    if sizes.shape[0] < PARALLEL_MIN_SHAPES or threads < 2:
+        _append_shapes(*lists, sizes, exponents, spacing)
+        return
+    if _SAMPLERS is None:
+        _SAMPLERS = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="sqpd-sampling")
+    chunks = np.array_split(np.arange(sizes.shape[0]), threads)
+    parts = [_empty_lists() for _ in chunks]
+    done = [
+        _SAMPLERS.submit(_append_shapes, *part, sizes[chunk], exponents[chunk], spacing)
+        for part, chunk in zip(parts, chunks, strict=True)
+    ]
+    for part, future in zip(parts, done, strict=True):
+        future.result()
+        _extend(lists, part)
+
+
 class _Library:
     """The samples of the shapes seen so far, kept for the kernel as numba lists of arrays.
 
@@ -536,12 +596,7 @@ class _Library:
 
     def _reset(self) -> None:
         self.index = {}
-        self._lists = (
-            List.empty_list(numba.types.float64[::1]),
-            List.empty_list(numba.types.int64[:, ::1]),
-            List.empty_list(numba.types.int64[:, ::1]),
-            List.empty_list(numba.types.float64[:, ::1]),
-        )
+        self._lists = _empty_lists()
 
     def samples(
         self, sizes: F64, exponents: F64, spacing: float, scenes: int, wanted: Flags | None = None
@@ -551,26 +606,22 @@ class _Library:
         keys = [(*a, *e, spacing) for a, e in zip(sizes.tolist(), exponents.tolist(), strict=True)]
         chosen = range(len(keys)) if wanted is None else np.flatnonzero(wanted).tolist()
         with self._lock:
-            new = sum(key not in self.index for key in {keys[m] for m in chosen})
-            if self._lists is None or len(self.index) + new > self.LIMIT:
+            # The first object of each new shape (a key is (a1, a2, a3, e1, e2, spacing)).
+            first = {keys[m]: m for m in reversed(chosen) if keys[m] not in self.index}
+            if self._lists is None or len(self.index) + len(first) > self.LIMIT:
                 self._reset()
+                first = {keys[m]: m for m in reversed(chosen)}
+            assert self._lists is not None
+            if first:
+                new = np.array(sorted(first.values()), dtype=np.int64)
+                _sample_shapes(self._lists, sizes[new], exponents[new], spacing)
+                for m in new.tolist():
+                    self.index[keys[m]] = len(self.index)
             shape_of = np.full(len(keys), -1, dtype=np.int64)
             for m in chosen:
-                shape_of[m] = self._shape(keys[m], sizes[m], exponents[m])
+                shape_of[m] = self.index[keys[m]]
             # The lists of this moment: a later reset makes new ones, these stay as they are.
-            assert self._lists is not None
             return _Samples(*self._lists, shape_of, np.zeros(scenes, dtype=np.bool_))
-
-    def _shape(self, key: tuple[float, ...], size: F64, exponents: F64) -> int:
-        """The index of the shape ``key`` = (a1, a2, a3, e1, e2, spacing) of (3,) ``size`` and
-        (2,) ``exponents``, added if new."""
-        found = self.index.get(key)
-        if found is not None:
-            return found
-        assert self._lists is not None
-        _append_shape(*self._lists, size, exponents, key[5])
-        self.index[key] = len(self.index)
-        return self.index[key]
 
 
 _LIBRARY = _Library()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numba
+import numpy as np
 import pytest
 import torch
 
@@ -211,6 +212,29 @@ def test_a_scene_that_needs_an_unsampled_object_runs_again_with_every_object_sam
     ours = kernel(scene, tolerance)
     assert len(library.index) == 4 * 4  # sampled in the second run, all of them
     assert_same_separation(ours, expected)
+
+
+def test_shapes_sampled_by_several_threads_are_those_sampled_by_one(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    if numba.get_num_threads() < 2:
+        pytest.skip("needs two numba threads")
+    scene = scenes(6, 4, seed=32)
+    sizes = scene.sizes.reshape(-1, 3).numpy()
+    exponents = scene.exponents.reshape(-1, 2).numpy()
+    libraries = []
+    for least in (10**9, 2):  # one thread, then two from 2 new shapes on
+        monkeypatch.setattr(refinement_kernel, "PARALLEL_MIN_SHAPES", least)
+        library = refinement_kernel._Library()
+        samples = library.samples(sizes, exponents, 0.002, 6)
+        libraries.append((library.index, samples))
+    (index_one, one), (index_two, two) = libraries
+    assert index_one == index_two
+    assert len(index_one) == 24
+    assert np.array_equal(one.shape_of, two.shape_of)
+    for k in range(4):
+        assert len(one[k]) == len(two[k]) == 24
+        assert all(np.array_equal(a, b) for a, b in zip(one[k], two[k], strict=True))
 
 
 def test_float32_scenes_run_the_float64_loop_and_keep_their_dtype() -> None:
