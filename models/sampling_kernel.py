@@ -3,17 +3,17 @@ compiled scalar code (numba), for the compiled surface stage.
 
 The torch sampling (``refinement._object_samples``, the reference) takes ~2–3 ms per new shape
 in small tensor operations; the service sees new predicted sizes on every request, so the
-compiled surface stage samples its shapes here instead (~0.1–0.15 ms per shape at 2 mm, most
-of it the ray scales of step 2; kept in the compact form of :func:`shape_grid`). The samples are the
-reference's, in its order, up to float rounding (tests, float64):
+compiled surface stage samples its shapes here instead (~0.09 ms per shape of 4-object test
+scenes at 2 mm: half the ray scales of step 2, half the patches of step 3; kept in the compact
+form of :func:`shape_grid`). The samples are the reference's, in its order, up to float
+rounding (tests, float64):
 
 1. a grid on every face of the box ``|x_k| ≤ a_k``: per axis ``2 ⌈a_k / spacing⌉ + 1`` values
    spread evenly over [−a_k, a_k] (borders and centre line included), faces in the order
    (axis k = 0, 1, 2) × (side −, +), each face cut into patches of PATCH × PATCH neighbours
    taken row by row, a patch's points row by row;
 2. each grid point x projected along the ray from the centre onto the surface,
-   ``x f(x)^(−e1/2)`` (``f`` of eq. 2.1.2, evaluated in logarithms as
-   :func:`~sqpd.models.geometry.log_implicit_function` does);
+   ``x f(x)^(−e1/2)`` (``f`` of eq. 2.1.2, from per-axis powers: :func:`shape_grid`);
 3. per patch: its centre (the mean of its samples), its radius (the distance from the centre to
    its farthest sample) and the box around its samples (centre and half-sizes).
 
@@ -27,7 +27,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sqpd.models.depth_kernel import F64, I64, _jit, _logaddexp
+from sqpd.models.depth_kernel import F64, I64, _jit
 from sqpd.models.geometry import _COORD_EPS
 from sqpd.models.refinement import PATCH
 
@@ -53,24 +53,18 @@ def _log_ratios(values: F64, half: float) -> F64:
 
 
 @_jit()
-def _xy_term(log_x: float, log_y: float, exponents: F64) -> float:
-    """(e2/e1) log(|x/a1|^(2/e2) + |y/a2|^(2/e2)) from log_x = log(|x|/a1), log_y
-    (``log_implicit_function``'s arithmetic)."""
-    e1, e2 = float(exponents[0]), float(exponents[1])
-    sx, sy = (2.0 / e2) * log_x, (2.0 / e2) * log_y
-    top = max(sx, sy)  # logsumexp as torch computes it
-    log_xy = math.log(math.exp(sx - top) + math.exp(sy - top)) + top
-    return (e2 / e1) * log_xy
+def _powers(log_ratios: F64, power: float) -> F64:
+    """exp(power · r) of every log ratio r = log(|v| / a) along an axis: |v / a|^power."""
+    out = np.empty(log_ratios.shape[0])
+    for v in range(log_ratios.shape[0]):
+        out[v] = math.exp(power * log_ratios[v])
+    return out
 
 
 @_jit()
-def _ray_scale(term_xy: float, log_z: float, exponents: F64) -> float:
-    """f(x)^(−e1/2) at a point with the (x, y) term ``term_xy`` (:func:`_xy_term`) and
-    log_z = log(|z|/a3) (``log_implicit_function``'s arithmetic): the point times it lies on
-    the surface."""
-    e1 = exponents[0]
-    log_f = _logaddexp(term_xy, (2.0 / e1) * log_z)
-    return math.exp(-0.5 * e1 * log_f)
+def _power(value: float, power: float) -> float:
+    """value^power for value > 0 (exp and log, as the rest of the module computes)."""
+    return math.exp(power * math.log(value))
 
 
 @_jit()
@@ -111,21 +105,29 @@ def shape_grid(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, I64
     grid[: counts[0]] = axes[0]
     grid[counts[0] : counts[0] + counts[1]] = axes[1]
     grid[counts[0] + counts[1] : counts[0] + counts[1] + counts[2]] = axes[2]
-    logs = [_log_ratios(axes[0], size[0]), _log_ratios(axes[1], size[1]),
-            _log_ratios(axes[2], size[2])]  # fmt: skip
-    log_ratio = np.empty(3)
+    # f = (|x/a1|^(2/e2) + |y/a2|^(2/e2))^(e2/e1) + |z/a3|^(2/e1) from per-axis powers, then
+    # the ray scale f^(−e1/2). On a face of axis k its own term is 1 (|±a_k / a_k| = 1), so
+    # f ≥ 1: a term that underflows changes nothing, none overflows. (Eq. 2.1.2 in powers where
+    # ``log_implicit_function`` works in logarithms: the same values up to rounding, with 2–4
+    # exp/log calls per grid point instead of 3–6.)
+    e1, e2 = float(exponents[0]), float(exponents[1])
+    powers = [_powers(_log_ratios(axes[0], size[0]), 2.0 / e2),
+              _powers(_log_ratios(axes[1], size[1]), 2.0 / e2),
+              _powers(_log_ratios(axes[2], size[2]), 2.0 / e1)]  # fmt: skip
     for k in range(3):
         u_axis, v_axis = (1 if k == 0 else 0), (1 if k == 2 else 2)
-        log_ratio[k] = math.log(max(size[k], _COORD_EPS)) - math.log(size[k])  # of |±a_k|
+        ratio = math.log(max(size[k], _COORD_EPS)) - math.log(size[k])  # of |±a_k|: 0
+        own = math.exp((2.0 / e2 if k < 2 else 2.0 / e1) * ratio)
         at = faces[k, 4]
         for iu in range(faces[k, 0] // 2 + 1):
-            log_ratio[u_axis] = logs[u_axis][iu]
             # On the faces of axes 0 and 1 the (x, y) term is the row's (v is axis 2).
-            row_xy = _xy_term(log_ratio[0], log_ratio[1], exponents) if k < 2 else 0.0
+            row_xy = _power(own + powers[u_axis][iu], e2 / e1) if k < 2 else 0.0
             for iv in range(faces[k, 5]):
-                log_ratio[v_axis] = logs[v_axis][iv]
-                term_xy = row_xy if k < 2 else _xy_term(log_ratio[0], log_ratio[1], exponents)
-                grid[at] = _ray_scale(term_xy, log_ratio[2], exponents)
+                if k < 2:
+                    f = row_xy + powers[2][iv]
+                else:
+                    f = _power(powers[0][iu] + powers[1][iv], e2 / e1) + own
+                grid[at] = _power(f, -0.5 * e1)
                 at += 1
     blocks = np.empty((patch_total, 3), dtype=np.int64)
     patches = np.empty((patch_total, 10))
