@@ -19,9 +19,11 @@ SURFACE_SPACING = 0.002
 #: The surface stage's coarse samples: every COARSE_STRIDE-th row and column of each face's
 #: grid, its last row and column included (so every corner), a quarter of the samples
 #: at 2. A scene takes its steps on them until they are within the tolerance, then goes on with
-#: every sample, on which it stops: the same final check on 1/COARSE_STRIDE² of the work per
-#: coarse step (4-object scenes −20 to −25 % in time, the same motion and depth left: session
-#: 8's A/B in bench/RESULTS.md). 1: every sample from the first step.
+#: every sample, on which it stops: the same final check, on 1/COARSE_STRIDE² of the work per
+#: coarse step. At 2 a seen 4-object scene takes 1.04–1.08 ms instead of 1.41–1.47, the motion
+#: within 0.3 %, the depth left p99 (1 mm voxels) 0.86 mm instead of 0.81 (session 8,
+#: bench/RESULTS.md); 3 and 4 were 5–10 % faster still, their deepest voxel up to 0.94 mm.
+#: 1: every sample from the first step.
 COARSE_STRIDE = 2
 
 #: How far, metres, treating a near-upright object as upright may move its surface: an object
