@@ -4,8 +4,8 @@ compiled scalar code (numba), for the compiled surface stage.
 The torch sampling (``refinement._object_samples``, the reference) takes ~2–3 ms per new shape
 in small tensor operations; the service sees new predicted sizes on every request, so the
 compiled surface stage samples its shapes here instead (~0.09 ms per shape of 4-object test
-scenes at 2 mm: half the ray scales of step 2, half the patches of step 3; kept in the compact
-form of :func:`shape_grid`). The samples are the reference's, in its order, up to float
+scenes at 2 mm, most of it the ray scales of step 2; kept in the compact form of
+:func:`shape_grid`). The samples are the reference's, in its order, up to float
 rounding (tests, float64):
 
 1. a grid on every face of the box ``|x_k| ≤ a_k``: per axis ``2 ⌈a_k / spacing⌉ + 1`` values
@@ -135,13 +135,28 @@ def shape_grid(size: F64, exponents: F64, spacing: float) -> tuple[F64, I64, I64
     q = 0
     for face in range(6):
         at = face_grid(faces, size, face)
+        # The + face's samples are the − face's with axis k negated (the same scales times ±a_k),
+        # in the same patches: its rows are the − face's, mirrored, bit for bit.
+        mirror = (-(-at.nu // PATCH)) * (-(-at.nv // PATCH)) if face % 2 == 1 else 0
         for pu in range(0, at.nu, PATCH):
             for pv in range(0, at.nv, PATCH):
                 blocks[q, 0], blocks[q, 1], blocks[q, 2] = face, pu, pv
-                count = _patch_samples(grid, at, pu, pv, buffer)
-                _describe_patch(buffer[:count], patches[q])
+                if mirror:
+                    _mirror_patch(patches[q - mirror], at.axis, patches[q])
+                else:
+                    count = _patch_samples(grid, at, pu, pv, buffer)
+                    _describe_patch(buffer[:count], patches[q])
                 q += 1
     return grid, faces, blocks, patches
+
+
+@_jit()
+def _mirror_patch(row: F64, axis: int, out: F64) -> None:
+    """Write into ``out`` the (10,) row of the mirror image through the plane x_axis = 0 of the
+    patch described by ``row`` (its centres' coordinate ``axis`` negated)."""
+    out[:] = row
+    out[axis] = -row[axis]
+    out[4 + axis] = -row[4 + axis]
 
 
 class FaceGrid(NamedTuple):
