@@ -6,7 +6,7 @@ import math
 
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from sqpd.client.schema import EXPONENT_MAX, EXPONENT_MIN
@@ -65,8 +65,11 @@ def normalized_radius(u: torch.Tensor, a: torch.Tensor, e: torch.Tensor) -> torc
 
 @settings(max_examples=200, deadline=None)
 # Lengths below 1e-3·max(a) (tens of µm) are left out: there the 1e-12 m clamp on the zero
-# coordinates tilts the ray enough to matter at the 1e-6 tolerance; the centre itself is kept.
+# coordinates tilts the ray enough to matter; the centre itself is kept.
 @given(sizes, exponents, directions, st.just(0.0) | st.floats(1e-3, 3.0), st.floats(0.1, 10.0))
+# Found by CI: 16 µm from the centre on the z-axis of a shape with e1 = 2, where ∇F has its
+# kink, the clamp moved the radial distance by 1.0e-6 of itself (16 nm).
+@example((0.125, 0.0625, 0.125), (2.0, 1.0), (0.0, 0.0, 0.125), 0.001, 0.125)
 def test_scale_law(
     size: tuple[float, ...],
     exps: tuple[float, ...],
@@ -83,8 +86,9 @@ def test_scale_law(
     x = t64(direction) * length * float(a.max())
     scaled = radial_distance(k * x, k * a, e)
     # Tolerance: coordinates are clamped to 1e-12 m (absolute, so it does not scale with k); it
-    # tilts the ray by up to 1e-12 / |x|, far below 1e-6 relative at |x| ≥ 10 µm.
-    assert float(scaled) == pytest.approx(k * float(radial_distance(x, a, e)), rel=1e-6, abs=1e-9)
+    # tilts the ray by up to 1e-12 / |x|, ~1e-7 at |x| ≥ 10 µm, which a kink (e near 2) on a
+    # coordinate axis turns into up to ~1e-6 of the distance; a broken scale law is far more.
+    assert float(scaled) == pytest.approx(k * float(radial_distance(x, a, e)), rel=1e-5, abs=1e-9)
     if min(abs(c) for c in direction) > 1e-3:
         scaled = normalized_distance(k * x, k * a, e)
         expected = k * float(normalized_distance(x, a, e))
