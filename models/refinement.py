@@ -85,7 +85,7 @@ def coarse_samples(iu: Tensor, iv: Tensor, nu: int, nv: int, stride: int) -> Ten
     """Which samples of a face's nu × nv grid (rows iu, columns iv: long, same shape) are
     coarse (bool): those whose row and column are each every ``stride``-th or the last, so
     that the coarse samples hold every corner and every ``stride``-th sample of each edge.
-    (Taking whole edges too cost 5–10 % more time per scene, for the same motion.)"""
+    (Taking whole edges too cost 10–15 % more time per scene, for the same motion.)"""
     return ((iu % stride == 0) | (iu == nu - 1)) & ((iv % stride == 0) | (iv == nv - 1))
 
 

@@ -22,16 +22,19 @@ The loop of one scene (scenes are independent, so a batch runs in parallel over 
                     J_i = (G_x, G_y, [(w − t_i) × G]_z), J_j = −(G_x, G_y, [(w − t_j) × G]_z);
                     g_m += (δ + margin) J_m, H_m += J_m J_mᵀ for m = i, j (margin: a share
                     of the tolerance, refinement.MARGIN_SHARE)
+        (on the coarse samples alone while the scene is coarse: once those are within the
+        tolerance, the same poses again on every sample, and every sample from then on)
         deepest = max δ; stop if deepest ≤ tolerance_b (separated) or step = iterations
         every object with tr H_m > 0 takes the step
             Δ = −½ S (S H_m S + λ diag(w))⁻¹ S g_m,  S = diag(1, 1, 1/‖a_m‖),
             λ = 10⁻³ tr(S H_m S), w = (1/(1 + β), 1/(1 + β), 1/(1 − β)),
         with (Δx, Δy) and Δθ capped; iterations += 1
 
-The patch's bounding box, and for objects j with e2 ≥ 1 (round footprints) the ellipse
-(q_x/a1)² + (q_y/a2)² ≤ 1 that holds their footprint, are extra culls of this module: they drop
-only samples that lie outside j by far more than rounding, so the samples inside, and the
-result, are those of the torch path.
+The pair's boxes (a separating-axis test, :func:`_box_gap`), the patch's bounding box, and for
+objects j with e2 ≥ 1 (round footprints) the ellipse (q_x/a1)² + (q_y/a2)² ≤ 1 that holds their
+footprint, are extra culls of this module: they drop only samples that lie outside j by far
+more than rounding, so the samples inside, and the result, are those of the torch path. So is
+leaving unsampled the objects far from all others (:data:`SAMPLE_REACH`, :func:`with_samples`).
 
 The per-point depth is :func:`~sqpd.models.depth_kernel.point_depth`, the one implementation
 the voxel kernel and the measurement use too.
