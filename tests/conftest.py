@@ -7,13 +7,21 @@ penetrate, or enough scenes to train on) make their own dataset with
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import settings
 
 from tests.helpers import BUNDLED_WEIGHTS, simulate_dataset
+
+# Property tests draw the same examples on every run (CI included), so that a red run names a
+# change, not a new draw; HYPOTHESIS_PROFILE=explore draws afresh to look for new cases.
+settings.register_profile("repeatable", derandomize=True)
+settings.register_profile("explore", derandomize=False)
+settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "repeatable"))
 
 
 @pytest.fixture(scope="session")
