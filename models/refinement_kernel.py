@@ -609,11 +609,11 @@ class _Library:
         keys = [(*a, *e, spacing) for a, e in zip(sizes.tolist(), exponents.tolist(), strict=True)]
         chosen = range(len(keys)) if wanted is None else np.flatnonzero(wanted).tolist()
         with self._lock:
+            unseen = {keys[m] for m in chosen} - self.index.keys()
+            if self._lists is None or len(self.index) + len(unseen) > self.LIMIT:
+                self._reset()
             # The first object of each new shape (a key is (a1, a2, a3, e1, e2, spacing)).
             first = {keys[m]: m for m in reversed(chosen) if keys[m] not in self.index}
-            if self._lists is None or len(self.index) + len(first) > self.LIMIT:
-                self._reset()
-                first = {keys[m]: m for m in reversed(chosen)}
             assert self._lists is not None
             if first:
                 new = np.array(sorted(first.values()), dtype=np.int64)
