@@ -28,6 +28,9 @@ per request; throughput is answers / wall time of the cell. The client threads s
 2 cores with the service, so at concurrency 64 the client's own CPU use is part of the result.
 'other load' is the CPU (in cores) used by processes other than this benchmark and its
 services while a cell ran (/proc/stat): above about 0.3 the cell was disturbed.
+
+``--cpu-latency-hold`` holds the CPUs' wake-up latency at 0 µs while it runs
+(:mod:`bench.cpu_latency`, root only): a deployment choice whose effect this measures.
 """
 
 from __future__ import annotations
@@ -55,6 +58,7 @@ import numpy as np
 import torch
 from numpy.typing import NDArray
 
+from bench import cpu_latency
 from sqpd.client import codec
 from sqpd.client.sim.dataset_format import MANIFEST, TABLE_Z
 from sqpd.models.data import load_split_arrays
@@ -81,6 +85,9 @@ R_DELAY_MS = 2.0
 R_POINTS = 2048
 R_OBJECTS = 4
 DATA = Path(__file__).resolve().parent.parent / "data" / "push"
+#: The in-process breakdown's idle row: about the gap a service's model worker waits between
+#: requests at concurrency 1 (the answer's way back, the client, the next request's way in).
+IDLE_S = 0.002
 
 
 # ------------------------------------------------------------------------------ CPU load
@@ -581,13 +588,18 @@ def breakdown(repeats: int = 200) -> str:
         ("the client's decode (msgpack → dict)", lambda: codec.decode(encoded, codec.MSGPACK)),
         ("core.predict (wire → SceneBatch to SceneBatch → wire)",
          lambda: core.predict([request])),
+        (f"· the same, {1e3 * IDLE_S:g} ms idle (sleep) before each call",
+         lambda: core.predict([request])),
     ]  # fmt: skip
     rows = []
     total, total_cpu = 0.0, 0.0
     for name, run in stages:
         run()
         times, cpu = [], []
+        idle = "idle (sleep)" in name
         for _ in range(repeats):
+            if idle:
+                time.sleep(IDLE_S)
             begin, begin_cpu = time.perf_counter(), time.thread_time()
             run()
             cpu.append(time.thread_time() - begin_cpu)
@@ -596,7 +608,7 @@ def breakdown(repeats: int = 200) -> str:
         if not name.startswith(("core.predict", "·")):  # '·': a detail, not a stage
             total, total_cpu = total + p50, total_cpu + p50_cpu
         rows.append(f"| {name} | {fmt(p50, 3)} | {fmt(p50_cpu, 3)} |")
-    rows.insert(-1, f"| sum of the stages | {fmt(total, 3)} | {fmt(total_cpu, 3)} |")
+    rows.insert(-2, f"| sum of the stages | {fmt(total, 3)} | {fmt(total_cpu, 3)} |")
     return "\n".join(["| stage | p50 ms | p50 CPU ms |", "|---|---|---|", *rows])
 
 
@@ -614,7 +626,19 @@ def main(argv: list[str] | None = None) -> int:
         "--replicas", default=None, metavar="N,M",
         help="instead: R-path throughput with N, M replicas behind a router (bench/replicas.py)",
     )  # fmt: skip
+    parser.add_argument(
+        "--cpu-latency-hold", action="store_true",
+        help="hold /dev/cpu_dma_latency at 0 us while it runs (idle CPUs poll instead of "
+        "halting; needs root; bench/cpu_latency.py); default off",
+    )  # fmt: skip
     args = parser.parse_args(argv)
+    if not args.cpu_latency_hold:
+        return _run(args)
+    with cpu_latency.held(0):
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> int:
     if args.replicas is not None:
         from bench.replicas import run
 
@@ -642,7 +666,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{platform.python_version()}; torch {torch.__version__}"
     )
     print(
-        f"- command: `python bench/service.py{' --quick' if args.quick else ''}` "
+        f"- command: `python bench/service.py{' --quick' if args.quick else ''}"
+        f"{' --cpu-latency-hold' if args.cpu_latency_hold else ''}` "
         f"({seconds:g} s per cell, R path {r_seconds:g} s per cell; closed loop, after a "
         "warm-up of 2 requests per thread, R path 1)"
     )
@@ -650,6 +675,11 @@ def main(argv: list[str] | None = None) -> int:
         "- service: uvicorn + Zenoh (peer, loopback) in a spawned process, torch_threads 1, "
         "max_batch_size 32; client threads in this process on the same 2 cores"
     )
+    print(
+        "- CPU wake-up latency: "
+        + ("held at 0 µs (`--cpu-latency-hold`: idle CPUs poll, they do not halt)"
+           if args.cpu_latency_hold else "the system's (idle CPUs may halt)")
+    )  # fmt: skip
     if has_model:
         print(f"- predict: the bundled dynamics model ({BUNDLED / 'dynamics.json'})")
     else:
