@@ -20,6 +20,5 @@ def test_the_request_holds_inside_the_block_and_ends_after_it() -> None:
 
 
 def test_a_negative_latency_is_refused() -> None:
-    with pytest.raises(ValueError, match="microseconds must be >= 0"):
-        with cpu_latency.held(-1):
-            pass
+    with pytest.raises(ValueError, match="microseconds must be >= 0"), cpu_latency.held(-1):
+        pass
