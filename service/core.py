@@ -63,7 +63,7 @@ from sqpd.models.nets.segmentation import SegmentationNetwork
 from sqpd.models.penetration import PenetrationReport
 from sqpd.models.pipeline import GTPipeline, GTPrediction, PushDynamics, RPipeline
 from sqpd.models.repulsion import RepulsionConfig
-from sqpd.models.scene import SceneBatch, SceneObjects
+from sqpd.models.scene import PAD_EXPONENT, PAD_SIZE, SceneBatch, SceneObjects
 from sqpd.models.segmenters import Segmenter, make_segmenter
 from sqpd.service import budget
 from sqpd.service.budget import DEFAULT_MAX_WORK
@@ -107,8 +107,21 @@ def _scene_objects(objects: Sequence[SceneObject]) -> SceneObjects:
 
 
 def wire_scene(scenes: Sequence[Sequence[SceneObject]]) -> SceneBatch:
-    """Wire scenes (lists of objects) as one padded float32 :class:`SceneBatch`."""
-    return SceneBatch.from_list([_scene_objects(objects) for objects in scenes], dtype=DTYPE)
+    """Wire scenes (lists of objects) as one padded float32 :class:`SceneBatch` (what
+    :meth:`SceneBatch.from_list` makes of them, filled in one numpy table)."""
+    counts = [len(objects) for objects in scenes]
+    n = max([1, *counts])
+    table = np.zeros((len(scenes), n, 12), dtype=np.float32)
+    table[..., :3], table[..., 3:5], table[..., 11] = PAD_SIZE, PAD_EXPONENT, 1.0
+    for s, objects in enumerate(scenes):
+        if objects:
+            table[s, : len(objects)] = [
+                (*o.shape.size, *o.shape.exponents, *o.pose.position, *o.pose.orientation)
+                for o in objects
+            ]
+    t = torch.from_numpy(table)
+    mask = torch.from_numpy(np.arange(n) < np.array(counts, dtype=np.int64)[:, None])
+    return SceneBatch(t[..., :3], t[..., 3:5], t[..., 5:8], t[..., 8:], mask)
 
 
 def _host(value: Tensor) -> NDArray[np.float64]:
@@ -124,13 +137,23 @@ def _wire_poses(positions: Tensor, quaternions: Tensor, counts: Sequence[int]) -
     replaced so that conversion never fails; :func:`_out_of_range` finds the scenes holding
     them, whose answers are refused instead."""
     bound = COORDINATE_MAX
-    position = np.nan_to_num(_host(positions), nan=0.0, posinf=bound, neginf=-bound)
-    p = position.clip(-bound, bound).tolist()
-    quat = np.nan_to_num(_host(quaternions), nan=0.0, posinf=0.0, neginf=0.0)
-    norm = np.sqrt(np.square(quat).sum(-1, keepdims=True))
-    small = norm < MIN_NORM  # replaced by the identity, whose norm is 1
-    unit = np.array([0.0, 0.0, 0.0, 1.0])
-    q = (np.where(small, unit, quat) / np.where(small, 1.0, norm)).tolist()
+    position, quat = _host(positions), _host(quaternions)
+    with np.errstate(all="ignore"):
+        norm = np.sqrt(np.square(quat).sum(-1, keepdims=True))
+        # NaN fails both comparisons: one test for the usual case, where nothing is replaced.
+        clean = bool(
+            (np.abs(position) <= bound).all() and ((norm >= MIN_NORM) & (norm < np.inf)).all()
+        )
+    if not clean:
+        position = np.nan_to_num(position, nan=0.0, posinf=bound, neginf=-bound).clip(-bound, bound)
+        quat = np.nan_to_num(quat, nan=0.0, posinf=0.0, neginf=0.0)
+        norm = np.sqrt(np.square(quat).sum(-1, keepdims=True))
+        small = norm < MIN_NORM  # replaced by the identity, whose norm is 1
+        quat, norm = (
+            np.where(small, np.array([0.0, 0.0, 0.0, 1.0]), quat),
+            np.where(small, 1.0, norm),
+        )
+    p, q = position.tolist(), (quat / norm).tolist()
     return [
         [Pose(position=tuple(p[s][i]), orientation=tuple(q[s][i])) for i in range(c)]
         for s, c in enumerate(counts)
@@ -535,10 +558,10 @@ class ModelCore:
         errors: list[BaseException | None] = [None] * len(requests)
         echo: list[list[SceneObject]] = [list(r.objects or []) for r in requests]
         identities = [list(range(len(objects))) for objects in echo]
-        lists = [_scene_objects(objects) for objects in echo]
         clouds = [i for i, r in enumerate(requests) if r.point_cloud is not None]
         if not clouds:
-            return SceneBatch.from_list(lists, dtype=DTYPE), echo, identities, errors
+            return wire_scene(echo), echo, identities, errors
+        lists = [_scene_objects(objects) for objects in echo]
         try:
             mine = None if deadline is None else deadline.select(torch.tensor(clouds))
             results: list[Recognised | RequestError] | None = self._recognize(
