@@ -47,9 +47,10 @@ surface radius. A voxel skipped is one whose depth cannot raise either maximum, 
 is the maximum over every voxel inside.
 
 The packing (``repulsion_kernel._pack``), the column layout, the culls and the per-voxel
-arithmetic are those of :mod:`sqpd.models.repulsion_kernel`: :func:`lay_out` is its
-``_lay_out`` computed on one quadrant of the symmetric grid (bit for bit the same layers, a
-quarter of the work), :func:`~sqpd.models.repulsion_kernel.footprint_columns` is the column
+arithmetic are those of :mod:`sqpd.models.repulsion_kernel`: its
+:func:`~sqpd.models.repulsion_kernel.lay_out` lays the objects out (once per distinct shape
+of a call: the scenes a request measures, before and after its push, share their shapes),
+:func:`~sqpd.models.repulsion_kernel.footprint_columns` is the column
 range both kernels share, and the per-column and per-voxel arithmetic is that of
 :mod:`sqpd.models.depth_kernel` (``column_base``, ``planar_terms``, ``voxel_log_f``,
 ``inside_depth``), the one implementation all three kernels use.
@@ -66,14 +67,13 @@ import torch
 from numpy.typing import NDArray
 from torch import Tensor
 
-from sqpd.models.columns import _A, _HALF_E1, _LOG_A, _RATIO, _TWO_E2
+from sqpd.models.columns import _A, _HALF_E1
 from sqpd.models.configs import UPRIGHT_SNAP, Distance
 from sqpd.models.depth_kernel import (
     F64,
     I64,
     PlanarTerms,
     _jit,
-    _logaddexp,
     column_base,
     inside_depth,
     planar_logs,
@@ -82,7 +82,7 @@ from sqpd.models.depth_kernel import (
 )
 from sqpd.models.geometry import _COORD_EPS
 from sqpd.models.penetration import PenetrationReport
-from sqpd.models.repulsion_kernel import _Objects, _pack, footprint_columns
+from sqpd.models.repulsion_kernel import _Objects, _pack, footprint_columns, lay_out
 from sqpd.models.scene import SceneBatch
 
 #: From this many scenes on (and with more than one numba thread) a batch runs in parallel over
@@ -100,58 +100,6 @@ _BASE_Z, _AXIS, _BOUND, _PLANAR = range(4)
 _FLOATS = _PLANAR + len(PlanarTerms._fields)
 # … and of its integer record: the partner j, the run's first and last k, the column's n.
 _J, _LO, _HI, _LAYERS = range(4)
-
-
-@_jit()
-def lay_out(m: int, objects: _Objects, d: float) -> int:
-    """The layers n of object m's columns into ``objects.layers``, as ``geometry._column_layout``
-    computes them (and ``repulsion_kernel._lay_out``, bit for bit); returns the object's voxel
-    count Σ 2n.
-
-    The grid is symmetric about the object's x- and y-planes, bit for bit (the centres of
-    columns ix and 2h_x − 1 − ix are ±x exactly, and only |x| enters), so one quadrant is
-    computed and mirrored: a quarter of the transcendental calls. A shape too thin to hold a
-    voxel centre (every n = 0) keeps one layer in the columns inside it, or in its innermost
-    column if none is, so that every object has voxels.
-    """
-    hx, hy = objects.half[m, 0], objects.half[m, 1]
-    shape = objects.shape[m]
-    two_e2, ratio, half_e1 = shape[_TWO_E2], shape[_RATIO], shape[_HALF_E1]
-    # log|x/a1|^(2/e2) of the rows ix < h_x and log|y/a2|^(2/e2) of the columns iy < h_y.
-    scaled_x = np.empty(hx)
-    scaled_y = np.empty(hy)
-    for ix in range(hx):
-        scaled_x[ix] = two_e2 * (math.log(abs((ix - hx + 0.5) * d)) - shape[_LOG_A])
-    for iy in range(hy):
-        scaled_y[iy] = two_e2 * (math.log(abs((iy - hy + 0.5) * d)) - shape[_LOG_A + 1])
-    layers = objects.layers
-    first = objects.first[m]
-    ny = 2 * hy
-    total = 0
-    innermost = math.inf
-    for ix in range(hx):
-        low, high = first + ix * ny, first + (2 * hx - 1 - ix) * ny
-        for iy in range(hy):
-            radial = math.exp(ratio * _logaddexp(scaled_x[ix], scaled_y[iy]))
-            z_max = shape[_A + 2] * max(1 - radial, 0.0) ** half_e1
-            n = int(np.floor(z_max / d + 0.5))
-            mirror = ny - 1 - iy
-            layers[low + iy] = layers[low + mirror] = n
-            layers[high + iy] = layers[high + mirror] = n
-            total += n
-            innermost = min(innermost, radial)
-    if total > 0:
-        return 8 * total
-    for ix in range(hx):
-        low, high = first + ix * ny, first + (2 * hx - 1 - ix) * ny
-        for iy in range(hy):
-            radial = math.exp(ratio * _logaddexp(scaled_x[ix], scaled_y[iy]))
-            if radial < 1 or radial <= innermost:
-                mirror = ny - 1 - iy
-                layers[low + iy] = layers[low + mirror] = 1
-                layers[high + iy] = layers[high + mirror] = 1
-                total += 1
-    return 8 * total
 
 
 @_jit()
@@ -369,37 +317,75 @@ def _measure_object(
             floor = min(deepest[i], deepest[j])
 
 
+def first_of_shape(sizes: F64, exponents: F64) -> I64:
+    """(M,) per packed object the first object of its shape ((M, 3) sizes and (M, 2) exponents
+    equal), itself for the first: the object whose column layout it copies."""
+    first: dict[tuple[float, ...], int] = {}
+    rows = np.concatenate((sizes, exponents), axis=1).tolist()
+    return np.array([first.setdefault(tuple(row), m) for m, row in enumerate(rows)], np.int64)
+
+
+@_jit()
+def _copy_layout(m: int, source: int, objects: _Objects, voxels: I64) -> None:
+    """Object m's column layers and voxel count are those of ``source``, of the same shape."""
+    count = 4 * objects.half[m, 0] * objects.half[m, 1]
+    to, of = objects.first[m], objects.first[source]
+    objects.layers[to : to + count] = objects.layers[of : of + count]
+    voxels[m] = voxels[source]
+
+
 @_jit()
 def _measure_scene(
-    b: int, objects: _Objects, d: float, normalized: bool, hits: I64, voxels: I64, deepest: F64
+    b: int, objects: _Objects, d: float, normalized: bool, hits: I64, deepest: F64
 ) -> None:
-    """Lay out scene b's objects (``voxels``: (M,) their voxel counts) and measure each one."""
-    slots = objects.object_of[b]
-    for m in slots:
-        if m < 0:
-            continue
-        voxels[m] = lay_out(m, objects, d)
-    for m in slots:
+    """Measure each object of scene b (laid out)."""
+    for m in objects.object_of[b]:
         if m >= 0:
             _measure_object(m, b, objects, d, normalized, hits, deepest)
 
 
 @_jit()
 def _measure_serial(
-    objects: _Objects, d: float, normalized: bool, hits: I64, voxels: I64, deepest: F64
+    objects: _Objects,
+    d: float,
+    normalized: bool,
+    hits: I64,
+    voxels: I64,
+    deepest: F64,
+    source: I64,
 ) -> None:
-    """:func:`_measure_scene` of every scene, one after the other."""
+    """Lay out every object (``voxels``: (M,) their voxel counts; an object copies the layout
+    of its ``source``, :func:`first_of_shape`), then :func:`_measure_scene` of every scene, one
+    after the other."""
+    for m in range(source.shape[0]):
+        if source[m] == m:
+            voxels[m] = lay_out(m, objects, d)
+        else:
+            _copy_layout(m, source[m], objects, voxels)
     for b in range(objects.object_of.shape[0]):
-        _measure_scene(b, objects, d, normalized, hits, voxels, deepest)
+        _measure_scene(b, objects, d, normalized, hits, deepest)
 
 
 @_jit(parallel=True)
 def _measure_parallel(
-    objects: _Objects, d: float, normalized: bool, hits: I64, voxels: I64, deepest: F64
+    objects: _Objects,
+    d: float,
+    normalized: bool,
+    hits: I64,
+    voxels: I64,
+    deepest: F64,
+    source: I64,
 ) -> None:
-    """:func:`_measure_scene` of every scene, in parallel: scenes touch disjoint rows."""
+    """:func:`_measure_serial` in parallel: the distinct shapes' layouts, the copies, then the
+    scenes (objects and scenes touch disjoint rows)."""
+    for m in numba.prange(source.shape[0]):
+        if source[m] == m:
+            voxels[m] = lay_out(m, objects, d)
+    for m in numba.prange(source.shape[0]):
+        if source[m] != m:
+            _copy_layout(m, source[m], objects, voxels)
     for b in numba.prange(objects.object_of.shape[0]):
-        _measure_scene(b, objects, d, normalized, hits, voxels, deepest)
+        _measure_scene(b, objects, d, normalized, hits, deepest)
 
 
 class UprightMeasurement(NamedTuple):
@@ -438,10 +424,13 @@ def measure_counts(
     voxels = np.zeros(m, dtype=np.int64)
     deepest = np.zeros(m)
     normalized = distance == "normalized"
-    if scene.num_scenes >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1:
-        _measure_parallel(packed.objects, float(voxel_size), normalized, hits, voxels, deepest)
-    else:
-        _measure_serial(packed.objects, float(voxel_size), normalized, hits, voxels, deepest)
+    source = first_of_shape(packed.objects.sizes, packed.objects.exponents)
+    compiled = (
+        _measure_parallel
+        if scene.num_scenes >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1
+        else _measure_serial
+    )
+    compiled(packed.objects, float(voxel_size), normalized, hits, voxels, deepest, source)
 
     def spread(values: NDArray[Any]) -> Tensor:
         out = np.zeros(shape, dtype=values.dtype)

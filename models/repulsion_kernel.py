@@ -226,43 +226,55 @@ def _swing_upright(r: F64, radius: float, snap: float) -> bool:
 
 
 @_jit()
-def _lay_out(m: int, objects: _Objects, d: float) -> None:
-    """The layers n of object m's columns, as ``geometry._column_layout`` computes them.
+def lay_out(m: int, objects: _Objects, d: float) -> int:
+    """The layers n of object m's columns into ``objects.layers``, as ``geometry._column_layout``
+    computes them, bit for bit; returns the object's voxel count Σ 2n (this kernel's voxel
+    loop and :mod:`~sqpd.models.measure_kernel` both lay their objects out here).
 
-    A shape too thin to hold a voxel centre (every n = 0) keeps one layer in the columns inside
-    it, or in its innermost column if none is, so that every object has voxels.
+    The grid is symmetric about the object's x- and y-planes, bit for bit (the centres of
+    columns ix and 2h_x − 1 − ix are ±x exactly, and only |x| enters), so one quadrant is
+    computed and mirrored: a quarter of the transcendental calls. A shape too thin to hold a
+    voxel centre (every n = 0) keeps one layer in the columns inside it, or in its innermost
+    column if none is, so that every object has voxels.
     """
     hx, hy = objects.half[m, 0], objects.half[m, 1]
     shape = objects.shape[m]
     two_e2, ratio, half_e1 = shape[_TWO_E2], shape[_RATIO], shape[_HALF_E1]
-    # log|x/a1|^(2/e2) of each row and log|y/a2|^(2/e2) of each column of the grid.
-    scaled_x = np.empty(2 * hx)
-    scaled_y = np.empty(2 * hy)
-    for ix in range(2 * hx):
+    # log|x/a1|^(2/e2) of the rows ix < h_x and log|y/a2|^(2/e2) of the columns iy < h_y.
+    scaled_x = np.empty(hx)
+    scaled_y = np.empty(hy)
+    for ix in range(hx):
         scaled_x[ix] = two_e2 * (math.log(abs((ix - hx + 0.5) * d)) - shape[_LOG_A])
-    for iy in range(2 * hy):
+    for iy in range(hy):
         scaled_y[iy] = two_e2 * (math.log(abs((iy - hy + 0.5) * d)) - shape[_LOG_A + 1])
     layers = objects.layers
-    c = objects.first[m]
+    first = objects.first[m]
+    ny = 2 * hy
     total = 0
     innermost = math.inf
-    for ix in range(2 * hx):
-        for iy in range(2 * hy):
+    for ix in range(hx):
+        low, high = first + ix * ny, first + (2 * hx - 1 - ix) * ny
+        for iy in range(hy):
             radial = math.exp(ratio * _logaddexp(scaled_x[ix], scaled_y[iy]))
             z_max = shape[_A + 2] * max(1 - radial, 0.0) ** half_e1
-            layers[c] = int(np.floor(z_max / d + 0.5))
-            total += layers[c]
+            n = int(np.floor(z_max / d + 0.5))
+            mirror = ny - 1 - iy
+            layers[low + iy] = layers[low + mirror] = n
+            layers[high + iy] = layers[high + mirror] = n
+            total += n
             innermost = min(innermost, radial)
-            c += 1
     if total > 0:
-        return
-    c = objects.first[m]
-    for ix in range(2 * hx):
-        for iy in range(2 * hy):
+        return 8 * total
+    for ix in range(hx):
+        low, high = first + ix * ny, first + (2 * hx - 1 - ix) * ny
+        for iy in range(hy):
             radial = math.exp(ratio * _logaddexp(scaled_x[ix], scaled_y[iy]))
             if radial < 1 or radial <= innermost:
-                layers[c] = 1
-            c += 1
+                mirror = ny - 1 - iy
+                layers[low + iy] = layers[low + mirror] = 1
+                layers[high + iy] = layers[high + mirror] = 1
+                total += 1
+    return 8 * total
 
 
 @_jit()
@@ -448,7 +460,7 @@ def _repulse_scene(b: int, objects: _Objects, settings: _Settings, loop: _Loop) 
     slots = objects.object_of[b]
     for m in slots:
         if m >= 0:
-            _lay_out(m, objects, d)
+            lay_out(m, objects, d)
     for step in range(settings.max_iterations + 1):
         if settings.stop[0]:
             return
@@ -506,7 +518,7 @@ def _evaluate(objects: _Objects, d: float, normalized: bool, loop: _Loop) -> Non
     for b in range(objects.object_of.shape[0]):
         for m in objects.object_of[b]:
             if m >= 0:
-                _lay_out(m, objects, d)
+                lay_out(m, objects, d)
                 _pose(m, objects, loop.xy, loop.yaw, loop.frame, loop.origin)
         loop.depth[b] = _evaluate_scene(
             b, objects, loop.frame, loop.origin, d, normalized, loop.gradient

@@ -24,7 +24,7 @@ from sqpd.models.penetration import (
     inside_entries,
     measure_penetration,
 )
-from sqpd.models.repulsion_kernel import _lay_out, _Objects, _pack, evaluate_upright
+from sqpd.models.repulsion_kernel import _Objects, _pack, evaluate_upright, lay_out
 from sqpd.models.scene import SceneBatch, SceneObjects
 from sqpd.models.scene_builder import BOX_EXPONENTS, SceneSpec, random_scenes
 
@@ -267,7 +267,8 @@ def test_serial_and_parallel_variants_agree_bit_for_bit(monkeypatch: pytest.Monk
             assert packed is not None
             m = packed.scene.shape[0]
             out = (np.zeros(m, dtype=np.int64), np.zeros(m, dtype=np.int64), np.zeros(m))
-            variant(packed.objects, 0.002, distance == "normalized", *out)
+            source = measure_kernel.first_of_shape(packed.objects.sizes, packed.objects.exponents)
+            variant(packed.objects, 0.002, distance == "normalized", *out, source)
             outputs.append(out)
         for a, b in zip(*outputs, strict=True):
             assert np.array_equal(a, b)
@@ -297,13 +298,12 @@ def test_depths_are_the_repulsion_kernels_bit_for_bit(distance: Distance) -> Non
 
 
 @_jit()
-def _both_layouts(theirs: _Objects, ours: _Objects, d: float, voxels: NDArray[np.int64]) -> None:
-    for m in range(theirs.sizes.shape[0]):
-        _lay_out(m, theirs, d)
-        voxels[m] = measure_kernel.lay_out(m, ours, d)
+def _layouts(objects: _Objects, d: float, voxels: NDArray[np.int64]) -> None:
+    for m in range(objects.sizes.shape[0]):
+        voxels[m] = lay_out(m, objects, d)
 
 
-def test_column_layout_is_geometrys_and_the_repulsion_kernels() -> None:
+def test_column_layout_is_geometrys() -> None:
     g = torch.Generator().manual_seed(77)
     m = 600
     sizes = 0.0005 + 0.08 * torch.rand((1, m, 3), generator=g, dtype=F64)
@@ -313,12 +313,10 @@ def test_column_layout_is_geometrys_and_the_repulsion_kernels() -> None:
     identity = torch.tensor([0.0, 0.0, 0.0, 1.0], dtype=F64).expand(1, m, 4)
     scene = SceneBatch(sizes, exponents, zeros, identity, torch.ones((1, m), dtype=torch.bool))
     for d in (0.005, 0.002):
-        theirs, ours = _pack(scene, d), _pack(scene, d)
-        assert theirs is not None
+        ours = _pack(scene, d)
         assert ours is not None
         voxels = np.zeros(m, dtype=np.int64)
-        _both_layouts(theirs.objects, ours.objects, d, voxels)
-        assert np.array_equal(ours.objects.layers, theirs.objects.layers)
+        _layouts(ours.objects, d, voxels)
         columns = voxel_columns(sizes[0], exponents[0], d)
         assert np.array_equal(ours.objects.layers, columns.layers.numpy())
         grid = voxelize_batch(sizes[0], exponents[0], d)
@@ -328,3 +326,24 @@ def test_column_layout_is_geometrys_and_the_repulsion_kernels() -> None:
 def test_bad_voxel_size_is_rejected() -> None:
     with pytest.raises(ValueError, match="voxel_size"):
         measure_upright(scenes(1, 2, seed=78), 0.0)
+
+
+def test_objects_of_one_shape_share_a_layout_and_measure_as_if_laid_out_alone() -> None:
+    # The scenes a request measures share their shapes (before and after its push): the
+    # layout is made once per shape and copied; the figures are each scene's own.
+    base = scenes(6, 4, seed=79)
+    moved = SceneBatch(base.sizes, base.exponents, base.positions.flip(1), base.quaternions,
+                       base.mask)  # fmt: skip
+    both = SceneBatch.cat([base, moved])
+    packed = _pack(both, 0.002)
+    assert packed is not None
+    source = measure_kernel.first_of_shape(packed.objects.sizes, packed.objects.exponents)
+    m = source.shape[0]
+    assert (source[m // 2 :] == source[: m // 2]).all()  # the second half copies the first
+    assert (source[: m // 2] == np.arange(m // 2)).all()
+    together = measure_counts(both, 0.002)
+    alone = [measure_counts(s, 0.002) for s in (base, moved)]
+    assert together is not None
+    for name in ("inside", "voxels", "max_depth"):
+        parts = [getattr(a, name) for a in alone if a is not None]
+        assert torch.equal(getattr(together, name), torch.cat(parts)), name
