@@ -12,7 +12,7 @@ rounding (tests, float64). Metres, radians, world frame.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numba
 import numpy as np
@@ -20,7 +20,7 @@ from torch import Tensor
 
 from sqpd.models import refinement_kernel as surface
 from sqpd.models import repulsion_kernel as voxel
-from sqpd.models.depth_kernel import F64, Flags, _jit
+from sqpd.models.depth_kernel import F64, I64, Flags, _jit
 from sqpd.models.repulsion_kernel import _Loop, _Objects
 from sqpd.models.scene import SceneBatch
 
@@ -50,22 +50,54 @@ def _both_stages(
     surface._separate_scene(b, objects, samples, fine, surface_loop, hessian)
 
 
+# The entry points take the samples' fields one by one (``*samples``) and put them together
+# inside: a named tuple holding numba lists is typed field by field in Python on every call
+# (~30 µs), each list alone in the dispatcher's C code (~1 µs).
+
+
 @_jit()
 def _serial(
     objects: _Objects,
-    samples: surface._Samples,
+    grids: Any,
+    faces: Any,
+    blocks: Any,
+    patches: Any,
+    shape_of: I64,
+    missing: Flags,
     coarse: voxel._Settings,
     fine: surface._SurfaceSettings,
     voxel_loop: _Loop,
     surface_loop: _Loop,
     hessian: F64,
 ) -> None:
+    samples = surface._Samples(grids, faces, blocks, patches, shape_of, missing)
     for b in range(objects.object_of.shape[0]):
         _both_stages(b, objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
 
 
-@_jit(parallel=True)
+@_jit()
 def _parallel(
+    objects: _Objects,
+    grids: Any,
+    faces: Any,
+    blocks: Any,
+    patches: Any,
+    shape_of: I64,
+    missing: Flags,
+    coarse: voxel._Settings,
+    fine: surface._SurfaceSettings,
+    voxel_loop: _Loop,
+    surface_loop: _Loop,
+    hessian: F64,
+) -> None:
+    # The named tuple is made outside the parallel loop's function (its outlined body cannot
+    # name the class).
+    samples = surface._Samples(grids, faces, blocks, patches, shape_of, missing)
+    _scenes_in_parallel(objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
+
+
+@_jit(parallel=True)
+def _scenes_in_parallel(
     objects: _Objects,
     samples: surface._Samples,
     coarse: voxel._Settings,
@@ -141,7 +173,7 @@ def repulse_upright_surface(
             depth=np.zeros(b),
             initial_depth=np.zeros(b),
         )
-        compiled(objects, samples, coarse, fine, voxel_loop, surface_loop, np.empty((m, 3, 3)))
+        compiled(objects, *samples, coarse, fine, voxel_loop, surface_loop, np.empty((m, 3, 3)))
         return voxel_loop, surface_loop
 
     voxel_loop, surface_loop = surface.with_samples(objects, config.surface_spacing, run)
