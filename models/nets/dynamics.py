@@ -62,6 +62,12 @@ from sqpd.models.nets.dynamics_encoding import (
     apply_prediction,
     encode_push,
 )
+from sqpd.models.nets.dynamics_encoding_kernel import (
+    compiled_apply_prediction,
+    compiled_decodes,
+    compiled_encode_push,
+    compiled_supported,
+)
 from sqpd.models.scene import SceneBatch
 
 
@@ -359,8 +365,14 @@ class DynamicsModel(nn.Module):
         self, scene: SceneBatch, push_start: Tensor, push_direction: Tensor, table_z: Tensor
     ) -> DynamicsInputs:
         """Network inputs for the scene and push (see :func:`encode_push`), on the network's
-        device and dtype."""
+        device and dtype; compiled (:mod:`~sqpd.models.nets.dynamics_encoding_kernel`) where
+        autograd is off and the network and the scene are on the CPU."""
         param = self.network.reference_weight()
+        if (not torch.is_grad_enabled() and param.device.type == "cpu"
+                and compiled_supported(scene, param.dtype)):  # fmt: skip
+            return compiled_encode_push(
+                scene, push_start, push_direction, table_z, self.adapter, param.dtype
+            )
         inputs = encode_push(
             scene, push_start, push_direction, table_z, adapter=self.adapter, dtype=param.dtype
         )
@@ -381,7 +393,9 @@ class DynamicsModel(nn.Module):
         delta = self.network(inputs.x, inputs.a)
         if zero_padded:
             delta = torch.where(inputs.ego_mask.unsqueeze(1), delta, 0.0)
-        positions, quaternions = apply_prediction(inputs, delta)
+        compiled = not torch.is_grad_enabled() and compiled_decodes(inputs)
+        apply = compiled_apply_prediction if compiled else apply_prediction
+        positions, quaternions = apply(inputs, delta)
         device = scene.positions.device
         if positions.device != device:
             positions, quaternions = positions.to(device), quaternions.to(device)
