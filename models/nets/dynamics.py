@@ -39,7 +39,10 @@ identical, including the (out, in, 1) Conv1d weights of ``scene_point``.
 Implementation: :meth:`DynamicsNetwork.forward` runs each MLP as one ``linear`` per layer on the
 rows it acts on (:meth:`Mlp.rows`; the kernel-1 Conv1d as a product on the E·M columns),
 without calling the layer modules, and in place where autograd is off: for the few egos of one
-push the cost is the number of operations, not the arithmetic. :meth:`DynamicsModel.predict`
+push the cost is the number of operations, not the arithmetic. Without autograd it runs
+:class:`~sqpd.models.nets.dynamics_inference.InferencePlan` (prepared matrices, the two heads
+stacked), and :class:`DynamicsModel` encodes the push and applies the prediction with the
+compiled :mod:`~sqpd.models.nets.dynamics_encoding_kernel` (CPU). :meth:`DynamicsModel.predict`
 runs under ``torch.inference_mode()``.
 """
 
@@ -68,6 +71,7 @@ from sqpd.models.nets.dynamics_encoding_kernel import (
     compiled_encode_push,
     compiled_supported,
 )
+from sqpd.models.nets.dynamics_inference import InferencePlan
 from sqpd.models.scene import SceneBatch
 
 
@@ -263,6 +267,14 @@ class DynamicsNetwork(nn.Module):
         self.action_scale: Tensor
         self.register_buffer("feature_scale", feature_scale, persistent=False)
         self.register_buffer("action_scale", torch.tensor([ls, ls, ls, 1.0, 1.0]), persistent=False)
+        # The forward without autograd (dynamics_inference), built on first use.
+        self._plan: InferencePlan | None = None
+
+    def _apply(self, fn: Any, recurse: bool = True) -> DynamicsNetwork:
+        # .to(), .double(), .cuda() may swap the parameters' data in place: plan afresh.
+        self._plan = None
+        super()._apply(fn, recurse)  # type: ignore[no-untyped-call]
+        return self
 
     def reference_weight(self) -> Tensor:
         """A parameter of the network: its dtype and device are the network's."""
@@ -304,6 +316,12 @@ class DynamicsNetwork(nn.Module):
                 contact = compiled_contact_features(x, a) if compiled else contact_features(x, a)
             columns = torch.cat((columns, contact.to(columns.dtype)), dim=-1)
         columns = columns.contiguous()
+        if not torch.is_grad_enabled():
+            plan = self._plan
+            if plan is None or not plan.current():
+                plan = self._plan = InferencePlan.build(self)
+            if plan is not None:
+                return plan(columns, a)
         if cfg.length_scale != 1.0:
             columns = columns * self.feature_scale
             a = a * self.action_scale
