@@ -97,6 +97,11 @@ def _features(x: F64, a: F64, out: F64) -> None:
     along = np.empty(k_count)
     lateral = np.empty(k_count)
     order = np.empty(k_count, dtype=np.int64)
+    # The outline's radii depend on the footprint (a1, a2, e2) only, which each object has in
+    # every ego's columns: computed once per distinct footprint of the call.
+    shapes = np.empty((e_count * m_count, 3))
+    radii = np.empty((e_count * m_count, k_count))
+    known = 0
     for e in range(e_count):
         for m in range(m_count):
             pose = poses[m]
@@ -106,11 +111,22 @@ def _features(x: F64, a: F64, out: F64) -> None:
             pose[4], pose[5] = max(x[e, 8, m], 1e-4), max(x[e, 9, m], 1e-4)
             pose[6] = min(max(x[e, 12, m], 0.05), 2.0)
             c, s = pose[2], pose[3]
-            power, log_a1, log_a2 = 2.0 / pose[6], math.log(pose[4]), math.log(pose[5])
+            found = -1
+            for index in range(known):
+                if (shapes[index, 0] == pose[4] and shapes[index, 1] == pose[5]
+                        and shapes[index, 2] == pose[6]):  # fmt: skip
+                    found = index
+                    break
+            if found < 0:
+                found, known = known, known + 1
+                shapes[found, 0], shapes[found, 1], shapes[found, 2] = pose[4], pose[5], pose[6]
+                power, log_a1, log_a2 = 2.0 / pose[6], math.log(pose[4]), math.log(pose[5])
+                for k in range(k_count):
+                    # _radius(cos[k], sin[k], …) with the logarithms of cos and sin tabulated.
+                    log_x, log_y = power * (log_cos[k] - log_a1), power * (log_sin[k] - log_a2)
+                    radii[found, k] = math.exp(-0.5 * pose[6] * _logaddexp(log_x, log_y))
             for k in range(k_count):
-                # _radius(cos[k], sin[k], …) with the logarithms of cos and sin tabulated.
-                log_x, log_y = power * (log_cos[k] - log_a1), power * (log_sin[k] - log_a2)
-                r = math.exp(-0.5 * pose[6] * _logaddexp(log_x, log_y))
+                r = radii[found, k]
                 outline[m, k, 0] = pose[0] + r * (c * cos[k] - s * sin[k])
                 outline[m, k, 1] = pose[1] + r * (s * cos[k] + c * sin[k])
         start_x, start_y, push_x, push_y = a[e, 0], a[e, 1], a[e, 3], a[e, 4]
