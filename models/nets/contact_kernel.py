@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from sqpd.models.depth_kernel import F64, I64, _jit, _logaddexp
+from sqpd.models.depth_kernel import F64, _jit, _logaddexp
 from sqpd.models.nets.dynamics_contact import (
     CLEARANCE_LIMIT,
     CONTACT_DIM,
@@ -62,24 +62,25 @@ def _radial_distance(px: float, py: float, pose: F64) -> float:
 
 
 @_jit()
-def _nearest(points: F64, pose: F64, order: I64) -> tuple[float, int]:
+def _nearest(points: F64, pose: F64, lower: F64) -> tuple[float, int]:
     """The smallest :func:`_radial_distance` of ``points`` (K, 2) to the footprint ``pose`` and
     the first point that has it (``torch.min``'s choice among equals).
 
     A point's distance is at least its distance from the centre less the footprint's largest
-    radius, √(a1² + a2²): points are tried nearest first (``order``, scratch (K,)) and the
-    rest skipped once that bound exceeds the best distance, which changes neither the value
-    nor the point."""
+    radius, √(a1² + a2²) (``lower``, scratch (K,)): the point with the smallest bound is tried
+    first, then only the points whose bound does not exceed the best distance so far, which
+    changes neither the value nor the point (a point skipped is farther than the best)."""
     k_count = points.shape[0]
-    lower = np.empty(k_count)
     reach = math.sqrt(pose[4] * pose[4] + pose[5] * pose[5])
+    first = 0
     for k in range(k_count):
         lower[k] = math.hypot(points[k, 0] - pose[0], points[k, 1] - pose[1]) - reach
-    order[:] = np.argsort(lower)
-    best, index = math.inf, 0
-    for k in order:
-        if lower[k] > best:
-            break
+        if lower[k] < lower[first]:
+            first = k
+    best, index = _radial_distance(points[first, 0], points[first, 1], pose), first
+    for k in range(k_count):
+        if k == first or lower[k] > best:
+            continue
         here = _radial_distance(points[k, 0], points[k, 1], pose)
         if here < best or (here == best and k < index):
             best, index = here, k
@@ -96,7 +97,7 @@ def _features(x: F64, a: F64, out: F64) -> None:
     outline = np.empty((m_count, k_count, 2))
     along = np.empty(k_count)
     lateral = np.empty(k_count)
-    order = np.empty(k_count, dtype=np.int64)
+    lower = np.empty(k_count)
     # The outline's radii depend on the footprint (a1, a2, e2) only, which each object has in
     # every ego's columns: computed once per distinct footprint of the call.
     shapes = np.empty((e_count * m_count, 3))
@@ -133,8 +134,8 @@ def _features(x: F64, a: F64, out: F64) -> None:
         for m in range(m_count):
             row = out[e, m]
             # The other's points against the ego (d1), the ego's against the other (d2).
-            d1, i1 = _nearest(outline[m], poses[0], order)
-            d2, i2 = _nearest(outline[0], poses[m], order)
+            d1, i1 = _nearest(outline[m], poses[0], lower)
+            d2, i2 = _nearest(outline[0], poses[m], lower)
             gap = max(min(d1, d2), 0.0)
             ox, oy = outline[m, i1, 0], outline[m, i1, 1]
             if d1 <= d2:  # the radial foot of the other's point on the ego's outline
