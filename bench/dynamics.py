@@ -11,7 +11,8 @@ tables:
     ``baddbmm``, ``convolution``);
 (b) the parts of one call for one 4-object scene: the encoding
     (:meth:`~sqpd.models.nets.dynamics.DynamicsModel.encode`), the network on the encoded
-    inputs, and the decoding (:func:`~sqpd.models.nets.dynamics_encoding.apply_prediction`),
+    inputs, and the decoding (:meth:`~sqpd.models.nets.dynamics.DynamicsModel.decode`, or
+    :func:`~sqpd.models.nets.dynamics_encoding.apply_prediction` where a model has none),
     each timed alone under ``torch.inference_mode()`` (warm caches, so their sum is below
     the p50 of (a)), with its ATen calls;
 (c) the target: p50 ≤ 0.6 ms for one 4-object scene on one thread (the GT path's dynamics
@@ -186,8 +187,8 @@ def parts_section(
 ) -> tuple[str, dict[str, Any]]:
     """Table (b) and this run's numbers per part."""
     push = make_push(1, 4, SEED)
-    inputs = model.encode(push.scene, push.start, push.direction, push.table_z)
     with torch.inference_mode():
+        inputs = model.encode(push.scene, push.start, push.direction, push.table_z)
         delta = model.network(inputs.x, inputs.a).masked_fill(~inputs.ego_mask[:, None], 0.0)
 
     def encode() -> None:
@@ -198,9 +199,12 @@ def parts_section(
         with torch.inference_mode():
             model.network(inputs.x, inputs.a)
 
+    # The model's decoding (compiled where it has one), else the torch function.
+    decoding = getattr(model, "decode", apply_prediction)
+
     def decode() -> None:
         with torch.inference_mode():
-            apply_prediction(inputs, delta)
+            decoding(inputs, delta)
 
     rows, numbers = [], {}
     for name, call in (("encoding", encode), ("network", network), ("decoding", decode)):

@@ -396,6 +396,14 @@ class DynamicsModel(nn.Module):
         )
         return inputs if param.device.type == "cpu" else inputs.to(param.device)
 
+    def decode(self, inputs: DynamicsInputs, delta: Tensor) -> tuple[Tensor, Tensor]:
+        """Poses after the network's ``delta`` (:func:`apply_prediction`); compiled
+        (:func:`compiled_apply_prediction`) where autograd is off and the inputs are on the
+        CPU with their turn basis."""
+        if not torch.is_grad_enabled() and compiled_decodes(inputs):
+            return compiled_apply_prediction(inputs, delta)
+        return apply_prediction(inputs, delta)
+
     def _predict(
         self,
         scene: SceneBatch,
@@ -411,9 +419,7 @@ class DynamicsModel(nn.Module):
         delta = self.network(inputs.x, inputs.a)
         if zero_padded:
             delta = torch.where(inputs.ego_mask.unsqueeze(1), delta, 0.0)
-        compiled = not torch.is_grad_enabled() and compiled_decodes(inputs)
-        apply = compiled_apply_prediction if compiled else apply_prediction
-        positions, quaternions = apply(inputs, delta)
+        positions, quaternions = self.decode(inputs, delta)
         device = scene.positions.device
         if positions.device != device:
             positions, quaternions = positions.to(device), quaternions.to(device)
