@@ -317,7 +317,7 @@ class DynamicsNetwork(nn.Module):
             columns = torch.cat((columns, contact.to(columns.dtype)), dim=-1)
         columns = columns.contiguous()
         if not torch.is_grad_enabled():
-            plan = self._plan
+            plan = getattr(self, "_plan", None)  # None too for a network pickled without one
             if plan is None or not plan.current():
                 plan = self._plan = InferencePlan.build(self)
             if plan is not None:

@@ -23,28 +23,43 @@ modules' path.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
 import torch
 from torch import Tensor, nn
-
-if TYPE_CHECKING:
-    from sqpd.models.nets.dynamics import DynamicsNetwork, Mlp
 
 #: The network's MLPs, in plan order.
 _MLPS = ("ego", "scene_point", "scene_global", "action", "position_head", "orientation_head")
 #: One layer: (in, out) weight, (out,) bias or None.
 _Layer = tuple[Tensor, Tensor | None]
+#: A module or parameter where it sits: (container, key, object).
+_Place = tuple[dict[str, Any], str, Any]
 
 
-def _linear_layers(network: DynamicsNetwork) -> list[tuple[dict[str, Any], str, nn.Module]]:
-    """Every Linear/Conv1d layer in plan order (ego, point, global, action, position head,
-    orientation head) with the container and key it sits at."""
-    found: list[tuple[dict[str, Any], str, nn.Module]] = []
-    for name in _MLPS:
-        modules = getattr(network, name).layers._modules
-        found.extend((modules, key, layer) for key, layer in list(modules.items())[::2])
-    return found
+class PlannedNetwork(Protocol):
+    """What a plan reads of a :class:`~sqpd.models.nets.dynamics.DynamicsNetwork` (which
+    imports this module): its config (``negative_slope``, ``length_scale``), the length-scale
+    buffers, and the MLPs :data:`_MLPS` among its modules, each with its ``layers``."""
+
+    config: Any
+    feature_scale: Tensor
+    action_scale: Tensor
+    _modules: dict[str, nn.Module | None]
+    _buffers: dict[str, Tensor | None]
+
+
+def _mlp(network: PlannedNetwork, name: str) -> nn.Module:
+    mlp = network._modules[name]
+    assert mlp is not None
+    return mlp
+
+
+def _linear_layers(network: PlannedNetwork, name: str) -> list[_Place]:
+    """The Linear/Conv1d layers (``layers`` 0, 2, 4, …) of the MLP ``name``, where they sit."""
+    sequential = _mlp(network, name)._modules["layers"]
+    assert sequential is not None
+    modules = sequential._modules
+    return [(modules, key, layer) for key, layer in list(modules.items())[::2]]
 
 
 def _plannable(layer: nn.Module) -> bool:
@@ -53,11 +68,11 @@ def _plannable(layer: nn.Module) -> bool:
     return weight is not None and not (layer._forward_hooks or layer._forward_pre_hooks)
 
 
-def _prepared(mlp: Mlp, scale: Tensor | None = None) -> list[_Layer]:
-    """The MLP's layers as ((in, out) weight, bias); ``scale`` (in,) multiplies the first
+def _prepared(layers: list[_Place], scale: Tensor | None = None) -> list[_Layer]:
+    """An MLP's layers as ((in, out) weight, bias); ``scale`` (in,) multiplies the first
     layer's inputs."""
     out: list[_Layer] = []
-    for k, layer in enumerate(mlp.linears):
+    for k, (_, _, layer) in enumerate(layers):
         weight = layer._parameters["weight"]
         assert weight is not None
         matrix = weight.detach() if weight.ndim == 2 else weight.detach()[..., 0]
@@ -85,13 +100,15 @@ class InferencePlan:
         key: the parameters, storages and versions the plan was built from.
     """
 
-    def __init__(self, network: DynamicsNetwork) -> None:
-        located = _linear_layers(network)
-        self.layers = tuple(layer for _, _, layer in located)
-        # (container, key, object) of every module and parameter read, and the parameters'
+    def __init__(self, network: PlannedNetwork) -> None:
+        mlps = {name: _linear_layers(network, name) for name in _MLPS}
+        located = [place for name in _MLPS for place in mlps[name]]
+        self.layers: tuple[nn.Module, ...] = tuple(layer for _, _, layer in located)
+        # Every module, parameter and setting read, where it sits, and the parameters'
         # versions: the plan is current while each is where it was, unchanged.
-        mlps = [(network._modules, name, getattr(network, name)) for name in _MLPS]
-        params: list[tuple[dict[str, Any], str, Tensor | None]] = [
+        modules: list[_Place] = [(network._modules, name, _mlp(network, name)) for name in _MLPS]
+        modules.append((network.__dict__, "config", network.config))
+        params: list[_Place] = [
             (layer._parameters, name, layer._parameters.get(name))
             for layer in self.layers
             for name in ("weight", "bias")
@@ -100,18 +117,18 @@ class InferencePlan:
             (network._buffers, name, network._buffers.get(name))
             for name in ("feature_scale", "action_scale")
         ]
-        self.places: tuple[tuple[dict[str, Any], str, object], ...] = (*mlps, *located, *params)
+        self.places: tuple[_Place, ...] = (*modules, *located, *params)
         self.tensors = tuple(p for _, _, p in params if p is not None)
         self.versions = [p._version for p in self.tensors]
         cfg = network.config
         self.slope = cfg.negative_slope
         with torch.no_grad():
-            self.ego = _prepared(network.ego, network.feature_scale)
-            self.point = _prepared(network.scene_point, network.feature_scale)
-            self.scene = _prepared(network.scene_global)
-            self.action = _prepared(network.action, network.action_scale)
-            position = _prepared(network.position_head)
-            orientation = _prepared(network.orientation_head)
+            self.ego = _prepared(mlps["ego"], network.feature_scale)
+            self.point = _prepared(mlps["scene_point"], network.feature_scale)
+            self.scene = _prepared(mlps["scene_global"])
+            self.action = _prepared(mlps["action"], network.action_scale)
+            position = _prepared(mlps["position_head"])
+            orientation = _prepared(mlps["orientation_head"])
             (w_p, b_p), (w_o, b_o) = position[0], orientation[0]
             assert b_p is not None
             assert b_o is not None
@@ -128,10 +145,11 @@ class InferencePlan:
                 self.heads.append((torch.stack((w_p, w_o)), torch.stack((b_p, b_o)).unsqueeze(1)))
 
     @classmethod
-    def build(cls, network: DynamicsNetwork) -> InferencePlan | None:
+    def build(cls, network: PlannedNetwork) -> InferencePlan | None:
         """The plan of ``network``'s current parameters, or None if a layer has hooks or no
         plain weight."""
-        if not all(_plannable(layer) for _, _, layer in _linear_layers(network)):
+        layers = [layer for name in _MLPS for _, _, layer in _linear_layers(network, name)]
+        if not all(_plannable(layer) for layer in layers):
             return None
         return cls(network)
 
