@@ -35,9 +35,12 @@ _COS, _SIN = np.cos(_THETA), np.sin(_THETA)
 _LOG_COS = np.log(np.maximum(np.abs(_COS), 1e-12))
 _LOG_SIN = np.log(np.maximum(np.abs(_SIN), 1e-12))
 #: Up to this many columns (E · M) a call takes the compiled features; larger batches the
-#: torch ones, whose vectorised transcendentals are then as fast (measured on one thread:
-#: 4 × 4 columns 0.10 vs 0.47 ms of CPU, 24 × 6 0.94 vs 1.02 ms, 256 × 4 7.3 vs 6.8 ms).
-MAX_COMPILED_COLUMNS = 128
+#: torch ones (not measured beyond). Measured on one thread of CPU time, compiled vs torch, two
+#: runs on a shared machine: 4 × 4 columns 0.07–0.10 vs 0.39–0.60 ms, 32 × 4 0.55–0.76 vs
+#: 0.87–1.27, 128 × 4 2.2–3.0 vs 2.3–3.9, 256 × 4 4.6–6.2 vs 7.5–8.4, 512 × 4 9.5–11.1 vs
+#: 13.0–14.6 (the radii once per footprint and no sort per pair made the compiled ones faster
+#: at every size; 128 before them).
+MAX_COMPILED_COLUMNS = 2048
 
 
 @_jit()
