@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from sqpd.models.depth_kernel import F64, I64, _jit, _logaddexp
+from sqpd.models.depth_kernel import F64, _jit, _logaddexp
 from sqpd.models.nets.dynamics_contact import (
     CLEARANCE_LIMIT,
     CONTACT_DIM,
@@ -35,9 +35,12 @@ _COS, _SIN = np.cos(_THETA), np.sin(_THETA)
 _LOG_COS = np.log(np.maximum(np.abs(_COS), 1e-12))
 _LOG_SIN = np.log(np.maximum(np.abs(_SIN), 1e-12))
 #: Up to this many columns (E · M) a call takes the compiled features; larger batches the
-#: torch ones, whose vectorised transcendentals are then as fast (measured on one thread:
-#: 4 × 4 columns 0.10 vs 0.47 ms of CPU, 24 × 6 0.94 vs 1.02 ms, 256 × 4 7.3 vs 6.8 ms).
-MAX_COMPILED_COLUMNS = 128
+#: torch ones (not measured beyond). Measured on one thread of CPU time, compiled vs torch, two
+#: runs on a shared machine: 4 × 4 columns 0.07–0.10 vs 0.39–0.60 ms, 32 × 4 0.55–0.76 vs
+#: 0.87–1.27, 128 × 4 2.2–3.0 vs 2.3–3.9, 256 × 4 4.6–6.2 vs 7.5–8.4, 512 × 4 9.5–11.1 vs
+#: 13.0–14.6 (the radii once per footprint and no sort per pair made the compiled ones faster
+#: at every size; 128 before them).
+MAX_COMPILED_COLUMNS = 2048
 
 
 @_jit()
@@ -62,24 +65,25 @@ def _radial_distance(px: float, py: float, pose: F64) -> float:
 
 
 @_jit()
-def _nearest(points: F64, pose: F64, order: I64) -> tuple[float, int]:
+def _nearest(points: F64, pose: F64, lower: F64) -> tuple[float, int]:
     """The smallest :func:`_radial_distance` of ``points`` (K, 2) to the footprint ``pose`` and
     the first point that has it (``torch.min``'s choice among equals).
 
     A point's distance is at least its distance from the centre less the footprint's largest
-    radius, √(a1² + a2²): points are tried nearest first (``order``, scratch (K,)) and the
-    rest skipped once that bound exceeds the best distance, which changes neither the value
-    nor the point."""
+    radius, √(a1² + a2²) (``lower``, scratch (K,)): the point with the smallest bound is tried
+    first, then only the points whose bound does not exceed the best distance so far, which
+    changes neither the value nor the point (a point skipped is farther than the best)."""
     k_count = points.shape[0]
-    lower = np.empty(k_count)
     reach = math.sqrt(pose[4] * pose[4] + pose[5] * pose[5])
+    first = 0
     for k in range(k_count):
         lower[k] = math.hypot(points[k, 0] - pose[0], points[k, 1] - pose[1]) - reach
-    order[:] = np.argsort(lower)
-    best, index = math.inf, 0
-    for k in order:
-        if lower[k] > best:
-            break
+        if lower[k] < lower[first]:
+            first = k
+    best, index = _radial_distance(points[first, 0], points[first, 1], pose), first
+    for k in range(k_count):
+        if k == first or lower[k] > best:
+            continue
         here = _radial_distance(points[k, 0], points[k, 1], pose)
         if here < best or (here == best and k < index):
             best, index = here, k
@@ -96,7 +100,12 @@ def _features(x: F64, a: F64, out: F64) -> None:
     outline = np.empty((m_count, k_count, 2))
     along = np.empty(k_count)
     lateral = np.empty(k_count)
-    order = np.empty(k_count, dtype=np.int64)
+    lower = np.empty(k_count)
+    # The outline's radii depend on the footprint (a1, a2, e2) only, which each object has in
+    # every ego's columns: computed once per distinct footprint of the call.
+    shapes = np.empty((e_count * m_count, 3))
+    radii = np.empty((e_count * m_count, k_count))
+    known = 0
     for e in range(e_count):
         for m in range(m_count):
             pose = poses[m]
@@ -106,19 +115,30 @@ def _features(x: F64, a: F64, out: F64) -> None:
             pose[4], pose[5] = max(x[e, 8, m], 1e-4), max(x[e, 9, m], 1e-4)
             pose[6] = min(max(x[e, 12, m], 0.05), 2.0)
             c, s = pose[2], pose[3]
-            power, log_a1, log_a2 = 2.0 / pose[6], math.log(pose[4]), math.log(pose[5])
+            found = -1
+            for index in range(known):
+                if (shapes[index, 0] == pose[4] and shapes[index, 1] == pose[5]
+                        and shapes[index, 2] == pose[6]):  # fmt: skip
+                    found = index
+                    break
+            if found < 0:
+                found, known = known, known + 1
+                shapes[found, 0], shapes[found, 1], shapes[found, 2] = pose[4], pose[5], pose[6]
+                power, log_a1, log_a2 = 2.0 / pose[6], math.log(pose[4]), math.log(pose[5])
+                for k in range(k_count):
+                    # _radius(cos[k], sin[k], …) with the logarithms of cos and sin tabulated.
+                    log_x, log_y = power * (log_cos[k] - log_a1), power * (log_sin[k] - log_a2)
+                    radii[found, k] = math.exp(-0.5 * pose[6] * _logaddexp(log_x, log_y))
             for k in range(k_count):
-                # _radius(cos[k], sin[k], …) with the logarithms of cos and sin tabulated.
-                log_x, log_y = power * (log_cos[k] - log_a1), power * (log_sin[k] - log_a2)
-                r = math.exp(-0.5 * pose[6] * _logaddexp(log_x, log_y))
+                r = radii[found, k]
                 outline[m, k, 0] = pose[0] + r * (c * cos[k] - s * sin[k])
                 outline[m, k, 1] = pose[1] + r * (s * cos[k] + c * sin[k])
         start_x, start_y, push_x, push_y = a[e, 0], a[e, 1], a[e, 3], a[e, 4]
         for m in range(m_count):
             row = out[e, m]
             # The other's points against the ego (d1), the ego's against the other (d2).
-            d1, i1 = _nearest(outline[m], poses[0], order)
-            d2, i2 = _nearest(outline[0], poses[m], order)
+            d1, i1 = _nearest(outline[m], poses[0], lower)
+            d2, i2 = _nearest(outline[0], poses[m], lower)
             gap = max(min(d1, d2), 0.0)
             ox, oy = outline[m, i1, 0], outline[m, i1, 1]
             if d1 <= d2:  # the radial foot of the other's point on the ego's outline
