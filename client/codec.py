@@ -197,22 +197,25 @@ def encode(value: Any, media: str = JSON) -> bytes:
 # ---------------------------------------------------------------------------------- decoding
 
 
-def _path(parts: tuple[str | int, ...]) -> str:
-    return ".".join(str(p) for p in parts)
+def _within(exc: CodecError, key: str | int) -> CodecError:
+    """``exc`` raised inside ``key`` of a container, its field prefixed with that key (the
+    paths are built only on the way out of a refused payload, not for every value)."""
+    if exc.rule == "max_elements":  # the whole payload's count: no field
+        return exc
+    field = f"{key}.{exc.field}" if exc.field else str(key)
+    return CodecError(exc.reason, field, exc.rule)
 
 
-def _decode_array(node: Mapping[str, Any], where: tuple[str | int, ...], limits: Limits) -> Any:
-    field = _path(where)
+def _decode_array(node: Mapping[str, Any], limits: Limits) -> Any:
     dtype_name, shape, data = node["dtype"], node["shape"], node["data"]
     if not isinstance(dtype_name, str) or dtype_name not in DTYPES:
         raise CodecError(
             f"binary array dtype must be one of {sorted({d.name for d in DTYPES.values()})} "
             f"(little-endian), got {str(dtype_name)[:40]!r}",
-            field,
-            "array_dtype",
+            rule="array_dtype",
         )
     if not isinstance(data, bytes | bytearray):
-        raise CodecError("binary array data must be bytes", field, "array_data")
+        raise CodecError("binary array data must be bytes", rule="array_data")
     if (
         not isinstance(shape, list)
         or len(shape) > limits.max_ndim
@@ -221,15 +224,13 @@ def _decode_array(node: Mapping[str, Any], where: tuple[str | int, ...], limits:
         raise CodecError(
             f"binary array shape must be a list of at most {limits.max_ndim} integers, each in "
             f"[0, {limits.max_length}]",
-            field,
-            "array_shape",
+            rule="array_shape",
         )
     count = math.prod(shape)
     if count > limits.max_length:
         raise CodecError(
             f"binary array has {count} elements, more than {limits.max_length}",
-            field,
-            "array_too_large",
+            rule="array_too_large",
         )
     dtype = DTYPES[dtype_name]
     expected = count * dtype.itemsize
@@ -237,89 +238,95 @@ def _decode_array(node: Mapping[str, Any], where: tuple[str | int, ...], limits:
         raise CodecError(
             f"binary array data has {len(data)} bytes, but shape {shape} of {dtype.name} needs "
             f"{expected}",
-            field,
-            "array_byte_count",
+            rule="array_byte_count",
         )
     try:
         array = np.frombuffer(bytes(data), dtype=dtype).reshape(shape)
     except ValueError as exc:  # numpy's own dimension limits (e.g. a huge zero-size shape)
-        raise CodecError(
-            f"binary array shape {shape} is not allowed: {exc}", field, "array_shape"
-        ) from None
+        raise CodecError(f"binary array shape {shape} is not allowed: {exc}",
+                         rule="array_shape") from None  # fmt: skip
     if dtype.byteorder == "<" and np.little_endian is False:  # pragma: no cover - big-endian
         array = array.astype(dtype.newbyteorder("="))
     return array
 
 
-def _check_container(
-    value: dict[Any, Any] | list[Any],
-    kind: str,
-    where: tuple[str | int, ...],
-    depth: int,
-    budget: int,
-    limits: Limits,
-) -> int:
-    """Depth, length and total-size checks of one map or list; returns the budget left."""
-    if depth >= limits.max_depth:
-        raise CodecError(f"nested deeper than {limits.max_depth} levels", _path(where), "max_depth")
-    if len(value) > limits.max_length:
-        what = "entries" if kind == "map" else "items"
-        raise CodecError(
-            f"{kind} has {len(value)} {what}, more than {limits.max_length}",
-            _path(where),
-            "max_length",
-        )
-    budget -= len(value)
-    if budget < 0:
-        raise CodecError(
-            f"payload holds more than {limits.max_elements} values", "", "max_elements"
-        )
-    return budget
+#: The scalar types a payload may hold (None too).
+_SCALARS = frozenset((float, int, str, bool, bytes))
 
 
-def _restore(root: Any, limits: Limits) -> Any:
-    """Check depth, lengths and types; turn binary-array maps into numpy arrays (iterative)."""
-    budget = limits.max_elements
-    holder = [root]
-    # Stack of (container, key, value, path, depth): replace container[key] after checking.
-    stack: list[tuple[Any, Any, Any, tuple[str | int, ...], int]] = [(holder, 0, root, (), 0)]
-    while stack:
-        container, key, value, where, depth = stack.pop()
+class _Walk:
+    """One payload's check (depth, lengths, types, the element budget) and restore (binary-
+    array maps → numpy arrays), in place, recursive: the depth is capped at ``max_depth``."""
+
+    __slots__ = ("budget", "limits", "max_depth", "max_length")
+
+    def __init__(self, limits: Limits) -> None:
+        self.limits = limits
+        self.budget = limits.max_elements
+        self.max_depth, self.max_length = limits.max_depth, limits.max_length
+
+    def refuse(self, value: dict[Any, Any] | list[Any], depth: int) -> CodecError:
+        """The error of a map or list too deep or too long, or past the element budget."""
+        kind = "map" if type(value) is dict else "list"
+        if depth >= self.max_depth:
+            return CodecError(f"nested deeper than {self.max_depth} levels", rule="max_depth")
+        if len(value) > self.max_length:
+            what = "entries" if kind == "map" else "items"
+            return CodecError(
+                f"{kind} has {len(value)} {what}, more than {self.max_length}", rule="max_length"
+            )
+        return CodecError(
+            f"payload holds more than {self.limits.max_elements} values", rule="max_elements"
+        )
+
+    def value(self, value: Any, depth: int) -> Any:
+        """``value`` checked, restored in place (a binary array: the numpy array)."""
         kind = type(value)
+        if kind is dict or kind is list:
+            self.budget -= len(value)
+            if depth >= self.max_depth or len(value) > self.max_length or self.budget < 0:
+                raise self.refuse(value, depth)
         if kind is dict:
-            budget = _check_container(value, "map", where, depth, budget, limits)
-            if value.keys() == _ARRAY_KEYS and isinstance(value.get("data"), bytes | bytearray):
-                container[key] = _decode_array(value, where, limits)
-                continue
+            if (
+                len(value) == 3
+                and value.keys() == _ARRAY_KEYS
+                and isinstance(value["data"], bytes | bytearray)
+            ):
+                return _decode_array(value, self.limits)
             for k, v in value.items():
                 if type(k) is not str:
                     raise CodecError(
-                        f"map keys must be strings, got {type(k).__name__}",
-                        _path(where),
-                        "map_key",
+                        f"map keys must be strings, got {type(k).__name__}", rule="map_key"
                     )
-                stack.append((value, k, v, (*where, k), depth + 1))
-        elif kind is list:
-            budget = _check_container(value, "list", where, depth, budget, limits)
-            for i, v in enumerate(value):
-                t = type(v)
-                if t is float or t is int or t is str or t is bool or v is None:
+                if type(v) in _SCALARS or v is None:
                     continue
-                stack.append((value, i, v, (*where, i), depth + 1))
-        elif (
-            kind is float
-            or kind is int
-            or kind is str
-            or kind is bool
-            or value is None
-            or kind is bytes
-        ):
-            continue
-        else:
-            raise CodecError(
-                f"unsupported value of type {kind.__name__}", _path(where), "unsupported_type"
-            )
-    return holder[0]
+                try:
+                    value[k] = self.value(v, depth + 1)
+                except CodecError as exc:
+                    raise _within(exc, k) from None
+            return value
+        if kind is list:
+            for i, v in enumerate(value):
+                if type(v) in _SCALARS or v is None:
+                    continue
+                try:
+                    value[i] = self.value(v, depth + 1)
+                except CodecError as exc:
+                    raise _within(exc, i) from None
+            return value
+        if kind in _SCALARS or value is None:
+            return value
+        raise CodecError(f"unsupported value of type {kind.__name__}", rule="unsupported_type")
+
+
+def _restore(root: Any, limits: Limits) -> Any:
+    """Check depth, lengths and types; turn binary-array maps into numpy arrays."""
+    try:
+        return _Walk(limits).value(root, 0)
+    except RecursionError:  # only with a max_depth near the interpreter's recursion limit
+        raise CodecError(
+            f"nested deeper than {limits.max_depth} levels", rule="max_depth"
+        ) from None
 
 
 def _reject_ext(code: int, data: bytes) -> Any:
@@ -369,9 +376,4 @@ def decode(
         raise CodecError(f"malformed {name}: {str(exc)[:200]}", rule="malformed") from None
     except Exception as exc:  # msgpack's own exceptions (ExtraData, FormatError, StackError)
         raise CodecError(f"malformed msgpack: {str(exc)[:200]}", rule="malformed") from None
-    try:
-        return _restore(value, lim)
-    except CodecError:
-        raise
-    except RecursionError:  # pragma: no cover - _restore is iterative
-        raise CodecError(f"nested deeper than {lim.max_depth} levels", rule="max_depth") from None
+    return _restore(value, lim)
