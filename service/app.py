@@ -34,9 +34,11 @@ from fastapi.openapi.docs import (
 )
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import HTMLResponse, Response
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Route
 
 from sqpd import __version__
 from sqpd.client import codec
@@ -277,24 +279,33 @@ def create_app(
         endpoint.__name__ = operation
         return endpoint
 
+    # The operations are served by plain Starlette routes: FastAPI's request handling
+    # (dependency solving, response checks) has nothing to do for an endpoint that takes the
+    # raw Request and returns a Response, and cost about 25 us a request. The APIRoutes below
+    # describe them in the OpenAPI schema only; they are not mounted.
+    documented: list[APIRoute] = []
     for operation in REQUEST_MODELS:
-        app.add_api_route(
-            f"/v1/{operation}",
-            operation_route(operation),
-            methods=["POST"],
-            summary=_SUMMARIES[operation],
-            description=(REQUEST_MODELS[operation].__doc__ or "").strip(),
-            response_model=None,
-            responses={
-                200: {
-                    "model": RESPONSE_MODELS[operation],
-                    "content": {codec.MSGPACK: {}},
-                    "description": "the answer (JSON or msgpack per Accept)",
+        endpoint = operation_route(operation)
+        app.router.routes.append(Route(f"/v1/{operation}", endpoint, methods=["POST"]))
+        documented.append(
+            APIRoute(
+                f"/v1/{operation}",
+                endpoint,
+                methods=["POST"],
+                summary=_SUMMARIES[operation],
+                description=(REQUEST_MODELS[operation].__doc__ or "").strip(),
+                response_model=None,
+                responses={
+                    200: {
+                        "model": RESPONSE_MODELS[operation],
+                        "content": {codec.MSGPACK: {}},
+                        "description": "the answer (JSON or msgpack per Accept)",
+                    },
+                    **_ERROR_RESPONSES,
                 },
-                **_ERROR_RESPONSES,
-            },
-            openapi_extra=_openapi_request_body(operation),
-            tags=["operations"],
+                openapi_extra=_openapi_request_body(operation),
+                tags=["operations"],
+            )
         )
 
     @app.get(
@@ -345,7 +356,7 @@ def create_app(
             title=app.title,
             version=app.version,
             description=app.description,
-            routes=app.routes,
+            routes=[*documented, *app.routes],
         )
         components = schema.setdefault("components", {}).setdefault("schemas", {})
         for model in REQUEST_MODELS.values():
