@@ -22,9 +22,9 @@ from __future__ import annotations
 import argparse
 import bisect
 import functools
+import json
 import multiprocessing as mp
 import os
-import pickle
 import statistics
 import sys
 import tempfile
@@ -124,7 +124,7 @@ def _instrument(events: list[Event]) -> None:
 
 def serve(settings_json: str, out: str, trace: bool) -> None:
     """Process target (spawn): the service with stamps; ``GET /__events`` writes them to
-    ``out`` (pickle)."""
+    ``out`` (JSON)."""
     import torch
     import uvicorn
 
@@ -141,7 +141,7 @@ def serve(settings_json: str, out: str, trace: bool) -> None:
         if scope["type"] != "http" or not trace:
             return await app(scope, receive, send)
         if scope["path"] == "/__events":
-            Path(out).write_bytes(pickle.dumps(list(events)))
+            Path(out).write_text(json.dumps(list(events)))
             await send({"type": "http.response.start", "status": 200, "headers": []})
             await send({"type": "http.response.body", "body": b"ok"})
             return None
@@ -292,7 +292,8 @@ def main(argv: list[str] | None = None) -> int:
             events: list[Event] = []
             if not args.no_trace:
                 httpx.get(f"{url}/__events", timeout=30.0)
-                events = pickle.loads(Path(out).read_bytes())
+                stamped = json.loads(Path(out).read_text())
+                events = [(str(n), float(t), float(c)) for n, t, c in stamped]
         finally:
             if session is not None:
                 session.close()
