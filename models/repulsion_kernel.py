@@ -533,35 +533,67 @@ class _Packed(NamedTuple):
     slot: I64
 
 
+@_jit()
+def _packed_arrays(
+    sizes: F64,
+    exponents: F64,
+    positions: F64,
+    quaternions: F64,
+    mask: Flags,
+    voxel_size: float,
+    snap: float,
+) -> tuple[bool, _Objects, I64, I64]:
+    """:func:`_pack` on the (B, N, ·) arrays of a batch (any float dtype, read as float64) and
+    its (B, N) mask: ``(upright, objects, scene (M,), slot (M,))``."""
+    b, n = mask.shape
+    m = 0
+    for s in range(b):
+        for k in range(n):
+            m += 1 if mask[s, k] else 0
+    object_of = np.full((b, n), -1, dtype=np.int64)
+    scene_of, slot_of = np.empty(m, dtype=np.int64), np.empty(m, dtype=np.int64)
+    a, e = np.empty((m, 3)), np.empty((m, 2))
+    origin0, q = np.empty((m, 3)), np.empty((m, 4))
+    i = 0
+    for s in range(b):
+        for k in range(n):
+            if not mask[s, k]:
+                continue
+            object_of[s, k], scene_of[i], slot_of[i] = i, s, k
+            a[i, 0], a[i, 1], a[i, 2] = sizes[s, k, 0], sizes[s, k, 1], sizes[s, k, 2]
+            e[i, 0], e[i, 1] = exponents[s, k, 0], exponents[s, k, 1]
+            origin0[i, 0], origin0[i, 1] = positions[s, k, 0], positions[s, k, 1]
+            origin0[i, 2] = positions[s, k, 2]
+            for c in range(4):
+                q[i, c] = quaternions[s, k, c]
+            i += 1
+    frame0, radius = np.empty((m, 3, 3)), np.empty(m)
+    shape, reach, half = np.empty((m, 10)), np.empty((m, 3)), np.empty((m, 2), dtype=np.int64)
+    upright = _pack_objects(a, e, q, voxel_size, frame0, radius, shape, reach, half, snap)
+    first = np.empty(m, dtype=np.int64)
+    columns = 0
+    for i in range(m):
+        first[i] = columns
+        columns += 4 * half[i, 0] * half[i, 1]
+    layers = np.zeros(columns, dtype=np.int64)
+    objects = _Objects(object_of, a, e, frame0, origin0, radius, shape, reach, half, first, layers)
+    return upright, objects, scene_of, slot_of
+
+
 def _pack(scene: SceneBatch, voxel_size: float, snap: float = UPRIGHT_SNAP) -> _Packed | None:
     """The objects of a batch with at least one object, in float64; None when one is tilted by
     more than ``snap`` allows (metres, :data:`~sqpd.models.configs.UPRIGHT_SNAP`: those tilted
-    less are packed upright)."""
-    mask = scene.mask.numpy()
-    scene_of, slot_of = np.nonzero(mask)
-    m = scene_of.shape[0]
-    object_of = np.full(mask.shape, -1, dtype=np.int64)
-    object_of[scene_of, slot_of] = np.arange(m)
-
-    def packed(t: Tensor) -> F64:  # fancy indexing makes a C-contiguous copy
-        return np.asarray(t.detach().numpy(), dtype=np.float64)[scene_of, slot_of]
-
-    sizes, exponents = packed(scene.sizes), packed(scene.exponents)
-    frame0, radius = np.empty((m, 3, 3)), np.empty(m)
-    shape, reach, half = np.empty((m, 10)), np.empty((m, 3)), np.empty((m, 2), dtype=np.int64)
-    quaternions = packed(scene.quaternions)
-    if not _pack_objects(
-        sizes, exponents, quaternions, voxel_size, frame0, radius, shape, reach, half, snap
-    ):
-        return None
-    columns = 4 * half[:, 0] * half[:, 1]
-    first = np.cumsum(columns) - columns
-    layers = np.zeros(int(columns.sum()), dtype=np.int64)
-    objects = _Objects(
-        object_of, sizes, exponents, frame0, packed(scene.positions), radius, shape, reach, half,
-        first, layers,
-    )  # fmt: skip
-    return _Packed(objects, scene_of.astype(np.int64), slot_of.astype(np.int64))
+    less are packed upright). One compiled call (the numpy steps cost more than the work)."""
+    upright, objects, scene_of, slot_of = _packed_arrays(
+        scene.sizes.detach().numpy(),
+        scene.exponents.detach().numpy(),
+        scene.positions.detach().numpy(),
+        scene.quaternions.detach().numpy(),
+        scene.mask.numpy(),
+        voxel_size,
+        snap,
+    )
+    return _Packed(objects, scene_of, slot_of) if upright else None
 
 
 def _new_loop(m: int, b: int) -> _Loop:
