@@ -22,14 +22,14 @@ from pathlib import Path
 DEVICE = Path("/dev/cpu_dma_latency")
 
 
-def current_us(device: Path = DEVICE) -> int:
+def current_us(device: Path | None = None) -> int:
     """The latency the kernel's idle loop honours now, microseconds (2 000 000 000: none)."""
-    value: int = struct.unpack("<i", device.read_bytes()[:4])[0]
+    value: int = struct.unpack("<i", (device or DEVICE).read_bytes()[:4])[0]
     return value
 
 
 @contextmanager
-def held(microseconds: int = 0, device: Path = DEVICE) -> Iterator[None]:
+def held(microseconds: int = 0, device: Path | None = None) -> Iterator[None]:
     """Request ``microseconds`` of wake-up latency at most while the block runs.
 
     Raises:
@@ -37,7 +37,7 @@ def held(microseconds: int = 0, device: Path = DEVICE) -> Iterator[None]:
     """
     if microseconds < 0:
         raise ValueError(f"microseconds must be >= 0, got {microseconds}")
-    fd = os.open(device, os.O_WRONLY)
+    fd = os.open(device or DEVICE, os.O_WRONLY)
     try:
         os.write(fd, struct.pack("<i", microseconds))
         yield

@@ -36,6 +36,7 @@ services while a cell ran (/proc/stat): above about 0.3 the cell was disturbed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import os
 import platform
@@ -632,9 +633,12 @@ def main(argv: list[str] | None = None) -> int:
         "halting; needs root; bench/cpu_latency.py); default off",
     )  # fmt: skip
     args = parser.parse_args(argv)
-    if not args.cpu_latency_hold:
-        return _run(args)
-    with cpu_latency.held(0):
+    with contextlib.ExitStack() as stack:
+        if args.cpu_latency_hold:
+            try:
+                stack.enter_context(cpu_latency.held(0))
+            except OSError as exc:
+                parser.error(f"--cpu-latency-hold needs {cpu_latency.DEVICE} (Linux, root): {exc}")
         return _run(args)
 
 
