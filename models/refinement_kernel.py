@@ -488,13 +488,8 @@ def _separate_scene(
                 _step(m, objects, settings, loop, hessian)
 
 
-# The entry points take the samples' fields one by one (``*samples``) and put them together
-# inside: a named tuple holding numba lists is typed field by field in Python on every call
-# (~30 µs), each list alone in the dispatcher's C code (~1 µs).
-
-
 @_jit()
-def _separate_serial(
+def _separate_every_scene(
     objects: _Objects,
     grids: Any,
     faces: Any,
@@ -505,31 +500,21 @@ def _separate_serial(
     settings: _SurfaceSettings,
     loop: _Loop,
     hessian: F64,
+    parallel: bool,
 ) -> None:
-    """:func:`_separate_scene` of every scene, one after the other."""
+    """:func:`_separate_scene` of every scene, one after the other or in parallel (scenes touch
+    disjoint rows).
+
+    The entry point takes the samples' fields one by one (``*samples``) and makes the named
+    tuple here: a named tuple holding numba lists is typed field by field in Python on every
+    call (~30 µs), each list alone in the dispatcher's C code (~1 µs); and here, not in the
+    parallel loop's function, whose outlined body cannot name the class."""
     samples = _Samples(grids, faces, blocks, patches, shape_of, missing)
+    if parallel:
+        _separate_scenes_in_parallel(objects, samples, settings, loop, hessian)
+        return
     for b in range(objects.object_of.shape[0]):
         _separate_scene(b, objects, samples, settings, loop, hessian)
-
-
-@_jit()
-def _separate_parallel(
-    objects: _Objects,
-    grids: Any,
-    faces: Any,
-    blocks: Any,
-    patches: Any,
-    shape_of: I64,
-    missing: Flags,
-    settings: _SurfaceSettings,
-    loop: _Loop,
-    hessian: F64,
-) -> None:
-    """:func:`_separate_scene` of every scene, in parallel: scenes touch disjoint rows. (The
-    named tuple is made outside the parallel loop's function, whose outlined body cannot name
-    the class.)"""
-    samples = _Samples(grids, faces, blocks, patches, shape_of, missing)
-    _separate_scenes_in_parallel(objects, samples, settings, loop, hessian)
 
 
 @_jit(parallel=True)
@@ -764,9 +749,7 @@ def separate_upright(
 
     def run(samples: _Samples) -> _Loop:
         loop, hessian = _new_loop(m, b), np.empty((m, 3, 3))
-        (_separate_parallel if parallel else _separate_serial)(
-            objects, *samples, settings, loop, hessian
-        )
+        _separate_every_scene(objects, *samples, settings, loop, hessian, parallel)
         return loop
 
     loop = with_samples(objects, float(spacing), run)

@@ -50,13 +50,8 @@ def _both_stages(
     surface._separate_scene(b, objects, samples, fine, surface_loop, hessian)
 
 
-# The entry points take the samples' fields one by one (``*samples``) and put them together
-# inside: a named tuple holding numba lists is typed field by field in Python on every call
-# (~30 µs), each list alone in the dispatcher's C code (~1 µs).
-
-
 @_jit()
-def _serial(
+def _both_stages_of_every_scene(
     objects: _Objects,
     grids: Any,
     faces: Any,
@@ -69,31 +64,20 @@ def _serial(
     voxel_loop: _Loop,
     surface_loop: _Loop,
     hessian: F64,
+    parallel: bool,
 ) -> None:
+    """:func:`_both_stages` of every scene, one after the other or in parallel.
+
+    The entry point takes the samples' fields one by one (``*samples``) and makes the named
+    tuple here: a named tuple holding numba lists is typed field by field in Python on every
+    call (~30 µs), each list alone in the dispatcher's C code (~1 µs); and here, not in the
+    parallel loop's function, whose outlined body cannot name the class."""
     samples = surface._Samples(grids, faces, blocks, patches, shape_of, missing)
+    if parallel:
+        _scenes_in_parallel(objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
+        return
     for b in range(objects.object_of.shape[0]):
         _both_stages(b, objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
-
-
-@_jit()
-def _parallel(
-    objects: _Objects,
-    grids: Any,
-    faces: Any,
-    blocks: Any,
-    patches: Any,
-    shape_of: I64,
-    missing: Flags,
-    coarse: voxel._Settings,
-    fine: surface._SurfaceSettings,
-    voxel_loop: _Loop,
-    surface_loop: _Loop,
-    hessian: F64,
-) -> None:
-    # The named tuple is made outside the parallel loop's function (its outlined body cannot
-    # name the class).
-    samples = surface._Samples(grids, faces, blocks, patches, shape_of, missing)
-    _scenes_in_parallel(objects, samples, coarse, fine, voxel_loop, surface_loop, hessian)
 
 
 @_jit(parallel=True)
@@ -163,7 +147,7 @@ def repulse_upright_surface(
     )
     objects = packed.objects
     m = packed.scene.shape[0]
-    compiled = _parallel if b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1 else _serial
+    parallel = b >= PARALLEL_MIN_SCENES and numba.get_num_threads() > 1
 
     def run(samples: surface._Samples) -> tuple[_Loop, _Loop]:
         voxel_loop = voxel._new_loop(m, b)
@@ -173,7 +157,10 @@ def repulse_upright_surface(
             depth=np.zeros(b),
             initial_depth=np.zeros(b),
         )
-        compiled(objects, *samples, coarse, fine, voxel_loop, surface_loop, np.empty((m, 3, 3)))
+        _both_stages_of_every_scene(
+            objects, *samples, coarse, fine, voxel_loop, surface_loop, np.empty((m, 3, 3)),
+            parallel,
+        )  # fmt: skip
         return voxel_loop, surface_loop
 
     voxel_loop, surface_loop = surface.with_samples(objects, config.surface_spacing, run)
